@@ -1,0 +1,93 @@
+# chladni-models: set-up, tests and the staged demo pipeline.
+# `make demo` and `make test` are all a fresh machine needs; set-up happens on demand in .venv.
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+CHLADNI := $(BIN)/chladni
+STAMP := $(VENV)/.installed
+DEMO := out/demo
+RECORDING := raw_videos/default
+SEED ?= 0
+JOBS ?= 2
+
+.PHONY: help setup test test-all lint demo bench clean
+
+help:
+	@echo "make demo      set up, run the whole pipeline on the embedded default recording, print the report path"
+	@echo "make test      set up, run the test suite (slow end-to-end tests excluded; make test-all runs them)"
+	@echo "make setup     create $(VENV) and install the project with its test extras"
+	@echo "make lint      ruff over the code"
+	@echo "make bench     run the benchmarks in benchmarks/"
+	@echo "make clean     remove generated outputs (out/, generated recordings) and caches; keeps $(VENV)"
+	@echo "Stage targets (file dependencies, re-run only what changed): $(DEMO)/reference.parquet,"
+	@echo "  $(RECORDING)/plays.csv, $(DEMO)/tracks.parquet, $(DEMO)/samples.parquet, $(DEMO)/plate.parquet, ..."
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	# torch first, pinned: the machines carry a local CPU build of exactly this release.
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	@touch $@
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/ruff check chladni_models pipelines tests benchmarks
+	$(BIN)/python -m pytest -q
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -q -m ""
+
+lint: $(STAMP)
+	$(BIN)/ruff check chladni_models pipelines tests benchmarks
+
+bench: $(STAMP)
+	@for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit $$?; done
+
+# ---------------------------------------------------------------- demo pipeline, one target per stage
+$(DEMO)/reference.parquet: $(STAMP)
+	$(CHLADNI) synth-plate --seed $(SEED) --out $@
+
+$(DEMO)/reference_fields.png: $(DEMO)/reference.parquet
+	$(CHLADNI) info $< --plot $@ > $(DEMO)/reference_info.txt
+	@head -n 5 $(DEMO)/reference_info.txt
+
+$(RECORDING)/plays.csv: $(DEMO)/reference.parquet
+	$(CHLADNI) synth-recording --truth $< --out $(RECORDING) --seed $(SEED)
+
+$(DEMO)/tracks.parquet: $(RECORDING)/plays.csv
+	$(CHLADNI) track $(RECORDING) --out $@ --jobs $(JOBS)
+
+$(DEMO)/samples.parquet: $(DEMO)/tracks.parquet
+	$(CHLADNI) samples $< --recording $(RECORDING) --out $@
+
+$(DEMO)/plate.parquet: $(DEMO)/samples.parquet
+	$(CHLADNI) fit $< --out $@ --jobs $(JOBS)
+
+$(DEMO)/fit_vs_truth.txt: $(DEMO)/plate.parquet $(DEMO)/reference.parquet
+	$(CHLADNI) compare $^ --inner-fraction 0.8 > $@.tmp && mv $@.tmp $@
+	@head -n 2 $@
+
+# Stages in demo order as COMMAND:TARGET; the demo stops (and says so) at the first stage not yet built.
+DEMO_STAGES := synth-plate:$(DEMO)/reference_fields.png synth-recording:$(RECORDING)/plays.csv \
+	track:$(DEMO)/tracks.parquet samples:$(DEMO)/samples.parquet fit:$(DEMO)/fit_vs_truth.txt \
+	train:$(DEMO)/run/policy.json evaluate:$(DEMO)/evaluation.json report:$(DEMO)/report/index.html
+
+demo: $(STAMP)
+	@for stage in $(DEMO_STAGES); do \
+	  cmd=$${stage%%:*}; target=$${stage#*:}; \
+	  if ! $(CHLADNI) $$cmd --help >/dev/null 2>&1; then \
+	    echo "demo: stage '$$cmd' is not part of this version yet; stopped after the stages that exist."; \
+	    break; \
+	  fi; \
+	  $(MAKE) --no-print-directory $$target || exit $$?; \
+	done; \
+	echo "demo: outputs are in $(abspath $(DEMO))/"; \
+	if [ -f $(DEMO)/report/index.html ]; then echo "demo: report at $(abspath $(DEMO))/report/index.html"; \
+	else echo "demo: fields plot at $(abspath $(DEMO))/reference_fields.png"; fi
+
+clean:
+	rm -rf out .pytest_cache .ruff_cache
+	find $(RECORDING) -mindepth 1 -delete 2>/dev/null || true
+	find . -name __pycache__ -not -path './$(VENV)/*' -prune -exec rm -rf {} +

@@ -1,0 +1,120 @@
+"""The notes a plate is driven with: names, frequencies, drive amplitude and play duration."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError
+
+__all__ = [
+    "DEFAULT_DURATION_MS",
+    "DEFAULT_N_NOTES",
+    "NOTE_COLUMNS",
+    "chromatic_notes",
+    "frequency_to_name",
+    "note_name",
+    "notes_table",
+    "resolve_notes",
+]
+
+_NAMES = ["C", "C#", "D", "D#", "E", "F", "F#", "G", "G#", "A", "A#", "B"]
+#: MIDI number of C6 (1046.50 Hz), the lowest note the lab plays.
+_FIRST_MIDI = 84
+DEFAULT_N_NOTES = 52
+DEFAULT_DURATION_MS = 500.0
+#: Columns of a note table, in order.
+NOTE_COLUMNS = ["note", "name", "frequency_hz", "amplitude", "duration_ms"]
+
+
+def note_name(midi: int) -> str:
+    """Scientific pitch name of a MIDI note number (69 -> ``"A4"``)."""
+    return f"{_NAMES[midi % 12]}{midi // 12 - 1}"
+
+
+def frequency_to_name(frequency_hz: float) -> str:
+    """Name of the equal-tempered note nearest to a frequency (A4 = 440 Hz)."""
+    return note_name(round(69 + 12 * math.log2(frequency_hz / 440.0)))
+
+
+def chromatic_notes(n_notes: int = DEFAULT_N_NOTES, first_midi: int = _FIRST_MIDI,
+                    amplitude: float = float("nan"), duration_ms: float = DEFAULT_DURATION_MS) -> pd.DataFrame:
+    """The lab's default notes: the equal-tempered chromatic scale from C6 (1046.50 Hz) up.
+
+    With the defaults this is the 52 notes C6 ... D#10 (19912.13 Hz).
+
+    Returns
+    -------
+    DataFrame
+        Columns :data:`NOTE_COLUMNS`; ``note`` is the 0-based index.
+    """
+    midi = np.arange(first_midi, first_midi + n_notes)
+    return pd.DataFrame({
+        "note": np.arange(n_notes, dtype=np.int64),
+        "name": [note_name(int(m)) for m in midi],
+        "frequency_hz": 440.0 * 2.0 ** ((midi - 69) / 12.0),
+        "amplitude": np.full(n_notes, amplitude, dtype=float),
+        "duration_ms": np.full(n_notes, duration_ms, dtype=float),
+    })
+
+
+def notes_table(frequency_hz: Sequence[float], amplitude: Sequence[float] | None = None,
+                duration_ms: Sequence[float] | float = DEFAULT_DURATION_MS,
+                names: Sequence[str] | None = None) -> pd.DataFrame:
+    """Build a note table from per-note frequencies (Hz), amplitudes and durations (ms).
+
+    Names default to the nearest equal-tempered note; they must be unique, so a name that
+    repeats gets its index appended.
+    """
+    freq = np.asarray(frequency_hz, dtype=float)
+    n = freq.size
+    amp = np.full(n, np.nan) if amplitude is None else np.asarray(amplitude, dtype=float).reshape(n)
+    dur = np.broadcast_to(np.asarray(duration_ms, dtype=float), (n,)).copy()
+    labels = list(names) if names is not None else [frequency_to_name(f) for f in freq]
+    seen: dict[str, int] = {}
+    for i, label in enumerate(labels):
+        seen[label] = seen.get(label, 0) + 1
+        if seen[label] > 1:
+            labels[i] = f"{label}_{i}"
+    return pd.DataFrame({"note": np.arange(n, dtype=np.int64), "name": labels, "frequency_hz": freq,
+                         "amplitude": amp, "duration_ms": dur})
+
+
+def resolve_notes(values: Sequence[object] | pd.Series, notes: pd.DataFrame,
+                  source: str | None = None) -> np.ndarray:
+    """Map note indices or names (``3``, ``"3"``, ``"A7"``) to 0-based note indices.
+
+    Parameters
+    ----------
+    values : sequence
+        Indices (ints or digit strings) or names from ``notes["name"]`` (case-insensitive).
+    notes : DataFrame
+        A note table (:data:`NOTE_COLUMNS`).
+    source : str, optional
+        File the values came from, named in the error.
+
+    Raises
+    ------
+    InputError
+        For a value that is neither a known name nor an index in range.
+    """
+    by_name = {str(name).upper(): int(i) for i, name in zip(notes["note"], notes["name"], strict=True)}
+    n = len(notes)
+    out = np.empty(len(values), dtype=np.int64)
+    for k, value in enumerate(values):
+        text = str(value).strip()
+        if text.upper() in by_name:
+            out[k] = by_name[text.upper()]
+            continue
+        try:
+            number = float(text)
+        except ValueError:
+            raise InputError(source, f"unknown note {text!r} (expected a name such as C6 or an index "
+                                     f"0-{n - 1})") from None
+        if not number.is_integer() or not 0 <= number < n:
+            raise InputError(source, f"unknown note {text!r} (index must be a whole number 0-{n - 1})")
+        out[k] = int(number)
+    return out

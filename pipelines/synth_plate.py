@@ -1,0 +1,48 @@
+"""Write a physical reference plate (ground truth) as a Parquet plate model.
+
+The forced response of a centrally driven square plate by modal superposition (Tuan et al., JASA 2015),
+with particles drifting towards the nodal lines and noise growing with vibration. Each seed is a different
+plate (drive offset, anisotropy, detuning, damping, per-note gain); the same seed gives the same plate.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from ._common import positive_float
+
+COMMAND = "synth-plate"
+ORDER = 20
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0, help="plate seed (default: 0)")
+    parser.add_argument("--grid", type=int, default=51, help="nodes per axis (default: 51, 1 mm spacing)")
+    parser.add_argument("--plate-size-mm", type=positive_float, default=50.0, help="plate side (default: 50)")
+    parser.add_argument("--notes", type=int, default=52, help="number of chromatic notes from C6 (default: 52)")
+    parser.add_argument("--duration-ms", type=positive_float, default=500.0,
+                        help="play duration in ms (default: 500)")
+    parser.add_argument("--out", required=True, metavar="REFERENCE.parquet", help="output plate model")
+
+
+def run(args: argparse.Namespace) -> int:
+    from chladni_models.errors import InputError
+    from chladni_models.realism import REAL_PLATE_RANGES, plate_statistics
+    from chladni_models.reference_plate import reference_plate
+
+    if args.grid < 2:
+        raise InputError(None, f"--grid must be at least 2, got {args.grid}")
+    if not 1 <= args.notes <= 128:
+        raise InputError(None, f"--notes must be 1-128, got {args.notes}")
+    model = reference_plate(args.seed, grid=args.grid, plate_size_mm=args.plate_size_mm, n_notes=args.notes,
+                            duration_ms=args.duration_ms)
+    model.write(args.out)
+    stats = plate_statistics(model)
+    parts = []
+    for key, value in stats.items():
+        lo, hi = REAL_PLATE_RANGES[key]
+        flag = "" if lo <= value <= hi else " (outside the real-plate range)"
+        parts.append(f"{key} {value:.3f}{flag}")
+    print(f"{args.out}: reference plate seed {args.seed}, {model.n_notes} notes, grid {args.grid}x{args.grid}; "
+          + ", ".join(parts))
+    return 0

@@ -1,0 +1,96 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import scipy.io
+
+from chladni_models import PlateModel
+from chladni_models.cli import main
+
+
+def run_cli(*args, cwd=None):
+    """Run the real console entry point in a subprocess (as a user would)."""
+    return subprocess.run([sys.executable, "-m", "chladni_models", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd)
+
+
+def test_help_lists_the_commands():
+    out = run_cli("--help")
+    assert out.returncode == 0
+    for command in ("import-mat", "synth-plate", "info", "compare"):
+        assert command in out.stdout
+    for command in ("import-mat", "synth-plate", "info", "compare"):
+        assert run_cli(command, "--help").returncode == 0
+
+
+def test_synth_info_compare_round_trip(tmp_path, capsys):
+    ref = tmp_path / "ref.parquet"
+    assert main(["synth-plate", "--seed", "2", "--grid", "21", "--out", str(ref)]) == 0
+    again = tmp_path / "again.parquet"
+    assert main(["synth-plate", "--seed", "2", "--grid", "21", "--out", str(again)]) == 0
+    a, b = PlateModel.read(ref), PlateModel.read(again)
+    np.testing.assert_array_equal(a.dx_mm, b.dx_mm)
+    capsys.readouterr()
+    assert main(["compare", str(ref), str(ref), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["median_relative_rmse"] == 0.0 and result["rmse_mm"] == 0.0
+    assert len(result["per_note"]) == 52 and all(p["rmse_mm"] == 0.0 for p in result["per_note"])
+    assert result["median_noise_std_ratio"] == 1.0
+    # A different plate on a different grid is resampled and differs.
+    other = tmp_path / "other.parquet"
+    assert main(["synth-plate", "--seed", "3", "--grid", "31", "--out", str(other)]) == 0
+    capsys.readouterr()
+    assert main(["compare", str(other), str(ref), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["resampled"] and result["median_relative_rmse"] > 0.5
+    png = tmp_path / "fields.png"
+    assert main(["info", str(ref), "--plot", str(png), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_notes"] == 52 and info["grid_shape"] == [21, 21]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_compare_resampling_small_error_for_same_plate(tmp_path, capsys):
+    fine, coarse = tmp_path / "fine.parquet", tmp_path / "coarse.parquet"
+    main(["synth-plate", "--seed", "1", "--grid", "101", "--out", str(fine)])
+    main(["synth-plate", "--seed", "1", "--grid", "21", "--out", str(coarse)])
+    capsys.readouterr()
+    main(["compare", str(fine), str(coarse), "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert result["resampled"] and 0 < result["median_relative_rmse"] < 0.05
+
+
+@pytest.fixture()
+def bad_files(tmp_path):
+    (tmp_path / "text.mat").write_text("not matlab at all")
+    scipy.io.savemat(tmp_path / "nogrid.mat", {"x": np.zeros(2)})
+    main(["synth-plate", "--seed", "0", "--grid", "5", "--notes", "3", "--out", str(tmp_path / "ok.parquet")])
+    data = (tmp_path / "ok.parquet").read_bytes()
+    (tmp_path / "cut.parquet").write_bytes(data[:100])
+    (tmp_path / "foreign.parquet").write_bytes(b"PAR1" + b"\0" * 50 + b"PAR1")
+    return tmp_path
+
+
+@pytest.mark.parametrize("args, message", [
+    (["import-mat", "{d}/text.mat", "--out", "{d}/out.parquet"], "text.mat: not a readable MATLAB"),
+    (["import-mat", "{d}/nogrid.mat", "--out", "{d}/out.parquet"], "nogrid.mat: no 'mapGrid'"),
+    (["import-mat", "{d}/absent.mat", "--out", "{d}/out.parquet"], "absent.mat: no such file"),
+    (["info", "{d}/cut.parquet"], "cut.parquet: not a readable Parquet plate model"),
+    (["info", "{d}/foreign.parquet"], "foreign.parquet: not a readable Parquet"),
+    (["compare", "{d}/ok.parquet", "{d}/absent.parquet"], "absent.parquet: no such file"),
+])
+def test_bad_input_one_line_exit_2_no_output(bad_files, args, message):
+    out = run_cli(*[a.format(d=bad_files) for a in args])
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in out.stderr
+    assert not (bad_files / "out.parquet").exists()
+    assert not list(bad_files.glob(".*.tmp"))
+
+
+def test_non_positive_plate_size_is_rejected(bad_files):
+    out = run_cli("import-mat", bad_files / "nogrid.mat", "--plate-size-mm", "-5", "--out", bad_files / "o.parquet")
+    assert out.returncode == 2 and "must be positive" in out.stderr
+    assert not (bad_files / "o.parquet").exists()
