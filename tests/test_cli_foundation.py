@@ -54,7 +54,7 @@ def test_synth_info_compare_round_trip(tmp_path, capsys):
 
 def test_compare_resampling_small_error_for_same_plate(tmp_path, capsys):
     fine, coarse = tmp_path / "fine.parquet", tmp_path / "coarse.parquet"
-    main(["synth-plate", "--seed", "1", "--grid", "101", "--out", str(fine)])
+    main(["synth-plate", "--seed", "1", "--grid", "61", "--out", str(fine)])
     main(["synth-plate", "--seed", "1", "--grid", "21", "--out", str(coarse)])
     capsys.readouterr()
     main(["compare", str(fine), str(coarse), "--json"])
