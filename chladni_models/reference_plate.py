@@ -103,28 +103,32 @@ def _fields(params: ReferencePlateParameters, frequency_hz: np.ndarray, u: np.nd
     dphi_u = -2 * np.pi * n1 * su * cv
     dphi_v = -2 * np.pi * n2 * cu * sv
     phi0 = 2 * np.cos(np.pi * n1 * params.drive_x) * np.cos(np.pi * n2 * params.drive_y)
-    gains = np.asarray(params.note_gain)
-    shape = (frequency_hz.size, *u.shape)
-    dx, dy, scatter = np.empty(shape), np.empty(shape), np.empty(shape)
-    for i, f in enumerate(frequency_hz):
-        k = np.pi * params.dispersion * np.sqrt(f / 1000.0)
-        h = phi0 / (k**2 - kn2 + 2j * params.damping * np.pi * k)
-        psi, psi_u, psi_v = phi @ h, dphi_u @ h, dphi_v @ h
-        # Normalise per note: the lab sets each note's drive so that particles move, whatever its response.
-        energy = np.abs(psi) ** 2
-        scale = energy.max()
-        w = energy / scale
-        wu = 2 * np.real(np.conj(psi) * psi_u) / scale
-        wv = 2 * np.real(np.conj(psi) * psi_v) / scale
-        grad = np.hypot(wu, wv) + 1e-12
-        mobility = (1 - params.mobility_floor) * w**0.8 + params.mobility_floor * w**0.25
-        gain = gains[i] * duration_scale[i]
-        drift = params.max_drift_mm * gain * np.tanh(grad / params.gradient_scale) * mobility
-        dx[i] = -drift * wu / grad
-        dy[i] = -drift * wv / grad
-        scatter[i] = (gains[i] * np.sqrt(duration_scale[i])
-                      * (params.noise_floor_mm + params.noise_vibration_mm * mobility)
-                      + params.noise_drift_ratio * drift)
+    gains = np.asarray(params.note_gain)[:, None]
+    dscale = np.asarray(duration_scale)[:, None]
+    k = np.pi * params.dispersion * np.sqrt(np.asarray(frequency_hz) / 1000.0)  # (n_notes,)
+    h = phi0[:, None] / (k[None] ** 2 - kn2[:, None] + 2j * params.damping * np.pi * k[None])  # (modes, notes)
+    pts = u.size
+
+    def response(basis: np.ndarray) -> np.ndarray:
+        # Real basis times complex modal weights, as two real products (much faster than a complex matmul).
+        b = basis.reshape(pts, -1)
+        return (b @ h.real + 1j * (b @ h.imag)).T  # (notes, pts)
+
+    psi, psi_u, psi_v = response(phi), response(dphi_u), response(dphi_v)
+    # Normalise per note: the lab sets each note's drive so that particles move, whatever its response.
+    energy = np.abs(psi) ** 2
+    scale = energy.max(axis=1, keepdims=True)
+    w = energy / scale
+    wu = 2 * np.real(np.conj(psi) * psi_u) / scale
+    wv = 2 * np.real(np.conj(psi) * psi_v) / scale
+    grad = np.hypot(wu, wv) + 1e-12
+    mobility = (1 - params.mobility_floor) * w**0.8 + params.mobility_floor * w**0.25
+    drift = params.max_drift_mm * gains * dscale * np.tanh(grad / params.gradient_scale) * mobility
+    shape = (len(frequency_hz), *u.shape)
+    dx = (-drift * wu / grad).reshape(shape)
+    dy = (-drift * wv / grad).reshape(shape)
+    scatter = (gains * np.sqrt(dscale) * (params.noise_floor_mm + params.noise_vibration_mm * mobility)
+               + params.noise_drift_ratio * drift).reshape(shape)
     return dx, dy, scatter
 
 
