@@ -1,0 +1,203 @@
+"""Per-play displacement samples: where each ball was before a play and how far it moved.
+
+One sample per (play, ball seen both before and after the play). The position before the play is the ball's
+mean position over the silent frames that lead up to ``start_frame`` (frames from the previous play's
+``end_frame`` on, where the ball sits within ``rest_tolerance_px`` of its place at ``start_frame``), and the
+position after is the same over the silent frames from ``end_frame`` up to the next play's
+``start_frame``: averaging the frames where a ball rests lowers the localisation noise. For image pairs
+there is one image on each side.
+
+Plays touched by a damaged frame (a frame between ``start_frame`` and ``end_frame`` without any detection,
+e.g. one that did not decode) are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError
+from .notes import NOTE_COLUMNS
+from .recording import Recording, open_recording
+
+__all__ = ["SAMPLE_COLUMNS", "extract_samples", "samples_from_recording"]
+
+logger = logging.getLogger(__name__)
+
+#: Columns of the samples table, in order.
+SAMPLE_COLUMNS = ["note", "frequency_hz", "x_mm", "y_mm", "dx_mm", "dy_mm", "recording", "play", "particle"]
+#: Tracks columns the samples stage needs.
+REQUIRED_TRACK_COLUMNS = ["frame", "particle", "x_px", "y_px", "x_mm", "y_mm"]
+
+
+def _rest_means(tracks: pd.DataFrame, anchor: int, window: tuple[int, int], tol_px: float) -> pd.DataFrame:
+    """Mean mm position per particle over the frames of ``window`` (inclusive) where it rests near its place
+    at frame ``anchor``; only particles present at ``anchor``."""
+    at = tracks[tracks["frame"] == anchor]
+    if at.empty:
+        return pd.DataFrame(columns=["particle", "x_mm", "y_mm"])
+    lo, hi = window
+    near = tracks[(tracks["frame"] >= lo) & (tracks["frame"] <= hi) & tracks["particle"].isin(at["particle"])]
+    ref = at.set_index("particle")[["x_px", "y_px"]]
+    refx = ref["x_px"].reindex(near["particle"]).to_numpy()
+    refy = ref["y_px"].reindex(near["particle"]).to_numpy()
+    still = np.hypot(near["x_px"].to_numpy() - refx, near["y_px"].to_numpy() - refy) <= tol_px
+    means = near[still].groupby("particle")[["x_mm", "y_mm"]].mean()
+    return means.reset_index()
+
+
+def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, average_rest: bool = True,
+                           rest_tolerance_px: float = 0.5) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Build the samples table from tracks of an opened recording.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        Tracks table (at least ``frame, particle, x_px, y_px, x_mm, y_mm``); rows of other recordings (by the
+        ``recording`` column) are ignored.
+    recording : Recording
+        The recording whose plays define the samples.
+    average_rest : bool
+        Average each position over the silent frames where the ball rests (else: the single frames
+        ``start_frame`` and ``end_frame``).
+    rest_tolerance_px : float
+        How far (px) from its place at ``start_frame`` / ``end_frame`` a ball may be in a silent frame that
+        is averaged.
+
+    Returns
+    -------
+    samples : DataFrame
+        Columns :data:`SAMPLE_COLUMNS`, sorted by play then particle.
+    metadata : dict
+        ``table, plate, notes, counts`` (``plays``, ``plays_damaged``, ``plays_kept``, ``before``: balls seen at
+        the start of a kept play, ``lost``: seen before but not after (left the plate or lost by the tracker),
+        ``appeared``: seen after but not before, ``kept``: samples), ``recording``.
+    """
+    missing = [c for c in REQUIRED_TRACK_COLUMNS if c not in tracks.columns]
+    if missing:
+        raise InputError(None, f"tracks lack column(s) {', '.join(missing)}")
+    if "recording" in tracks.columns and tracks["recording"].nunique() > 1:
+        tracks = tracks[tracks["recording"] == recording.name]
+        if tracks.empty:
+            raise InputError(recording.path, f"the tracks hold no rows of recording {recording.name!r}")
+    cols = tracks[REQUIRED_TRACK_COLUMNS]
+    if not np.all(np.isfinite(cols[["x_px", "y_px", "x_mm", "y_mm"]].to_numpy(float))):
+        raise InputError(None, "tracks hold NaN or infinite positions")
+    tracks = cols.sort_values("frame", kind="stable")
+    frame_col = tracks["frame"].to_numpy()
+    present = np.unique(frame_col)
+    plays = recording.plays.sort_values("start_frame").reset_index(drop=True)
+    starts = plays["start_frame"].to_numpy()
+    ends = plays["end_frame"].to_numpy()
+    n_frames = recording.frames.n_frames
+    parts = []
+    counts = {"plays": len(plays), "plays_damaged": 0, "plays_kept": 0, "before": 0, "lost": 0, "appeared": 0,
+              "kept": 0}
+    damaged_plays = []
+    by_frame = dict(tuple(tracks.groupby("frame", sort=False)))
+    for k, row in plays.iterrows():
+        s, e = int(row["start_frame"]), int(row["end_frame"])
+        # The play's frames must all hold detections (a frame without any was damaged or blank).
+        n_in = np.searchsorted(present, e, side="right") - np.searchsorted(present, s, side="left")
+        if n_in != e - s + 1:
+            counts["plays_damaged"] += 1
+            damaged_plays.append(int(row["play"]))
+            continue
+        if recording.layout == "pairs" or not average_rest:
+            before = by_frame[s][["particle", "x_mm", "y_mm"]]
+            after = by_frame[e][["particle", "x_mm", "y_mm"]]
+        else:
+            prev_end = int(ends[k - 1]) if k > 0 else 0
+            next_start = int(starts[k + 1]) if k + 1 < len(plays) else n_frames - 1
+            lo = max(prev_end, s - 10)
+            hi = min(next_start, e + 10)
+            a, b = np.searchsorted(frame_col, [lo, hi + 1])
+            window = tracks.iloc[a:b]
+            before = _rest_means(window, s, (lo, s), rest_tolerance_px)
+            after = _rest_means(window, e, (e, hi), rest_tolerance_px)
+        merged = before.merge(after, on="particle", suffixes=("_0", "_1"))
+        counts["plays_kept"] += 1
+        counts["before"] += len(before)
+        counts["lost"] += len(before) - len(merged)
+        counts["appeared"] += len(after) - len(merged)
+        if merged.empty:
+            continue
+        parts.append(pd.DataFrame({
+            "note": np.full(len(merged), int(row["note"]), np.int64),
+            "frequency_hz": np.full(len(merged), float(row["frequency_hz"])),
+            "x_mm": merged["x_mm_0"].to_numpy(float), "y_mm": merged["y_mm_0"].to_numpy(float),
+            "dx_mm": (merged["x_mm_1"] - merged["x_mm_0"]).to_numpy(float),
+            "dy_mm": (merged["y_mm_1"] - merged["y_mm_0"]).to_numpy(float),
+            "play": np.full(len(merged), int(row["play"]), np.int64),
+            "particle": merged["particle"].to_numpy(np.int64)}))
+    if parts:
+        samples = pd.concat(parts, ignore_index=True)
+    else:
+        samples = pd.DataFrame({c: np.empty(0) for c in SAMPLE_COLUMNS if c != "recording"})
+    samples["recording"] = recording.name
+    samples = samples[SAMPLE_COLUMNS].sort_values(["play", "particle"], kind="stable").reset_index(drop=True)
+    counts["kept"] = len(samples)
+    if damaged_plays:
+        logger.warning("%s: %d play(s) touched by damaged frames dropped: %s", recording.name,
+                       len(damaged_plays), damaged_plays[:20])
+    width, height = recording.plate_size_mm
+    metadata = {
+        "table": "samples",
+        "plate": {"width_mm": width, "height_mm": height},
+        "notes": _notes_metadata(recording),
+        "counts": counts,
+        "damaged_plays": damaged_plays,
+        "recording": recording.name,
+        "averaging": {"average_rest": average_rest, "rest_tolerance_px": rest_tolerance_px},
+    }
+    return samples, metadata
+
+
+def _notes_metadata(recording: Recording) -> list[dict[str, Any]]:
+    """The note table in :meth:`PlateModel.metadata` form, amplitude and duration from the plays when known."""
+    notes = recording.notes[NOTE_COLUMNS].copy()
+    plays = recording.plays
+    for col in ("amplitude", "duration_ms"):
+        med = plays.groupby("note")[col].median()
+        given = notes["note"].map(med)
+        notes[col] = np.where(np.isfinite(given.to_numpy(float)), given.to_numpy(float), notes[col].to_numpy(float))
+    out = []
+    for row in notes.to_dict(orient="records"):
+        item = {}
+        for key, value in row.items():
+            value = value.item() if hasattr(value, "item") else value
+            item[key] = None if isinstance(value, float) and not np.isfinite(value) else value
+        out.append(item)
+    return out
+
+
+def extract_samples(tracks: pd.DataFrame, recording_dir: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict]:
+    """One displacement sample per (play, ball seen before and after it) from a recording's tracks.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        Tracks table from :func:`chladni_models.tracking.track_recording`.
+    recording_dir : path-like
+        The recording folder (its plays: ``plays.csv`` or the pair file names).
+
+    Returns
+    -------
+    samples : DataFrame
+        ``note, frequency_hz, x_mm, y_mm, dx_mm, dy_mm, recording, play, particle`` (mm; ``x_mm, y_mm``
+        before the play, ``dx_mm, dy_mm`` after minus before).
+    metadata : dict
+        ``{"table": "samples", "plate": {...}, "notes": [...], "counts": {...}, ...}`` (no provenance; the
+        caller adds it).
+
+    Raises
+    ------
+    InputError
+        For an unreadable recording or tracks that lack columns or hold NaN.
+    """
+    recording = open_recording(recording_dir, require_corners=False)
+    return samples_from_recording(tracks, recording)

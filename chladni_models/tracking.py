@@ -1,0 +1,567 @@
+"""Particle tracking: sub-pixel detection of the balls in every frame and linking them into tracks.
+
+Detection follows trackpy's recipe (Crocker & Grier): a band-pass (Gaussian of ``noise_size`` minus a box
+of the particle's size) removes the uneven lighting and the sensor noise; local maxima above a threshold
+are the candidates; each is refined to sub-pixel precision by an iterated, intensity-weighted centroid in a
+circular mask. Unlike trackpy the mask is anti-aliased and re-centred on the sub-pixel estimate, which
+removes most of the pixel-locking bias, and everything is vectorised over the particles of a frame with
+OpenCV filters, so it is an order of magnitude faster at equal or better accuracy.
+
+Linking uses trackpy's ``link`` (nearest-neighbour with subnetwork resolution and memory) for videos and
+a predictive Hungarian assignment for the lab's before/after image pairs, where balls move up to a few mm
+between the two images.
+
+The tracks table (see ``docs/recording-format.md``) has columns ``frame, particle, x_px, y_px, x_mm, y_mm,
+mass, size, recording``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError
+from .fileio import provenance
+from .recording import Recording, open_recording, px_to_mm
+
+__all__ = [
+    "TRACK_COLUMNS",
+    "DetectionParameters",
+    "detect_frame",
+    "detect_frames",
+    "detection_parameters",
+    "link_pairs",
+    "link_video",
+    "track",
+    "track_recording",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Columns of the tracks table, in order.
+TRACK_COLUMNS = ["frame", "particle", "x_px", "y_px", "x_mm", "y_mm", "mass", "size", "recording"]
+_DET_COLUMNS = ["frame", "x_px", "y_px", "mass", "size"]
+
+
+@dataclass(frozen=True)
+class DetectionParameters:
+    """How balls are found in a frame (lengths in pixels, intensities in grey levels of the band-pass)."""
+
+    diameter_px: float
+    """Nominal ball diameter in the image."""
+    noise_size_px: float = 1.0
+    """Standard deviation of the Gaussian that removes pixel noise."""
+    smoothing_size_px: int = 0
+    """Width of the box whose mean is subtracted (the background), odd; 0: chosen from the diameter."""
+    mask_radius_px: float = 0.0
+    """Radius of the centroid mask; 0: chosen from the diameter."""
+    separation_px: float = 0.0
+    """Two maxima closer than this are one ball; 0: chosen from the diameter."""
+    threshold: float = 0.0
+    """Smallest band-passed peak value of a ball; 0: calibrated on the recording's first frames."""
+    min_mass: float = 0.0
+    """Smallest integrated band-passed brightness of a ball; 0: calibrated."""
+    dark: bool = False
+    """Balls darker than the plate."""
+    refine_iterations: int = 3
+
+    def resolved(self) -> DetectionParameters:
+        """A copy with every automatic (0) size parameter filled in from the diameter."""
+        d = self.diameter_px
+        box = self.smoothing_size_px or int(2 * math.ceil(d) + 1)
+        box += 1 - box % 2
+        return DetectionParameters(
+            diameter_px=d, noise_size_px=self.noise_size_px, smoothing_size_px=box,
+            mask_radius_px=self.mask_radius_px or (d / 2 + 1.5),
+            separation_px=self.separation_px or max(2.0, 0.8 * d),
+            threshold=self.threshold, min_mass=self.min_mass, dark=self.dark,
+            refine_iterations=self.refine_iterations)
+
+
+def _bandpass(image: np.ndarray, p: DetectionParameters) -> np.ndarray:
+    import cv2
+
+    img = image.astype(np.float32)
+    if p.dark:
+        img = 255.0 - img
+    smooth = cv2.GaussianBlur(img, (0, 0), p.noise_size_px, borderType=cv2.BORDER_REFLECT)
+    background = cv2.boxFilter(img, cv2.CV_32F, (p.smoothing_size_px, p.smoothing_size_px),
+                               borderType=cv2.BORDER_REFLECT)
+    bp = cv2.subtract(smooth, background)
+    return cv2.max(bp, 0.0)
+
+
+class _Refiner:
+    """Vectorised centroid refinement in a circular, anti-aliased mask."""
+
+    def __init__(self, p: DetectionParameters) -> None:
+        self.p = p
+        self.rm = float(p.mask_radius_px)
+        self.m = math.ceil(self.rm) + 1
+        k = np.arange(-self.m, self.m + 1, dtype=np.float32)
+        self.oy, self.ox = np.meshgrid(k, k, indexing="ij")
+        self.hard = (self.ox**2 + self.oy**2 <= self.rm**2).astype(np.float32)
+
+    def refine(self, bp: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> tuple[np.ndarray, ...]:
+        m = self.m
+        h, w = bp.shape
+        pad = np.pad(bp, m + 2, mode="constant")
+        iy = ys.astype(np.int64)
+        ix = xs.astype(np.int64)
+        k = np.arange(-m, m + 1)
+        # Integer re-centring, as trackpy does, while the centroid is more than half a pixel off.
+        for _ in range(5):
+            patch = pad[(iy + m + 2)[:, None, None] + k[None, :, None], (ix + m + 2)[:, None, None] + k[None, None, :]]
+            wgt = patch * self.hard
+            tot = wgt.sum(axis=(1, 2)) + 1e-12
+            cx = (wgt * self.ox).sum(axis=(1, 2)) / tot
+            cy = (wgt * self.oy).sum(axis=(1, 2)) / tot
+            sx = np.round(cx).astype(np.int64)
+            sy = np.round(cy).astype(np.int64)
+            moving = (np.abs(cx) > 0.6) | (np.abs(cy) > 0.6)
+            if not moving.any():
+                break
+            ix = np.clip(ix + np.where(moving, sx, 0), 0, w - 1)
+            iy = np.clip(iy + np.where(moving, sy, 0), 0, h - 1)
+        patch = pad[(iy + m + 2)[:, None, None] + k[None, :, None], (ix + m + 2)[:, None, None] + k[None, None, :]]
+        # Sub-pixel: an anti-aliased mask centred on the current estimate (removes pixel locking).
+        for _ in range(self.p.refine_iterations):
+            dx = self.ox[None] - cx[:, None, None]
+            dy = self.oy[None] - cy[:, None, None]
+            soft = np.clip(self.rm + 0.5 - np.sqrt(dx * dx + dy * dy), 0.0, 1.0)
+            wgt = patch * soft
+            tot = wgt.sum(axis=(1, 2)) + 1e-12
+            cx = (wgt * self.ox).sum(axis=(1, 2)) / tot
+            cy = (wgt * self.oy).sum(axis=(1, 2)) / tot
+        dx = self.ox[None] - cx[:, None, None]
+        dy = self.oy[None] - cy[:, None, None]
+        size = np.sqrt((wgt * (dx * dx + dy * dy)).sum(axis=(1, 2)) / tot)
+        return ix + cx, iy + cy, tot, size, patch.max(axis=(1, 2))
+
+
+def detection_parameters(recording: Recording, **overrides: Any) -> DetectionParameters:
+    """Detection parameters for a recording, from its particle diameter and image scale."""
+    base = DetectionParameters(diameter_px=recording.particle_diameter_mm * recording.px_per_mm,
+                               dark=recording.info.get("particle_polarity", "bright") == "dark")
+    return DetectionParameters(**{**asdict(base), **overrides}).resolved()
+
+
+def _plate_mask(recording: Recording, p: DetectionParameters) -> tuple[np.ndarray, tuple[slice, slice]]:
+    """Mask (uint8) of the plate region grown by a ball radius, and the bounding-box slices of the frame."""
+    import cv2
+
+    height, width = recording.frames.shape
+    corners = recording.corners_px
+    centre = corners.mean(axis=0)
+    grow = p.diameter_px / 2 + 1
+    grown = centre + (corners - centre) * (1 + grow / np.linalg.norm(corners - centre, axis=1))[:, None]
+    x0 = max(0, int(np.floor(grown[:, 0].min())) - p.smoothing_size_px)
+    x1 = min(width, int(np.ceil(grown[:, 0].max())) + p.smoothing_size_px + 1)
+    y0 = max(0, int(np.floor(grown[:, 1].min())) - p.smoothing_size_px)
+    y1 = min(height, int(np.ceil(grown[:, 1].max())) + p.smoothing_size_px + 1)
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.fillConvexPoly(mask, np.round((grown - [x0, y0]) * 16).astype(np.int32), 1, shift=4)
+    return mask, (slice(y0, y1), slice(x0, x1))
+
+
+class _Detector:
+    def __init__(self, p: DetectionParameters, mask: np.ndarray | None = None,
+                 roi: tuple[slice, slice] | None = None) -> None:
+        import cv2
+
+        self.p = p
+        self.mask = mask
+        self.roi = roi
+        s = round(p.separation_px)
+        s += 1 - s % 2
+        self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(3, s), max(3, s)))
+        self.refiner = _Refiner(p)
+        self.mask255 = None if mask is None else (mask.astype(bool) * 255).astype(np.uint8)
+
+    def bandpass(self, image: np.ndarray) -> np.ndarray:
+        if self.roi is not None:
+            image = image[self.roi]
+        return _bandpass(image, self.p)
+
+    def candidates(self, bp: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        dil = cv2.dilate(bp, self.kernel)
+        peaks = cv2.compare(bp, dil, cv2.CMP_GE)
+        above = cv2.compare(bp, float(threshold), cv2.CMP_GT)
+        peaks = cv2.bitwise_and(peaks, above)
+        if self.mask is not None:
+            peaks = cv2.bitwise_and(peaks, self.mask255)
+        found = cv2.findNonZero(peaks)
+        if found is None:
+            return np.empty(0, np.int64), np.empty(0, np.int64)
+        found = found.reshape(-1, 2)
+        return found[:, 1].astype(np.int64), found[:, 0].astype(np.int64)
+
+    def detect(self, image: np.ndarray, threshold: float | None = None,
+               min_mass: float | None = None) -> tuple[np.ndarray, ...]:
+        """Arrays x_px, y_px, mass, size, peak of the balls in one frame (full-frame pixel coordinates)."""
+        p = self.p
+        bp = self.bandpass(image)
+        thr = p.threshold if threshold is None else threshold
+        ys, xs = self.candidates(bp, thr)
+        if not len(ys):
+            empty = np.empty(0)
+            return empty, empty, empty, empty, empty
+        x, y, mass, size, peak = self.refiner.refine(bp, ys, xs)
+        keep = mass >= (p.min_mass if min_mass is None else min_mass)
+        x, y, mass, size, peak = x[keep], y[keep], mass[keep], size[keep], peak[keep]
+        if len(x) > 1:
+            # Two maxima of one ball (a plateau or a flat top) refine to the same place: keep the heavier.
+            from scipy.spatial import cKDTree
+
+            pairs = cKDTree(np.column_stack([x, y])).query_pairs(0.5 * p.separation_px, output_type="ndarray")
+            if len(pairs):
+                drop = np.where(mass[pairs[:, 0]] >= mass[pairs[:, 1]], pairs[:, 1], pairs[:, 0])
+                keep = np.ones(len(x), bool)
+                keep[drop] = False
+                x, y, mass, size, peak = x[keep], y[keep], mass[keep], size[keep], peak[keep]
+        if self.roi is not None:
+            x = x + self.roi[1].start
+            y = y + self.roi[0].start
+        return x, y, mass, size, peak
+
+
+def detect_frame(image: np.ndarray, params: DetectionParameters) -> pd.DataFrame:
+    """Detect the balls in one grayscale frame.
+
+    Parameters
+    ----------
+    image : array (height, width)
+        8-bit (or float) grayscale frame.
+    params : DetectionParameters
+        With ``threshold`` and ``min_mass`` set (see :func:`calibrate`).
+
+    Returns
+    -------
+    DataFrame
+        Columns ``x_px, y_px, mass, size`` (size: radius of gyration, px).
+    """
+    x, y, mass, size, _ = _Detector(params.resolved()).detect(image)
+    return pd.DataFrame({"x_px": x, "y_px": y, "mass": mass, "size": size})
+
+
+def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.ndarray | None = None,
+              roi: tuple[slice, slice] | None = None) -> DetectionParameters:
+    """Set the detection threshold and minimum mass from a few frames.
+
+    The band-pass noise level is estimated robustly over the plate; candidate peaks above 8 noise
+    standard deviations are taken as balls and the threshold is placed at a third of their median peak
+    (but at least 5 noise standard deviations), the minimum mass at a quarter of their median mass.
+    """
+    p = params.resolved()
+    det = _Detector(p, mask, roi)
+    peaks, masses, noises = [], [], []
+    for image in images:
+        bp = det.bandpass(image)
+        region = bp[mask.astype(bool)] if mask is not None else bp.ravel()
+        sample = region[:: max(1, region.size // 200_000)]
+        # bp is clipped at 0, so its noise is read from the upper half of the background's distribution.
+        noises.append(float(np.percentile(sample, 75)) / 0.6745 + 1e-3)
+        ys, xs = det.candidates(bp, 8 * noises[-1])
+        if len(ys):
+            _, _, mass, _, peak = det.refiner.refine(bp, ys, xs)
+            peaks.append(peak)
+            masses.append(mass)
+    noise = float(np.median(noises)) if noises else 1.0
+    if not peaks or sum(len(v) for v in peaks) == 0:
+        return DetectionParameters(**{**asdict(p), "threshold": p.threshold or 8 * noise,
+                                      "min_mass": p.min_mass or 1.0})
+    peak = float(np.median(np.concatenate(peaks)))
+    mass = float(np.median(np.concatenate(masses)))
+    return DetectionParameters(**{**asdict(p), "threshold": p.threshold or max(5 * noise, peak / 3),
+                                  "min_mass": p.min_mass or mass / 4})
+
+
+def _detect_chunk(args: tuple) -> tuple[pd.DataFrame, list[int], list[int]]:
+    """Worker: detect the balls in frames ``start .. stop - 1`` of a recording (runs in a subprocess)."""
+    recording, p, start, stop = args
+    mask, roi = _plate_mask(recording, p)
+    det = _Detector(p, mask, roi)
+    parts = []
+    damaged = []
+    for k, image in recording.frames.iter_frames(start, stop):
+        if image is None:
+            damaged.append(k)
+            continue
+        x, y, mass, size, _ = det.detect(image)
+        parts.append((k, x, y, mass, size))
+    if parts:
+        n = np.array([len(v[1]) for v in parts])
+        frame = pd.DataFrame({
+            "frame": np.repeat(np.array([v[0] for v in parts], np.int64), n),
+            "x_px": np.concatenate([v[1] for v in parts]), "y_px": np.concatenate([v[2] for v in parts]),
+            "mass": np.concatenate([v[3] for v in parts]), "size": np.concatenate([v[4] for v in parts])})
+        empty = [v[0] for v in parts if len(v[1]) == 0]
+    else:
+        frame = pd.DataFrame({c: np.empty(0, np.int64 if c == "frame" else float) for c in _DET_COLUMNS})
+        empty = []
+    return frame, sorted(damaged), empty
+
+
+def detect_frames(recording: Recording, params: DetectionParameters, *, frames: list[int] | None = None,
+                  jobs: int = 1, progress: bool = True) -> tuple[pd.DataFrame, list[int], list[int]]:
+    """Detect the balls in every frame of a recording (or the listed frames), in parallel chunks.
+
+    Returns
+    -------
+    detections : DataFrame
+        ``frame, x_px, y_px, mass, size``.
+    damaged : list of int
+        Frames that could not be decoded.
+    empty : list of int
+        Frames without any ball.
+    """
+    from tqdm import tqdm
+
+    n = recording.frames.n_frames
+    ranges: list[tuple[int, int]]
+    if frames is not None:
+        ranges = [(k, k + 1) for k in frames]
+    else:
+        chunk = max(64, min(1000, math.ceil(n / max(1, 4 * jobs))))
+        ranges = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
+    tasks = [(recording, params, a, b) for a, b in ranges]
+    results = []
+    bar = tqdm(total=sum(b - a for a, b in ranges), desc=f"track {recording.name}", unit="frame",
+               disable=not progress, leave=False)
+    if jobs > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            for (a, b), res in zip(ranges, pool.map(_detect_chunk, tasks), strict=True):
+                results.append(res)
+                bar.update(b - a)
+    else:
+        for (a, b), task in zip(ranges, tasks, strict=True):
+            results.append(_detect_chunk(task))
+            bar.update(b - a)
+    bar.close()
+    det = pd.concat([r[0] for r in results], ignore_index=True)
+    damaged = sorted(k for r in results for k in r[1])
+    empty = sorted(k for r in results for k in r[2])
+    return det, damaged, empty
+
+
+def link_video(detections: pd.DataFrame, search_range_px: float, memory: int = 3) -> pd.DataFrame:
+    """Link detections across frames with trackpy's nearest-neighbour linker; adds ``particle``."""
+    import trackpy
+
+    if detections.empty:
+        out = detections.copy()
+        out["particle"] = np.empty(0, np.int64)
+        return out
+    trackpy.quiet()
+    frame = detections.rename(columns={"x_px": "x", "y_px": "y"})
+    linked = trackpy.link(frame, search_range_px, memory=memory, link_strategy="auto",
+                          adaptive_stop=search_range_px / 4, adaptive_step=0.9)
+    linked = linked.rename(columns={"x": "x_px", "y": "y_px"})
+    linked["particle"] = linked["particle"].astype(np.int64)
+    return linked.reset_index(drop=True)
+
+
+def link_pairs(detections: pd.DataFrame, max_step_px: float, neighbours: int = 6) -> pd.DataFrame:
+    """Match the balls of each before/after image pair (frames ``2k`` and ``2k + 1``); adds ``particle``.
+
+    A first Hungarian assignment on squared distances (pairs further than ``max_step_px`` apart are not
+    matched) gives the local motion; each ball's expected position after the play is then its position plus
+    the median motion of its ``neighbours`` nearest matched neighbours, and the assignment is repeated on the
+    distances to the expected positions, which resolves most crossings where balls move far.
+    """
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial import cKDTree
+
+    out = detections.copy()
+    out["particle"] = -1
+    next_id = 0
+    frames = out["frame"].to_numpy()
+    big = 1e12
+    for k in np.unique(frames // 2):
+        ia = np.flatnonzero(frames == 2 * k)
+        ib = np.flatnonzero(frames == 2 * k + 1)
+        a = out[["x_px", "y_px"]].to_numpy()[ia]
+        b = out[["x_px", "y_px"]].to_numpy()[ib]
+        match_a = np.empty(0, np.int64)
+        match_b = np.empty(0, np.int64)
+        if len(a) and len(b):
+            pred = a.copy()
+            for it in range(2):
+                d2 = ((pred[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+                limit = max_step_px**2 if it == 0 else (max_step_px / 2) ** 2
+                cost = np.where(d2 <= limit, d2, big)
+                ra, rb = linear_sum_assignment(cost)
+                good = cost[ra, rb] < big
+                match_a, match_b = ra[good], rb[good]
+                if len(match_a) < 3:
+                    break
+                motion = b[match_b] - a[match_a]
+                tree = cKDTree(a[match_a])
+                nn = min(neighbours + 1, len(match_a))
+                _, idx = tree.query(a, k=nn)
+                idx = np.asarray(idx).reshape(len(a), nn)
+                # Leave each ball's own match out of its prediction.
+                local = np.median(motion[idx[:, 1:]] if nn > 1 else motion[idx], axis=1)
+                pred = a + local
+        ids_a = np.arange(next_id, next_id + len(ia))
+        next_id += len(ia)
+        ids_b = np.empty(len(ib), np.int64)
+        ids_b[:] = -1
+        ids_b[match_b] = ids_a[match_a]
+        unmatched = ids_b < 0
+        ids_b[unmatched] = np.arange(next_id, next_id + int(unmatched.sum()))
+        next_id += int(unmatched.sum())
+        out.iloc[ia, out.columns.get_loc("particle")] = ids_a
+        out.iloc[ib, out.columns.get_loc("particle")] = ids_b
+    out["particle"] = out["particle"].astype(np.int64)
+    return out
+
+
+def track(recording: Recording, *, jobs: int = 1, progress: bool = True,
+          search_range_mm: float | None = None, max_step_mm: float = 4.0,
+          detection: DetectionParameters | None = None) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Detect and link the balls of an opened recording.
+
+    Parameters
+    ----------
+    recording : Recording
+        From :func:`chladni_models.recording.open_recording`.
+    jobs : int
+        Worker processes for detection (frame chunks are spread over them).
+    progress : bool
+        Progress bar on stderr.
+    search_range_mm : float, optional
+        Largest motion of a ball between two consecutive video frames; default: 0.6 diameters.
+    max_step_mm : float
+        Largest motion of a ball during one play (image pairs only).
+    detection : DetectionParameters, optional
+        Override the automatic detection parameters.
+
+    Returns
+    -------
+    tracks : DataFrame
+        Columns :data:`TRACK_COLUMNS`, sorted by frame then particle.
+    metadata : dict
+        ``table, plate, recording, detection, linking, damaged_frames, empty_frames, counts, provenance``.
+
+    Raises
+    ------
+    InputError
+        For a truncated video (its last frames do not decode) or a recording in which no ball is found.
+    """
+    p = detection.resolved() if detection is not None else detection_parameters(recording)
+    mask, roi = _plate_mask(recording, p)
+    # Calibrate on a few frames spread over the recording (the first one that decodes at least).
+    n = recording.frames.n_frames
+    probe_frames = sorted({0, n // 3, (2 * n) // 3, n - 1}) if recording.layout == "video" \
+        else list(range(0, min(n, 6), 1))
+    images = [img for _, img in ((k, next(iter(recording.frames.iter_frames(k, k + 1)))[1]) for k in probe_frames)
+              if img is not None]
+    if not images:
+        raise InputError(recording.frames.path, "unreadable frames (none of the probed frames decodes)")
+    if detection is None or not (detection.threshold and detection.min_mass):
+        p = calibrate(images, p, mask, roi)
+    det, damaged, empty = detect_frames(recording, p, jobs=jobs, progress=progress)
+    if damaged:
+        tail = 0
+        while tail < len(damaged) and damaged[-1 - tail] == n - 1 - tail:
+            tail += 1
+        if tail and recording.frames.kind == "video":
+            raise InputError(recording.frames.path, f"truncated video: the container declares {n} frames but "
+                                                    f"the last {tail} do not decode")
+        logger.warning("%s: %d damaged frame(s) skipped: %s", recording.name, len(damaged),
+                       _frame_list(damaged))
+    if det.empty:
+        raise InputError(recording.frames.path, "no particles found in any frame (check particle_diameter_mm, "
+                                                "particle_polarity and the plate corners)")
+    if empty:
+        logger.warning("%s: %d frame(s) without any particle skipped: %s", recording.name, len(empty),
+                       _frame_list(empty))
+    if recording.layout == "pairs":
+        linked = link_pairs(det, max_step_mm * recording.px_per_mm)
+        linking = {"method": "predictive Hungarian per image pair", "max_step_mm": max_step_mm}
+    else:
+        sr_mm = search_range_mm if search_range_mm is not None else 0.6 * recording.particle_diameter_mm
+        linked = link_video(det, sr_mm * recording.px_per_mm)
+        linking = {"method": "trackpy.link", "search_range_mm": sr_mm, "memory": 3}
+    xy_mm = px_to_mm(recording.h_px_to_mm, linked[["x_px", "y_px"]].to_numpy())
+    tracks = pd.DataFrame({
+        "frame": linked["frame"].to_numpy(np.int64), "particle": linked["particle"].to_numpy(np.int64),
+        "x_px": linked["x_px"].to_numpy(float), "y_px": linked["y_px"].to_numpy(float),
+        "x_mm": xy_mm[:, 0], "y_mm": xy_mm[:, 1], "mass": linked["mass"].to_numpy(float),
+        "size": linked["size"].to_numpy(float)})
+    tracks["recording"] = recording.name
+    tracks = tracks.sort_values(["frame", "particle"], kind="stable").reset_index(drop=True)
+    counts = {"frames": int(n), "detections": len(tracks), "particles": int(tracks["particle"].nunique()),
+              "damaged_frames": len(damaged), "empty_frames": len(empty),
+              "median_per_frame": float(tracks.groupby("frame").size().median())}
+    width, height = recording.plate_size_mm
+    metadata = {
+        "table": "tracks",
+        "plate": {"width_mm": width, "height_mm": height},
+        "recording": recording.metadata(),
+        "detection": {k: (float(v) if isinstance(v, float | int) and not isinstance(v, bool) else v)
+                      for k, v in asdict(p).items()},
+        "linking": linking,
+        "damaged_frames": damaged,
+        "empty_frames": empty,
+        "counts": counts,
+    }
+    return tracks, metadata
+
+
+def _frame_list(frames: list[int], limit: int = 20) -> str:
+    text = ", ".join(str(k) for k in frames[:limit])
+    return text + (f" ... ({len(frames) - limit} more)" if len(frames) > limit else "")
+
+
+def track_recording(recording_dir: str | os.PathLike[str], *, jobs: int = 1,
+                    progress: bool = True) -> tuple[pd.DataFrame, dict]:
+    """Track the balls of a recording folder: sub-pixel detection in every frame, then linking.
+
+    Parameters
+    ----------
+    recording_dir : path-like
+        A recording folder (video or image pairs layout, see ``docs/recording-format.md``).
+    jobs : int
+        Worker processes for detection.
+    progress : bool
+        Progress bar on stderr.
+
+    Returns
+    -------
+    tracks : DataFrame
+        The tracks table: ``frame, particle, x_px, y_px, x_mm, y_mm, mass, size, recording``.
+    metadata : dict
+        ``{"table": "tracks", "plate": {"width_mm", "height_mm"}, "recording": {...}, "detection",
+        "linking", "damaged_frames", "empty_frames", "counts", "provenance"}``.
+
+    Raises
+    ------
+    InputError
+        For a recording that cannot be read or is inconsistent.
+    """
+    recording = open_recording(recording_dir)
+    tracks, metadata = track(recording, jobs=jobs, progress=progress)
+    metadata["provenance"] = provenance("chladni_models.tracking.track_recording",
+                                        {"recording_dir": str(recording_dir), "jobs": jobs,
+                                         "detection": metadata["detection"], "linking": metadata["linking"]},
+                                        sources=[*recording.sources, *_frame_sources(recording)])
+    return tracks, metadata
+
+
+def _frame_sources(recording: Recording) -> list[Path]:
+    """The video file (image sequences and pairs are too many files to hash; their folder is recorded)."""
+    return [recording.frames.path] if recording.frames.kind == "video" else []

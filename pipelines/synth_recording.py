@@ -1,0 +1,72 @@
+"""Write a synthetic camera recording of a truth plate, with the true ball positions beside it.
+
+What the lab's camera would see: the plate from above with uneven LED lighting, surface texture and a slight
+perspective tilt; anti-aliased solder balls at sub-pixel positions with a spread of sizes; sensor noise,
+motion blur while a note plays and lossy compression. Balls follow the truth plate's mean field plus its
+noise during each play and rest between plays; balls that leave the plate are gone, fresh ones are
+sprinkled between plays, and the plate is swept and re-sprinkled every --reset-every plays. The true
+positions of every frame go to truth_tracks.parquet in the recording folder.
+
+The defaults (200 balls, 6 plays per note, 512 px video) give about 60,000 samples (1,200 per note) in
+about 7,500 frames, enough for a good fitted model while keeping `make demo` fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+COMMAND = "synth-recording"
+ORDER = 25
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--truth", required=True, metavar="PLATE.parquet", help="truth plate model")
+    parser.add_argument("--out", required=True, metavar="DIR", help="recording folder to create "
+                                                                   "(e.g. raw_videos/NAME; must not exist)")
+    parser.add_argument("--particles", type=int, default=200, help="balls on the plate (default: 200)")
+    parser.add_argument("--plays-per-note", type=int, default=6, help="plays of each note (default: 6)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--size", type=int, default=512, metavar="PX", help="frame side in pixels (default: 512)")
+    parser.add_argument("--layout", choices=("video", "images", "pairs"), default="video",
+                        help="MPEG-4 video with plays.csv (default), a JPEG image sequence, or the lab's "
+                             "before/after image pairs")
+    parser.add_argument("--reset-every", type=int, default=8, metavar="PLAYS",
+                        help="sweep the plate and sprinkle fresh balls every this many plays (0: never; "
+                             "default: 8)")
+    parser.add_argument("--fps", type=float, default=42.0, help="frame rate (default: 42)")
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists")
+
+
+def run(args: argparse.Namespace) -> int:
+    import shutil
+    import sys
+    from pathlib import Path
+
+    from chladni_models.errors import InputError
+    from chladni_models.plate_model import PlateModel
+    from chladni_models.synth_recording import SynthRecordingParameters, synth_recording
+
+    if args.particles < 1:
+        raise InputError(None, f"--particles must be at least 1, got {args.particles}")
+    if args.plays_per_note < 1:
+        raise InputError(None, f"--plays-per-note must be at least 1, got {args.plays_per_note}")
+    if not 64 <= args.size <= 8192:
+        raise InputError(None, f"--size must be 64-8192 px, got {args.size}")
+    if args.reset_every < 0:
+        raise InputError(None, f"--reset-every must be 0 or more, got {args.reset_every}")
+    if not 1 <= args.fps <= 10000:
+        raise InputError(None, f"--fps must be 1-10000, got {args.fps}")
+    truth = PlateModel.read(args.truth)
+    out = Path(args.out)
+    if out.exists():
+        if not args.force:
+            raise InputError(out, "already exists (use --force to replace it)")
+        shutil.rmtree(out)
+    params = SynthRecordingParameters(n_particles=args.particles, plays_per_note=args.plays_per_note,
+                                      size_px=args.size, layout=args.layout, seed=args.seed,
+                                      reset_every=args.reset_every, fps=args.fps)
+    s = synth_recording(truth, out, params, progress=sys.stderr.isatty(), truth_source=args.truth)
+    print(f"{out}: {s['layout']} recording, {s['n_plays']} plays, {s['n_frames']} frames "
+          f"{args.size}x{args.size} px ({s['px_per_mm']:.2f} px/mm), {s['n_particles_total']} balls sprinkled, "
+          f"{s['n_fallen']} fell off, {s['n_collisions']} pushed apart; truth in {out / 'truth_tracks.parquet'}")
+    return 0

@@ -1,0 +1,93 @@
+"""Track the balls of one or more recordings: sub-pixel detection in every frame, linking, pixels to plate mm.
+
+Writes the tracks table (frame, particle, x_px, y_px, x_mm, y_mm, mass, size, recording; see
+docs/recording-format.md). Damaged frames inside a video are reported and skipped; a recording that cannot be
+read is an error. Detection runs in --jobs worker processes over frame chunks and over recordings.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from ._common import plate_size
+
+COMMAND = "track"
+ORDER = 30
+
+
+def _corners(text: str) -> list[float]:
+    parts = text.replace(";", ",").split(",")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 8 numbers x,y for TL,TR,BR,BL, got {text!r}") from None
+    if len(values) != 8:
+        raise argparse.ArgumentTypeError(f"expected 8 numbers x,y for TL,TR,BR,BL, got {len(values)}")
+    return values
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recordings", nargs="+", metavar="RECORDING_DIR", help="recording folder(s)")
+    parser.add_argument("--out", required=True, metavar="TRACKS.parquet", help="output tracks table")
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1)")
+    parser.add_argument("--corners-px", type=_corners, metavar="X0,Y0,X1,Y1,X2,Y2,X3,Y3",
+                        help="plate corners TL,TR,BR,BL in pixels (overrides recording.json; needed for image "
+                             "pairs without one)")
+    parser.add_argument("--plate-size-mm", type=plate_size, metavar="W[,H]",
+                        help="plate size in mm (overrides recording.json)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    import pandas as pd
+
+    from chladni_models.errors import InputError
+    from chladni_models.fileio import provenance, write_parquet_table
+    from chladni_models.recording import open_recording
+    from chladni_models.tracking import track
+
+    if args.jobs < 1:
+        raise InputError(None, f"--jobs must be at least 1, got {args.jobs}")
+    recordings = [open_recording(r, corners_px=args.corners_px, plate_size_mm=args.plate_size_mm)
+                  for r in args.recordings]
+    names = [r.name for r in recordings]
+    if len(set(names)) != len(names):
+        raise InputError(None, f"recordings must have distinct names, got {names}")
+    sizes = {r.plate_size_mm for r in recordings}
+    if len(sizes) > 1:
+        raise InputError(None, f"recordings of different plate sizes cannot share a tracks table: {sorted(sizes)}")
+    parts, metas = [], []
+    for rec in recordings:
+        tracks, meta = track(rec, jobs=args.jobs, progress=sys.stderr.isatty())
+        parts.append(tracks)
+        metas.append(meta)
+        c = meta["counts"]
+        damaged = meta["damaged_frames"] + meta["empty_frames"]
+        note = f"; {len(damaged)} damaged frame(s) skipped: {damaged[:10]}" if damaged else ""
+        print(f"{rec.name}: {c['frames']} frames, {c['detections']} detections, {c['particles']} tracks, median "
+              f"{c['median_per_frame']:.0f} balls per frame{note}")
+    tracks = pd.concat(parts, ignore_index=True)
+    width, height = recordings[0].plate_size_mm
+    metadata = {
+        "table": "tracks",
+        "plate": {"width_mm": width, "height_mm": height},
+        "recording": metas[0]["recording"],
+        "detection": metas[0]["detection"],
+        "linking": metas[0]["linking"],
+        "damaged_frames": metas[0]["damaged_frames"],
+        "empty_frames": metas[0]["empty_frames"],
+        "counts": metas[0]["counts"],
+    }
+    if len(metas) > 1:
+        metadata["recordings"] = [{k: m[k] for k in ("recording", "detection", "linking", "damaged_frames",
+                                                     "empty_frames", "counts")} for m in metas]
+    sources = [s for r in recordings for s in r.sources]
+    sources += [r.frames.path for r in recordings if r.frames.kind == "video"]
+    metadata["provenance"] = provenance("chladni track", {"recordings": args.recordings, "jobs": args.jobs,
+                                                          "corners_px": args.corners_px,
+                                                          "plate_size_mm": args.plate_size_mm},
+                                        sources=sources)
+    write_parquet_table(tracks, args.out, metadata)
+    print(f"{args.out}: {len(tracks)} rows")
+    return 0
