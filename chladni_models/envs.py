@@ -1,0 +1,283 @@
+"""Gymnasium environment for moving particles on a Chladni plate to targets by playing notes.
+
+Importing this module registers the environment as ``"chladni/PlateManipulation-v0"``::
+
+    import gymnasium
+    import chladni_models.envs  # noqa: F401  (registers the id)
+
+    env = gymnasium.make("chladni/PlateManipulation-v0", model="plate.parquet", start=[(10, 10)],
+                         target=[(40, 10)], tolerance_mm=1.5, max_steps=110, start_mode="fixed")
+
+(``gymnasium.make("chladni_models.envs:chladni/PlateManipulation-v0", ...)`` imports it on the fly.)
+
+The environment sees the plate only through a :class:`Rig`: positions in, note out. :class:`SimulatedRig`
+implements it with a :class:`chladni_models.simulator.Simulator`; a driver of the real plate (play a note,
+track the particles with the camera) can implement the same three members and be passed as ``rig=``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from typing import Any, ClassVar, Protocol, runtime_checkable
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from .plate_model import PlateModel
+from .simulator import Simulator, distance_to_target, progress_reward
+
+__all__ = ["ENV_ID", "START_MODES", "PlateEnv", "Rig", "SimulatedRig"]
+
+logger = logging.getLogger(__name__)
+
+#: Id under which :class:`PlateEnv` is registered with Gymnasium.
+ENV_ID = "chladni/PlateManipulation-v0"
+#: How :meth:`PlateEnv.reset` chooses each episode's start positions.
+START_MODES = ("fixed", "box", "uniform")
+
+
+@runtime_checkable
+class Rig(Protocol):
+    """What the environment needs from a plate, simulated or real: positions in, note out.
+
+    Attributes
+    ----------
+    n_notes : int
+        Number of notes that can be played (the action space is ``Discrete(n_notes)``).
+    plate_size_mm : (float, float)
+        Plate width and height, mm.
+    """
+
+    n_notes: int
+    plate_size_mm: tuple[float, float]
+
+    def reset(self, xy_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Bring the particles to (or as near as possible to) ``xy_mm`` (P, 2) and return where they are.
+
+        ``rng`` is the environment's random generator: a simulated rig draws all its randomness from it.
+        """
+        ...
+
+    def play(self, note: int) -> tuple[np.ndarray, np.ndarray]:
+        """Play ``note`` once; return the particle positions after it (P, 2) in mm and off-plate flags (P,)."""
+        ...
+
+
+class SimulatedRig:
+    """A :class:`Rig` backed by a :class:`Simulator` (the particles are placed exactly where asked).
+
+    Parameters
+    ----------
+    simulator : Simulator
+        The transition model; its random stream is replaced by the generator given to :meth:`reset`.
+    """
+
+    def __init__(self, simulator: Simulator) -> None:
+        self.simulator = simulator
+        self.n_notes = simulator.n_notes
+        self.plate_size_mm = simulator.plate_size_mm
+        self._xy: np.ndarray | None = None
+
+    def reset(self, xy_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Place the particles at ``xy_mm`` (P, 2); the simulator then draws from ``rng``."""
+        self.simulator.rng = rng
+        self._xy = np.array(xy_mm, dtype=float).reshape(-1, 2)
+        return self._xy.copy()
+
+    def play(self, note: int) -> tuple[np.ndarray, np.ndarray]:
+        """One simulated play of ``note``; positions (P, 2) mm and off-plate flags (P,)."""
+        if self._xy is None:
+            raise RuntimeError("reset the rig before playing")
+        new, off = self.simulator.step(self._xy, int(note))
+        self._xy = new.astype(float)
+        return self._xy.copy(), off
+
+
+def _points(value: Any, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 1 and arr.size == 2:
+        arr = arr[None]
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 1:
+        raise ValueError(f"{name} must be a list of (x, y) positions in mm, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return arr
+
+
+class PlateEnv(gymnasium.Env):
+    """Move ``P`` particles on a Chladni plate to their targets by playing one note per step.
+
+    Each step plays one note on the plate, which moves every particle (mean displacement of that note at
+    the particle's position plus noise, as recorded in the plate model, or the real plate's response).
+
+    Action space
+    ------------
+    ``Discrete(n_notes)``: the 0-based index of the note to play (52 notes C6..D#10 for the lab's plates).
+
+    Observation space
+    -----------------
+    ``Box(low=0, high=(W, H), shape=(P, 2), dtype=float32)``: the particle positions in mm, origin at the
+    plate's top-left corner, x right, y down, row ``p`` for particle ``p``. Positions are clipped to the plate;
+    ``info["positions_mm"]`` has the unclipped values (float64).
+
+    Rewards
+    -------
+    The lab's paper (Eq. 7-8): per particle, the signed length of the projection of its displacement in this
+    step onto the unit vector from its position before the step to its target, summed over the particles:
+
+    .. math:: r_t = \\sum_p (x_{p,t+1} - x_{p,t}) \\cdot \\frac{g_p - x_{p,t}}{\\lVert g_p - x_{p,t} \\rVert}
+
+    in mm (positive when the particles move towards their targets). A particle exactly on its target
+    contributes 0. There is no bonus for success and no penalty for leaving the plate.
+
+    Episode end
+    -----------
+    ``terminated`` when, after a step, every particle is within ``tolerance_mm`` of its target
+    (``info["success"]`` True) or any particle has left the plate (``info["failure"]`` True,
+    ``info["off_plate"]`` says which). ``truncated`` when ``max_steps`` steps have been played without
+    termination. ``info`` also holds ``distance_mm`` (P,), ``positions_mm`` (P, 2) and ``steps``.
+
+    Arguments
+    ---------
+    model : PlateModel or path, optional
+        Plate model (or its Parquet file) to simulate; needed unless ``rig`` is given.
+    start : list of (x, y), optional
+        Start position of each particle, mm. Needed for ``start_mode`` ``"fixed"`` and ``"box"``.
+    target : list of (x, y)
+        Target of each particle, mm (sets the number of particles ``P``).
+    tolerance_mm : float
+        Distance to its target within which a particle counts as arrived, mm (default 1.5).
+    max_steps : int
+        Steps before truncation (default 110).
+    start_mode : {"fixed", "box", "uniform"}
+        ``"fixed"``: every episode starts at ``start``. ``"box"``: each particle's start is drawn uniformly
+        in the axis-aligned box spanned by its ``start`` and its target (the paper's training protocol).
+        ``"uniform"``: uniformly over the plate. Draws with every particle already within tolerance are
+        redrawn.
+    rig : Rig, optional
+        The plate to act on instead of a simulation of ``model`` (e.g. a driver of the real rig).
+    noise : {"gaussian", "none", "residuals"}
+        Noise model of the simulation (see :class:`chladni_models.simulator.Simulator`).
+
+    Notes
+    -----
+    All randomness (start draws and the simulator's noise) comes from the generator seeded by
+    ``reset(seed=...)``. ``reset(options={"start": [(x, y), ...]})`` starts one episode at given positions.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(self, model: PlateModel | str | os.PathLike[str] | None = None,
+                 start: Sequence[Sequence[float]] | None = None,
+                 target: Sequence[Sequence[float]] | None = None, tolerance_mm: float = 1.5,
+                 max_steps: int = 110, start_mode: str = "fixed", rig: Rig | None = None,
+                 noise: str = "gaussian", render_mode: str | None = None) -> None:
+        super().__init__()
+        if render_mode is not None:
+            raise ValueError("PlateEnv does not render")
+        if rig is None:
+            if model is None:
+                raise ValueError("PlateEnv needs a plate model (model=) or a rig (rig=)")
+            rig = SimulatedRig(Simulator(model, seed=None, noise=noise))
+        elif model is not None:
+            raise ValueError("give either model= or rig=, not both")
+        if not isinstance(rig, Rig):
+            raise TypeError("rig must implement reset(xy_mm, rng) and play(note), with n_notes and plate_size_mm")
+        if target is None:
+            raise ValueError("PlateEnv needs target=[(x, y), ...] in mm")
+        if start_mode not in START_MODES:
+            raise ValueError(f"start_mode must be one of {', '.join(START_MODES)}, got {start_mode!r}")
+        self.rig = rig
+        self.target_mm = _points(target, "target")
+        n = self.target_mm.shape[0]
+        if start is None:
+            if start_mode != "uniform":
+                raise ValueError(f"start_mode={start_mode!r} needs start=[(x, y), ...]")
+            self.start_mm = None
+        else:
+            self.start_mm = _points(start, "start")
+            if self.start_mm.shape != self.target_mm.shape:
+                raise ValueError(f"start has {self.start_mm.shape[0]} positions for {n} targets")
+        self.plate_size_mm = tuple(float(v) for v in rig.plate_size_mm)
+        width, height = self.plate_size_mm
+        for name, arr in (("target", self.target_mm), ("start", self.start_mm)):
+            if arr is not None and not np.all((arr >= 0) & (arr <= (width, height))):
+                raise ValueError(f"{name} positions must lie on the {width:g}x{height:g} mm plate")
+        if not (np.isfinite(tolerance_mm) and tolerance_mm > 0):
+            raise ValueError(f"tolerance_mm must be positive, got {tolerance_mm}")
+        if int(max_steps) < 1:
+            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
+        self.tolerance_mm = float(tolerance_mm)
+        self.max_steps = int(max_steps)
+        self.start_mode = start_mode
+        self.n_particles = n
+        high = np.broadcast_to(np.array([width, height], dtype=np.float32), (n, 2)).copy()
+        self.observation_space = spaces.Box(low=np.zeros((n, 2), np.float32), high=high, dtype=np.float32)
+        self.action_space = spaces.Discrete(int(rig.n_notes))
+        self._xy: np.ndarray | None = None
+        self._steps = 0
+
+    # ------------------------------------------------------------------ gymnasium API
+    def _draw_start(self) -> np.ndarray:
+        width, height = self.plate_size_mm
+        for _ in range(1000):
+            if self.start_mode == "box":
+                lo = np.minimum(self.start_mm, self.target_mm)
+                hi = np.maximum(self.start_mm, self.target_mm)
+                xy = self.np_random.uniform(lo, hi)
+            else:
+                xy = self.np_random.uniform((0.0, 0.0), (width, height), size=(self.n_particles, 2))
+            if not np.all(distance_to_target(xy, self.target_mm) <= self.tolerance_mm):
+                return xy
+        return xy
+
+    def _observation(self) -> np.ndarray:
+        assert self._xy is not None
+        return np.clip(self._xy, 0.0, self.plate_size_mm).astype(np.float32)
+
+    def _info(self, off: np.ndarray) -> dict[str, Any]:
+        assert self._xy is not None
+        dist = distance_to_target(self._xy, self.target_mm)
+        return {"success": bool(np.all(dist <= self.tolerance_mm)) and not bool(off.any()),
+                "failure": bool(off.any()), "off_plate": off.copy(), "distance_mm": dist,
+                "positions_mm": self._xy.copy(), "steps": self._steps}
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode; ``options={"start": [(x, y), ...]}`` overrides the start positions once."""
+        super().reset(seed=seed)
+        if options and options.get("start") is not None:
+            xy = _points(options["start"], "options['start']")
+            if xy.shape != self.target_mm.shape:
+                raise ValueError(f"options['start'] needs {self.n_particles} positions")
+        elif self.start_mode == "fixed":
+            xy = self.start_mm.copy()
+        else:
+            xy = self._draw_start()
+        self._xy = np.asarray(self.rig.reset(xy, self.np_random), dtype=float).reshape(-1, 2)
+        self._steps = 0
+        return self._observation(), self._info(np.zeros(self.n_particles, dtype=bool))
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Play note ``action``; returns ``(observation, reward, terminated, truncated, info)``."""
+        if self._xy is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be a note index 0-{self.action_space.n - 1}, got {action!r}")
+        before = self._xy
+        after, off = self.rig.play(int(action))
+        self._xy = np.asarray(after, dtype=float).reshape(-1, 2)
+        off = np.asarray(off, dtype=bool).reshape(-1)
+        self._steps += 1
+        reward = float(progress_reward(before, self._xy, self.target_mm))
+        info = self._info(off)
+        terminated = info["success"] or info["failure"]
+        truncated = (not terminated) and self._steps >= self.max_steps
+        return self._observation(), reward, terminated, truncated, info
+
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ENV_ID, entry_point="chladni_models.envs:PlateEnv")

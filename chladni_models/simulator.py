@@ -1,0 +1,374 @@
+"""Stochastic one-play transitions of particles on a plate, drawn from a plate model.
+
+A play of note ``k`` moves a particle at ``p`` to ``p + d_k(p) + e`` where ``d_k`` is the model's mean
+displacement field (bilinear between grid nodes) and ``e`` is noise with the model's per-axis standard
+deviation at ``p``: independent Gaussian along x and y (``noise="gaussian"``), none (``noise="none"``), or
+resampled standardised empirical residuals (``noise="residuals"``).
+
+The step is vectorised over any batch of independent plates with ``P`` particles each; every particle on one
+plate hears the same note, as on the real rig. For speed the fields are held as per-note tables of bilinear
+coefficients in float32 (one row of 4 coefficients per grid cell and field), so a step is a handful of
+gathers and array operations with no Python loop over particles or plates.
+
+Coordinates are mm, origin at the plate's top-left corner, x right, y down.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any
+
+import numpy as np
+
+from .plate_model import PlateModel
+
+__all__ = ["NOISE_MODES", "Simulator", "distance_to_target", "load_model", "progress_reward"]
+
+logger = logging.getLogger(__name__)
+
+#: Noise models accepted by :class:`Simulator`.
+NOISE_MODES = ("gaussian", "none", "residuals")
+
+_F32 = np.float32
+
+
+def load_model(model: PlateModel | str | os.PathLike[str]) -> PlateModel:
+    """A :class:`PlateModel` given itself or the path of its Parquet file (read with :meth:`PlateModel.read`)."""
+    if isinstance(model, PlateModel):
+        return model
+    return PlateModel.read(model)
+
+
+def _uniform_axis(axis: np.ndarray) -> bool:
+    steps = np.diff(axis)
+    return bool(np.allclose(steps, steps[0], rtol=1e-9, atol=1e-12))
+
+
+class Simulator:
+    """Draw particle positions after one play of a note, from a plate model.
+
+    Parameters
+    ----------
+    model : PlateModel or path
+        The plate model (or the path of its Parquet file).
+    seed : int, numpy Generator or None
+        Seed of the random stream (``numpy.random.default_rng(seed)``); a Generator is used as is. The same seed
+        and the same sequence of calls give the same positions.
+    noise : {"gaussian", "none", "residuals"}
+        ``"gaussian"``: independent normal noise along x and y with the model's per-axis std at the particle's
+        position (drawn by Box-Muller from float32 uniforms, so tails are cut at about 5.8 std).
+        ``"none"``: the mean field only (deterministic). ``"residuals"``: standardised empirical residuals
+        (residual divided by the local per-axis std) resampled with replacement for the played note and scaled
+        by the local std; they come from ``residuals`` or, when that is None, from a ``residuals``
+        attribute of the model.
+    residuals : array (n_notes, R, 2) or (R, 2), optional
+        Standardised residual samples per note (or one pool for every note), dimensionless; finite.
+    dtype : numpy float dtype
+        Precision of the tables and of the returned positions (default float32, which resolves positions
+        to about 4 nm on a 50 mm plate).
+
+    Notes
+    -----
+    The tables need a uniform grid; a model on a non-uniform grid is first resampled (bilinearly) onto a
+    uniform grid with its smallest node spacing. Positions beyond the outermost nodes but on the plate use
+    the edge values (as :meth:`PlateModel.displacement` does). A cell with a NaN node (unsupported by data)
+    gives NaN positions, which are flagged like positions off the plate.
+    """
+
+    def __init__(self, model: PlateModel | str | os.PathLike[str], seed: Any = 0, noise: str = "gaussian", *,
+                 residuals: np.ndarray | None = None, dtype: Any = np.float32) -> None:
+        model = load_model(model)
+        if noise not in NOISE_MODES:
+            raise ValueError(f"noise must be one of {', '.join(NOISE_MODES)}, got {noise!r}")
+        self.model = model
+        self.noise = noise
+        self.dtype = np.dtype(dtype)
+        if self.dtype.kind != "f":
+            raise ValueError(f"dtype must be a float type, got {self.dtype}")
+        self.rng = np.random.default_rng(seed)
+        self.n_notes = model.n_notes
+        self.plate_size_mm = model.plate_size_mm
+        grid = model
+        if not (_uniform_axis(model.x_mm) and _uniform_axis(model.y_mm)):
+            h = min(np.diff(model.x_mm).min(), np.diff(model.y_mm).min())
+            nx = int(np.ceil((model.x_mm[-1] - model.x_mm[0]) / h)) + 1
+            ny = int(np.ceil((model.y_mm[-1] - model.y_mm[0]) / h)) + 1
+            grid = model.resampled(np.linspace(model.x_mm[0], model.x_mm[-1], nx),
+                                   np.linspace(model.y_mm[0], model.y_mm[-1], ny))
+            logger.info("resampled the non-uniform model grid onto %dx%d nodes for the simulator tables", ny, nx)
+        self._x0, self._y0 = float(grid.x_mm[0]), float(grid.y_mm[0])
+        self._nx, self._ny = grid.x_mm.size, grid.y_mm.size
+        self._inv_hx = (self._nx - 1) / float(grid.x_mm[-1] - grid.x_mm[0])
+        self._inv_hy = (self._ny - 1) / float(grid.y_mm[-1] - grid.y_mm[0])
+        self._cells = (self._ny - 1) * (self._nx - 1)
+        fields = np.stack([grid.dx_mm, grid.dy_mm, grid.std_x_mm, grid.std_y_mm])  # (4, K, ny, nx)
+        f00, f10 = fields[:, :, :-1, :-1], fields[:, :, :-1, 1:]
+        f01, f11 = fields[:, :, 1:, :-1], fields[:, :, 1:, 1:]
+        # Field value in a cell: a + b t + c s + d t s, with (t, s) the position within the cell.
+        coef = np.stack([f00, f10 - f00, f01 - f00, f11 - f10 - f01 + f00], axis=1)  # (4 fields, 4 coef, K, ...)
+        self._coef = [np.ascontiguousarray(c.reshape(-1), dtype=self.dtype)
+                      for c in coef.reshape(16, *coef.shape[2:])]
+        self._max_fx = np.nextafter(self.dtype.type(self._nx - 1), self.dtype.type(0))
+        self._max_fy = np.nextafter(self.dtype.type(self._ny - 1), self.dtype.type(0))
+        self._residuals: np.ndarray | None = None
+        if noise == "residuals":
+            pool = residuals if residuals is not None else getattr(model, "residuals", None)
+            if pool is None:
+                raise ValueError("noise='residuals' needs residual samples: pass residuals= or use a model "
+                                 "that carries a 'residuals' attribute")
+            pool = np.asarray(pool, dtype=float)
+            if pool.ndim == 2:
+                pool = np.broadcast_to(pool, (self.n_notes, *pool.shape))
+            if pool.ndim != 3 or pool.shape[0] != self.n_notes or pool.shape[2] != 2 or pool.shape[1] < 1:
+                raise ValueError(f"residuals must have shape (n_notes, R, 2) or (R, 2), got {pool.shape}")
+            if not np.all(np.isfinite(pool)):
+                raise ValueError("residuals must be finite")
+            self._residuals = np.ascontiguousarray(pool, dtype=self.dtype)
+        self._ws: dict[str, np.ndarray] = {}
+
+    # ------------------------------------------------------------------ helpers
+    def reseed(self, seed: Any) -> None:
+        """Restart the random stream from ``seed`` (an int, a Generator, or None)."""
+        self.rng = np.random.default_rng(seed)
+
+    def _prepare(self, xy_mm: Any, notes: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+        xy = np.asarray(xy_mm)
+        if xy.ndim < 2 or xy.shape[-1] != 2:
+            raise ValueError(f"xy_mm must have shape (..., P, 2), got {xy.shape}")
+        batch = xy.shape[:-2]
+        k = np.asarray(notes)
+        if k.dtype.kind not in "iu":
+            if k.dtype.kind == "f" and np.all(np.isfinite(k)) and np.all(k == np.round(k)):
+                k = k.astype(np.int64)
+            else:
+                raise ValueError("notes must be integer note indices")
+        if k.shape != batch:
+            try:
+                k = np.broadcast_to(k, batch)
+            except ValueError:
+                raise ValueError(f"notes must have the batch shape {batch} of xy_mm {xy.shape}, "
+                                 f"got {k.shape}") from None
+        if k.size and (k.min() < 0 or k.max() >= self.n_notes):
+            raise ValueError(f"note index out of range 0-{self.n_notes - 1}")
+        return xy, k, batch
+
+    def _workspace(self, n: int) -> dict[str, np.ndarray]:
+        """Reusable scratch arrays for ``n`` particles (fresh large arrays cost page faults on every step)."""
+        ws = self._ws
+        if ws.get("n") is None or ws["n"].size != n:
+            f, i = self.dtype, np.intp
+            ws.clear()
+            ws["n"] = np.empty(n, dtype=np.int8)
+            for name in ("x", "y", "t", "s", "a", "b", "c", "d", "f0", "f1", "f2", "f3"):
+                ws[name] = np.empty(n, dtype=f)
+            for name in ("i", "j"):
+                ws[name] = np.empty(n, dtype=i)
+            ws["u"] = np.empty(2 * n, dtype=_F32)
+            ws["z"] = np.empty(n, dtype=_F32)
+            ws["on"] = np.empty(n, dtype=bool)
+            ws["tmp"] = np.empty(n, dtype=bool)
+        return ws
+
+    def _evaluate(self, xy_mm: Any, notes: Any, which: tuple[int, ...]) -> tuple[list[np.ndarray],
+                                                                                  dict[str, np.ndarray]]:
+        """Fields ``which`` (0 dx, 1 dy, 2 std_x, 3 std_y) at every particle, in workspace arrays.
+
+        The workspace also holds the positions (``x``, ``y``) and whether each is on the plate (``on``).
+        """
+        xy, k, _ = self._prepare(xy_mm, notes)
+        n_particles = xy.shape[-2]
+        flat = xy.reshape(-1, 2)
+        ws = self._workspace(flat.shape[0])
+        x, y, t, s, i, j = ws["x"], ws["y"], ws["t"], ws["s"], ws["i"], ws["j"]
+        x[...] = flat[:, 0]
+        y[...] = flat[:, 1]
+        self._on_plate(x, y, ws["on"], ws["tmp"])
+        ftype = self.dtype.type
+        np.subtract(x, ftype(self._x0), out=t)
+        np.subtract(y, ftype(self._y0), out=s)
+        t *= ftype(self._inv_hx)
+        s *= ftype(self._inv_hy)
+        # NaN positions land in cell 0; their fields come out NaN through the NaN fraction.
+        np.clip(t, 0, self._max_fx, out=t)
+        np.clip(s, 0, self._max_fy, out=s)
+        a, b, c, d = ws["a"], ws["b"], ws["c"], ws["d"]
+        np.floor(t, out=a)
+        np.floor(s, out=b)
+        np.copyto(i, a, casting="unsafe")
+        np.copyto(j, b, casting="unsafe")
+        t -= a
+        s -= b
+        j *= self._nx - 1
+        j += i
+        j += np.repeat(k.reshape(-1).astype(np.intp) * self._cells, n_particles)
+        out = []
+        for w in which:
+            coef = self._coef[4 * w: 4 * w + 4]
+            np.take(coef[0], j, out=a, mode="clip")
+            np.take(coef[1], j, out=b, mode="clip")
+            np.take(coef[2], j, out=c, mode="clip")
+            np.take(coef[3], j, out=d, mode="clip")
+            c *= s
+            d *= s
+            b += d
+            b *= t
+            res = ws[f"f{w}"]
+            np.add(a, c, out=res)
+            res += b
+            out.append(res)
+        return out, ws
+
+    def _on_plate(self, x: np.ndarray, y: np.ndarray, out: np.ndarray | None = None,
+                  tmp: np.ndarray | None = None) -> np.ndarray:
+        """True where ``(x, y)`` lies on the plate ``[0, W] x [0, H]`` (False for NaN)."""
+        width, height = self.plate_size_mm
+        ftype = self.dtype.type
+        out = np.greater_equal(x, 0, out=out)
+        tmp = np.less_equal(x, ftype(width), out=tmp)
+        out &= tmp
+        np.greater_equal(y, 0, out=tmp)
+        out &= tmp
+        np.less_equal(y, ftype(height), out=tmp)
+        out &= tmp
+        return out
+
+    # ------------------------------------------------------------------ public
+    def mean_displacement(self, xy_mm: Any, notes: Any) -> np.ndarray:
+        """Mean displacement ``(dx_mm, dy_mm)`` of one play, array (..., P, 2) in mm (bilinear, as the model).
+
+        Parameters
+        ----------
+        xy_mm : array (..., P, 2)
+            Positions in mm.
+        notes : int array of the batch shape ``xy_mm.shape[:-2]`` (or broadcastable to it)
+            The note played on each plate.
+
+        Returns
+        -------
+        array (..., P, 2) of ``dtype``
+            NaN for positions off the plate.
+        """
+        return self._pair(xy_mm, notes, (0, 1))
+
+    def noise_std(self, xy_mm: Any, notes: Any) -> np.ndarray:
+        """Per-axis noise std ``(std_x_mm, std_y_mm)``, array (..., P, 2) in mm; see :meth:`mean_displacement`."""
+        return self._pair(xy_mm, notes, (2, 3))
+
+    def _pair(self, xy_mm: Any, notes: Any, which: tuple[int, int]) -> np.ndarray:
+        (fx, fy), ws = self._evaluate(xy_mm, notes, which)
+        shape = np.shape(xy_mm)
+        out = np.empty((fx.size, 2), dtype=self.dtype)
+        out[:, 0] = fx
+        out[:, 1] = fy
+        out[~ws["on"]] = np.nan
+        return out.reshape(shape)
+
+    def expected_positions(self, xy_mm: Any, notes: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Mean positions after one play and whether they are off the plate: ``(xy (..., P, 2), off (..., P))``.
+
+        Same arguments as :meth:`step`, without noise.
+        """
+        (dx, dy), ws = self._evaluate(xy_mm, notes, (0, 1))
+        return self._finish(xy_mm, dx, dy, ws)
+
+    def _finish(self, xy_mm: Any, dx: np.ndarray, dy: np.ndarray,
+                ws: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        x, y = ws["x"], ws["y"]
+        x += dx
+        y += dy
+        shape = np.shape(xy_mm)
+        on_after = self._on_plate(x, y, tmp=ws["tmp"])
+        on_after &= ws["on"]
+        off = np.logical_not(on_after, out=on_after)
+        new = np.empty((x.size, 2), dtype=self.dtype)
+        new[:, 0] = x
+        new[:, 1] = y
+        return new.reshape(shape), off.reshape(shape[:-1])
+
+    def step(self, xy_mm: Any, notes: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Positions after one play of ``notes`` (one note per plate).
+
+        Parameters
+        ----------
+        xy_mm : array (..., P, 2)
+            Particle positions in mm: any batch of independent plates with ``P`` particles each.
+        notes : int array of the batch shape ``xy_mm.shape[:-2]`` (or broadcastable to it, e.g. an int)
+            0-based index of the note played on each plate.
+
+        Returns
+        -------
+        new_xy_mm : array (..., P, 2) of ``dtype``
+            Positions after the play, mm. A particle that was already off the plate gets a meaningless
+            (edge-extrapolated) position; keep it out of further steps.
+        off_plate : bool array (..., P)
+            True for a particle off the plate ``[0, W] x [0, H]`` after the play (or before it), or whose
+            position is NaN (a cell the model has no data for).
+        """
+        if self.noise == "none":
+            return self.expected_positions(xy_mm, notes)
+        (dx, dy, sx, sy), ws = self._evaluate(xy_mm, notes, (0, 1, 2, 3))
+        n = dx.size
+        if self.noise == "gaussian":
+            u = self.rng.random(2 * n, dtype=_F32, out=ws["u"])
+            radius, angle = u[:n], u[n:]
+            np.subtract(_F32(1), radius, out=radius)  # (0, 1]
+            np.log(radius, out=radius)
+            radius *= _F32(-2.0)
+            np.sqrt(radius, out=radius)
+            angle *= _F32(2.0 * np.pi)
+            z = ws["z"]
+            np.cos(angle, out=z)
+            np.sin(angle, out=angle)
+            z *= radius
+            angle *= radius
+            sx *= z
+            sy *= angle
+        else:
+            assert self._residuals is not None
+            k = np.broadcast_to(np.asarray(notes), np.shape(xy_mm)[:-2])
+            r = self._residuals.shape[1]
+            pick = self.rng.integers(0, r, n)
+            pick += np.repeat(k.reshape(-1).astype(np.int64) * r, np.shape(xy_mm)[-2])
+            pool = self._residuals.reshape(-1, 2)
+            sx *= pool[:, 0].take(pick)
+            sy *= pool[:, 1].take(pick)
+        dx += sx
+        dy += sy
+        return self._finish(xy_mm, dx, dy, ws)
+
+    def __repr__(self) -> str:
+        return f"Simulator({self.model!r}, noise={self.noise!r})"
+
+
+def progress_reward(xy_before_mm: np.ndarray, xy_after_mm: np.ndarray, target_mm: np.ndarray) -> np.ndarray:
+    """Reward of one play (the lab's paper, Eq. 7-8): progress of every particle towards its target, summed.
+
+    Per particle, the signed length of the projection of its displacement ``after - before`` onto the unit
+    vector from ``before`` to its target; a particle exactly on its target contributes 0.
+
+    Parameters
+    ----------
+    xy_before_mm, xy_after_mm : array (..., P, 2)
+        Positions before and after the play, mm.
+    target_mm : array (P, 2) or (..., P, 2)
+        Target of each particle, mm.
+
+    Returns
+    -------
+    array (...)
+        Reward in mm, summed over the ``P`` particles.
+    """
+    before = np.asarray(xy_before_mm, dtype=float)
+    to_target = np.asarray(target_mm, dtype=float) - before
+    dist = np.hypot(to_target[..., 0], to_target[..., 1])
+    disp = np.asarray(xy_after_mm, dtype=float) - before
+    along = np.einsum("...i,...i->...", disp, to_target)
+    per_particle = np.divide(along, dist, out=np.zeros_like(along), where=dist > 0)
+    return per_particle.sum(axis=-1)
+
+
+def distance_to_target(xy_mm: np.ndarray, target_mm: np.ndarray) -> np.ndarray:
+    """Euclidean distance of every particle to its target, array (..., P) in mm."""
+    diff = np.asarray(xy_mm, dtype=float) - np.asarray(target_mm, dtype=float)
+    return np.hypot(diff[..., 0], diff[..., 1])
