@@ -280,12 +280,12 @@ class DPController:
         return q.reshape(m, k)
 
     def value_at(self, xy_mm: Any) -> np.ndarray:
-        """The value (expected plays) interpolated bilinearly at positions (..., 2)."""
+        """The value (expected plays) interpolated bilinearly at positions (..., 2): array (...), NaN off the plate."""
         from scipy.interpolate import RegularGridInterpolator
 
         interp = RegularGridInterpolator((self.y_mm, self.x_mm), self.value, bounds_error=False, fill_value=np.nan)
         xy = np.asarray(xy_mm, dtype=float)
-        return interp(xy[..., ::-1])
+        return interp(xy.reshape(-1, 2)[:, ::-1]).reshape(xy.shape[:-1])
 
     def act(self, xy_mm: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Optimal notes (B,) for positions (B, 1, 2): one-step lookahead on the value."""

@@ -125,7 +125,11 @@ class Simulator:
             if not np.all(np.isfinite(pool)):
                 raise ValueError("residuals must be finite")
             self._residuals = np.ascontiguousarray(pool, dtype=self.dtype)
+        # Isotropic noise (std_x == std_y, as in the lab's maps and the reference plates) needs one table less.
+        self._isotropic = bool(np.array_equal(grid.std_x_mm, grid.std_y_mm, equal_nan=True))
         self._ws: dict[str, np.ndarray] = {}
+        #: Particles per block of work (whole plates): bounds the scratch memory for huge batches.
+        self.block_particles = 1 << 18
 
     # ------------------------------------------------------------------ helpers
     def reseed(self, seed: Any) -> None:
@@ -154,15 +158,18 @@ class Simulator:
         return xy, k, batch
 
     def _workspace(self, n: int) -> dict[str, np.ndarray]:
-        """Reusable scratch arrays for ``n`` particles (fresh large arrays cost page faults on every step)."""
+        """Scratch arrays for blocks of up to ``n`` particles, reused across calls.
+
+        Fresh large arrays would cost page faults on every step.
+        """
         ws = self._ws
-        if ws.get("n") is None or ws["n"].size != n:
+        if ws.get("n") is None or ws["n"].size < n:
             f, i = self.dtype, np.intp
             ws.clear()
             ws["n"] = np.empty(n, dtype=np.int8)
             for name in ("x", "y", "t", "s", "a", "b", "c", "d", "f0", "f1", "f2", "f3"):
                 ws[name] = np.empty(n, dtype=f)
-            for name in ("i", "j"):
+            for name in ("i", "j", "base"):
                 ws[name] = np.empty(n, dtype=i)
             ws["u"] = np.empty(2 * n, dtype=_F32)
             ws["z"] = np.empty(n, dtype=_F32)
@@ -170,16 +177,28 @@ class Simulator:
             ws["tmp"] = np.empty(n, dtype=bool)
         return ws
 
-    def _evaluate(self, xy_mm: Any, notes: Any, which: tuple[int, ...]) -> tuple[list[np.ndarray],
-                                                                                  dict[str, np.ndarray]]:
-        """Fields ``which`` (0 dx, 1 dy, 2 std_x, 3 std_y) at every particle, in workspace arrays.
-
-        The workspace also holds the positions (``x``, ``y``) and whether each is on the plate (``on``).
-        """
+    def _blocks(self, xy_mm: Any, notes: Any) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], list[slice]]:
+        """Positions (B, P, 2), notes (B,), the original shape, and slices of whole plates per block."""
         xy, k, _ = self._prepare(xy_mm, notes)
-        n_particles = xy.shape[-2]
-        flat = xy.reshape(-1, 2)
-        ws = self._workspace(flat.shape[0])
+        shape = xy.shape
+        plates = xy.reshape(-1, shape[-2], 2)
+        per = max(1, self.block_particles // max(1, shape[-2]))
+        self._workspace(min(per, plates.shape[0]) * shape[-2])
+        blocks = [slice(b, b + per) for b in range(0, plates.shape[0], per)]
+        return plates, k.reshape(-1), shape, blocks
+
+    def _evaluate(self, plates: np.ndarray, k: np.ndarray, which: tuple[int, ...]) -> tuple[list[np.ndarray],
+                                                                                          dict[str, np.ndarray]]:
+        """Fields ``which`` (0 dx, 1 dy, 2 std_x, 3 std_y) at the particles of a block of plates (B, P, 2).
+
+        Returns views into the workspace, which also holds the positions (``x``, ``y``) and whether each is on
+        the plate (``on``), all of length ``B * P``.
+        """
+        n_particles = plates.shape[1]
+        flat = plates.reshape(-1, 2)
+        n = flat.shape[0]
+        ws = {name: arr[:n] if arr.ndim == 1 and name != "u" else arr[:2 * n]
+              for name, arr in self._workspace(n).items()}
         x, y, t, s, i, j = ws["x"], ws["y"], ws["t"], ws["s"], ws["i"], ws["j"]
         x[...] = flat[:, 0]
         y[...] = flat[:, 1]
@@ -201,14 +220,16 @@ class Simulator:
         s -= b
         j *= self._nx - 1
         j += i
-        j += np.repeat(k.reshape(-1).astype(np.intp) * self._cells, n_particles)
+        base = ws["base"].reshape(-1, n_particles)
+        base[...] = (k.astype(np.intp) * self._cells)[:, None]
+        j += ws["base"]
         out = []
         for w in which:
             coef = self._coef[4 * w: 4 * w + 4]
-            np.take(coef[0], j, out=a, mode="clip")
-            np.take(coef[1], j, out=b, mode="clip")
-            np.take(coef[2], j, out=c, mode="clip")
-            np.take(coef[3], j, out=d, mode="clip")
+            np.take(coef[0], j, out=a, mode="wrap")
+            np.take(coef[1], j, out=b, mode="wrap")
+            np.take(coef[2], j, out=c, mode="wrap")
+            np.take(coef[3], j, out=d, mode="wrap")
             c *= s
             d *= s
             b += d
@@ -256,12 +277,14 @@ class Simulator:
         return self._pair(xy_mm, notes, (2, 3))
 
     def _pair(self, xy_mm: Any, notes: Any, which: tuple[int, int]) -> np.ndarray:
-        (fx, fy), ws = self._evaluate(xy_mm, notes, which)
-        shape = np.shape(xy_mm)
-        out = np.empty((fx.size, 2), dtype=self.dtype)
-        out[:, 0] = fx
-        out[:, 1] = fy
-        out[~ws["on"]] = np.nan
+        plates, k, shape, blocks = self._blocks(xy_mm, notes)
+        out = np.empty(plates.shape, dtype=self.dtype)
+        for blk in blocks:
+            (fx, fy), ws = self._evaluate(plates[blk], k[blk], which)
+            o = out[blk].reshape(-1, 2)
+            o[:, 0] = fx
+            o[:, 1] = fy
+            o[~ws["on"]] = np.nan
         return out.reshape(shape)
 
     def expected_positions(self, xy_mm: Any, notes: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -269,22 +292,7 @@ class Simulator:
 
         Same arguments as :meth:`step`, without noise.
         """
-        (dx, dy), ws = self._evaluate(xy_mm, notes, (0, 1))
-        return self._finish(xy_mm, dx, dy, ws)
-
-    def _finish(self, xy_mm: Any, dx: np.ndarray, dy: np.ndarray,
-                ws: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        x, y = ws["x"], ws["y"]
-        x += dx
-        y += dy
-        shape = np.shape(xy_mm)
-        on_after = self._on_plate(x, y, tmp=ws["tmp"])
-        on_after &= ws["on"]
-        off = np.logical_not(on_after, out=on_after)
-        new = np.empty((x.size, 2), dtype=self.dtype)
-        new[:, 0] = x
-        new[:, 1] = y
-        return new.reshape(shape), off.reshape(shape[:-1])
+        return self._run(xy_mm, notes, noise=False)
 
     def step(self, xy_mm: Any, notes: Any) -> tuple[np.ndarray, np.ndarray]:
         """Positions after one play of ``notes`` (one note per plate).
@@ -305,9 +313,34 @@ class Simulator:
             True for a particle off the plate ``[0, W] x [0, H]`` after the play (or before it), or whose
             position is NaN (a cell the model has no data for).
         """
-        if self.noise == "none":
-            return self.expected_positions(xy_mm, notes)
-        (dx, dy, sx, sy), ws = self._evaluate(xy_mm, notes, (0, 1, 2, 3))
+        return self._run(xy_mm, notes, noise=self.noise != "none")
+
+    def _run(self, xy_mm: Any, notes: Any, noise: bool) -> tuple[np.ndarray, np.ndarray]:
+        plates, k, shape, blocks = self._blocks(xy_mm, notes)
+        new = np.empty(plates.shape, dtype=self.dtype)
+        off = np.empty(plates.shape[:2], dtype=bool)
+        which = ((0, 1, 2) if self._isotropic else (0, 1, 2, 3)) if noise else (0, 1)
+        for blk in blocks:
+            fields, ws = self._evaluate(plates[blk], k[blk], which)
+            dx, dy = fields[0], fields[1]
+            if noise:
+                sy = ws["f3"]
+                if self._isotropic:
+                    sy[...] = fields[2]
+                self._add_noise(dx, dy, fields[2], sy, k[blk], plates.shape[1], ws)
+            x, y = ws["x"], ws["y"]
+            x += dx
+            y += dy
+            on_after = self._on_plate(x, y, tmp=ws["tmp"])
+            on_after &= ws["on"]
+            np.logical_not(on_after, out=off[blk].reshape(-1))
+            o = new[blk].reshape(-1, 2)
+            o[:, 0] = x
+            o[:, 1] = y
+        return new.reshape(shape), off.reshape(shape[:-1])
+
+    def _add_noise(self, dx: np.ndarray, dy: np.ndarray, sx: np.ndarray, sy: np.ndarray, k: np.ndarray,
+                   n_particles: int, ws: dict[str, np.ndarray]) -> None:
         n = dx.size
         if self.noise == "gaussian":
             u = self.rng.random(2 * n, dtype=_F32, out=ws["u"])
@@ -326,16 +359,14 @@ class Simulator:
             sy *= angle
         else:
             assert self._residuals is not None
-            k = np.broadcast_to(np.asarray(notes), np.shape(xy_mm)[:-2])
             r = self._residuals.shape[1]
             pick = self.rng.integers(0, r, n)
-            pick += np.repeat(k.reshape(-1).astype(np.int64) * r, np.shape(xy_mm)[-2])
+            pick += np.repeat(k.astype(np.int64) * r, n_particles)
             pool = self._residuals.reshape(-1, 2)
             sx *= pool[:, 0].take(pick)
             sy *= pool[:, 1].take(pick)
         dx += sx
         dy += sy
-        return self._finish(xy_mm, dx, dy, ws)
 
     def __repr__(self) -> str:
         return f"Simulator({self.model!r}, noise={self.noise!r})"

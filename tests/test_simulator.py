@@ -142,3 +142,29 @@ def test_progress_reward_is_the_projection_towards_the_target():
     # +1 along x; -2 (moving away along y); 0 for a particle already on its target.
     np.testing.assert_allclose(progress_reward(before, after, target), [1.0 - 2.0 + 0.0])
     np.testing.assert_allclose(distance_to_target(before, target), [[3.0, 10.0, 0.0]])
+
+
+def test_anisotropic_noise_has_its_per_axis_std():
+    model = constant_model(0.3, -0.1, 0.05, 0.02)
+    model.fields["std_x_mm"][0, :, 6:] = 0.08  # and varies across the plate
+    sim = Simulator(model, seed=5)
+    n = 100_000
+    for point, std in (((10.0, 10.0), (0.05, 0.02)), ((40.0, 10.0), (0.08, 0.02))):
+        new, _ = sim.step(np.broadcast_to(np.asarray(point), (n, 1, 2)), 0)
+        disp = new[:, 0].astype(float) - point
+        np.testing.assert_allclose(disp.mean(0), [0.3, -0.1], atol=5 * max(std) / np.sqrt(n) + 1e-5)
+        np.testing.assert_allclose(disp.std(0), std, rtol=5 / np.sqrt(2 * n))
+
+
+def test_work_split_in_blocks_gives_the_same_positions(reference0):
+    xy = np.random.default_rng(3).uniform(0, 50, (9, 5, 2))
+    notes = np.arange(9) * 5
+    whole = Simulator(reference0, noise="none")
+    split = Simulator(reference0, noise="none")
+    split.block_particles = 7  # one plate per block
+    np.testing.assert_array_equal(whole.step(xy, notes)[0], split.step(xy, notes)[0])
+    np.testing.assert_array_equal(whole.noise_std(xy, notes), split.noise_std(xy, notes))
+    noisy = Simulator(reference0, seed=2)
+    noisy.block_particles = 12
+    new, off = noisy.step(xy, notes)
+    assert new.shape == xy.shape and off.shape == (9, 5) and np.isfinite(new).all()
