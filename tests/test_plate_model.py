@@ -161,3 +161,13 @@ def test_resampled_on_same_nodes_is_identity_and_summary():
     s = model.summary()
     assert s["n_notes"] == 3 and s["grid_shape"] == [9, 11] and len(s["per_note"]) == 3
     assert s["max_displacement_mm"] == pytest.approx(np.hypot(model.dx_mm, model.dy_mm).max())
+
+
+def test_written_files_get_ordinary_permissions(tmp_path):
+    import os
+    import stat
+
+    path = linear_model().write(tmp_path / "plate.parquet")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
