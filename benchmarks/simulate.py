@@ -1,6 +1,6 @@
 """Benchmark of the simulator step, the DP controller and the reference controllers on the lab's task.
 
-Run with ``.venv/bin/python benchmarks/simulate.py [--quick]``. Pins itself to one core. Prints:
+Run with ``.venv/bin/python benchmarks/simulate.py [--quick]``. Everything runs on one thread. Prints:
 
 1. Particle-steps per second of :meth:`Simulator.step` on batches of 2,000 plates x 50 particles, beside a
    plain numpy bilinear step (fancy indexing into the (note, y, x) field arrays, float64) and a step built on
@@ -122,12 +122,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats and rollouts")
     args = parser.parse_args()
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     repeats = 7 if args.quick else 25
     rollouts = 100 if args.quick else 1000
-    print(f"numpy {np.__version__}, python {sys.version.split()[0]}, one core "
-          f"(affinity {sorted(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else '?'})")
+    print(f"numpy {np.__version__}, python {sys.version.split()[0]}; single-threaded (numpy element-wise work, "
+          f"OMP/BLAS threads 1); load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     real = None
     if (SHARED / "maps-2020-5.mat").exists():
         from chladni_models.matlab import read_mat_maps

@@ -100,27 +100,51 @@ def _axis_weights(mu: np.ndarray, sigma: np.ndarray, n: int, length: float
     """Expected hat-function weights of ``N(mu, sigma^2)`` on the nodes ``k * h`` (``h = length / (n - 1)``).
 
     Returns node indices (M, 4) and weights (M, 4) for the 4 nodes around ``mu`` (weights of nodes off the grid
-    are 0) scaled to sum to the probability that the coordinate stays in ``[0, length]``, which is also
-    returned (M,). Exact for a node whose hat lies within the window, i.e. for ``sigma`` up to about ``h/3``;
-    wider noise is truncated to the window.
+    are 0), and the probability (M,) that the coordinate stays in ``[0, length]``, to which the weights sum.
+    The edge nodes carry half hats (mass beyond the edge is the loss). Exact while the Gaussian lies within
+    the window, i.e. for ``sigma`` up to about ``h/3``; wider noise is truncated to the window and the
+    weights rescaled to the stay probability.
     """
     h = length / (n - 1)
-    sig = np.maximum(np.nan_to_num(sigma, nan=0.0), 1e-6 * h)
-    k0 = np.clip(np.floor(mu / h), -2, n).astype(np.int64)
-    offsets = np.arange(-2, 4)  # G at nodes k0-2 .. k0+3 gives hats of k0-1 .. k0+2
-    a = (k0[:, None] + offsets) * h
-    z = (mu[:, None] - a) / sig[:, None]
-    g = (mu[:, None] - a) * ndtr(z) + sig[:, None] * np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
-    w = (g[:, :-2] - 2 * g[:, 1:-1] + g[:, 2:]) / h
+    u = mu / h  # in units of the node spacing
+    sig = np.maximum(np.nan_to_num(sigma, nan=0.0) / h, 1e-6)
+    k0 = np.clip(np.floor(u), -2, n)
+    # d = (mu - a) / h for the nodes a = k0-2 .. k0+3, whose G = E[(X - a)+] give the hats of k0-1 .. k0+2.
+    d = (u - k0)[:, None] - np.arange(-2.0, 4.0)
+    z = d / sig[:, None]
+    g = ndtr(z)
+    g *= d
+    z *= z
+    z *= -0.5
+    np.exp(z, out=z)
+    z *= sig[:, None] / np.sqrt(2 * np.pi)
+    g += z
+    w = g[:, 1:-1] * -2.0
+    w += g[:, :-2]
+    w += g[:, 2:]
+    k0 = k0.astype(np.int64)
     idx = k0[:, None] + np.arange(-1, 3)
-    valid = (idx >= 0) & (idx < n)
-    w = np.where(valid, np.clip(w, 0.0, None), 0.0)
-    p_in = ndtr((length - mu) / sig) - ndtr(-mu / sig)
+    # The edge nodes carry half hats (the plate ends there): E[hat(U) 1{0 <= U <= n-1}] from the same G.
+    last = n - 1
+    p_left = ndtr(u / sig)  # P(U >= 0)
+    p_right = ndtr((u - last) / sig)  # P(U > n - 1)
+    left = idx == 0
+    right = idx == last
+    if left.any():
+        w = np.where(left, p_left[:, None] - g[:, 1:-1] + g[:, 2:], w)
+    if right.any():
+        w = np.where(right, g[:, :-2] - g[:, 1:-1] - p_right[:, None], w)
+    valid = (idx >= 0) & (idx <= last)
+    np.maximum(w, 0.0, out=w)
+    w *= valid
+    p_in = p_left - p_right
     total = w.sum(1)
-    scale = np.divide(p_in, total, out=np.zeros_like(total), where=total > 1e-300)
+    ok = total > 1e-300
+    scale = np.divide(p_in, total, out=np.zeros_like(total), where=ok)
     w *= scale[:, None]
-    p_in = np.where(total > 1e-300, p_in, 0.0)
-    return np.clip(idx, 0, n - 1), w, p_in
+    p_in *= ok
+    np.clip(idx, 0, n - 1, out=idx)
+    return idx, w, p_in
 
 
 class DPController:
@@ -171,7 +195,7 @@ class DPController:
 
     def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any, tolerance_mm: float = 1.5,
                  grid: int = 201, loss_cost: float = 1000.0, tol: float = 1e-3, max_iterations: int = 500,
-                 sweeps: int = 100) -> None:
+                 sweeps: int = 30) -> None:
         t0 = time.perf_counter()
         model = load_model(model)
         target = np.asarray(target_mm, dtype=float).reshape(-1)
@@ -200,7 +224,7 @@ class DPController:
         cost = np.empty((self.n_notes, s))
         for a in range(self.n_notes):
             idx, w, p_in = self._successors(nodes, a)
-            keep = w > 1e-12
+            keep = w > 1e-9  # mass below this is dropped (at most 1.6e-8 per row)
             counts.append(keep.sum(1))
             cols.append(idx[keep])  # row-major: the entries of each row stay together, rows in order
             vals.append(w[keep])

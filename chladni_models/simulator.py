@@ -128,6 +128,11 @@ class Simulator:
         # Isotropic noise (std_x == std_y, as in the lab's maps and the reference plates) needs one table less.
         self._isotropic = bool(np.array_equal(grid.std_x_mm, grid.std_y_mm, equal_nan=True))
         self._ws: dict[str, np.ndarray] = {}
+        self._views: dict[int, dict[str, np.ndarray]] = {}
+        ftype = self.dtype.type
+        self._zero, self._width, self._height = ftype(0), ftype(self.plate_size_mm[0]), ftype(self.plate_size_mm[1])
+        self._x0f, self._y0f = ftype(self._x0), ftype(self._y0)
+        self._inv_hxf, self._inv_hyf = ftype(self._inv_hx), ftype(self._inv_hy)
         #: Particles per block of work (whole plates): bounds the scratch memory for huge batches.
         self.block_particles = 1 << 18
 
@@ -166,6 +171,7 @@ class Simulator:
         if ws.get("n") is None or ws["n"].size < n:
             f, i = self.dtype, np.intp
             ws.clear()
+            self._views.clear()
             ws["n"] = np.empty(n, dtype=np.int8)
             for name in ("x", "y", "t", "s", "a", "b", "c", "d", "f0", "f1", "f2", "f3"):
                 ws[name] = np.empty(n, dtype=f)
@@ -197,20 +203,26 @@ class Simulator:
         n_particles = plates.shape[1]
         flat = plates.reshape(-1, 2)
         n = flat.shape[0]
-        ws = {name: arr[:n] if arr.ndim == 1 and name != "u" else arr[:2 * n]
-              for name, arr in self._workspace(n).items()}
+        ws = self._views.get(n)
+        if ws is None:
+            full = self._workspace(n)
+            ws = {name: arr[:2 * n] if name == "u" else arr[:n] for name, arr in full.items()}
+            if len(self._views) > 8:
+                self._views.clear()
+            self._views[n] = ws
         x, y, t, s, i, j = ws["x"], ws["y"], ws["t"], ws["s"], ws["i"], ws["j"]
         x[...] = flat[:, 0]
         y[...] = flat[:, 1]
         self._on_plate(x, y, ws["on"], ws["tmp"])
-        ftype = self.dtype.type
-        np.subtract(x, ftype(self._x0), out=t)
-        np.subtract(y, ftype(self._y0), out=s)
-        t *= ftype(self._inv_hx)
-        s *= ftype(self._inv_hy)
-        # NaN positions land in cell 0; their fields come out NaN through the NaN fraction.
-        np.clip(t, 0, self._max_fx, out=t)
-        np.clip(s, 0, self._max_fy, out=s)
+        np.subtract(x, self._x0f, out=t)
+        np.subtract(y, self._y0f, out=s)
+        t *= self._inv_hxf
+        s *= self._inv_hyf
+        # Clamp into the grid (NaN stays NaN: its cell index is arbitrary, its fields come out NaN).
+        np.maximum(t, self._zero, out=t)
+        np.minimum(t, self._max_fx, out=t)
+        np.maximum(s, self._zero, out=s)
+        np.minimum(s, self._max_fy, out=s)
         a, b, c, d = ws["a"], ws["b"], ws["c"], ws["d"]
         np.floor(t, out=a)
         np.floor(s, out=b)
@@ -243,14 +255,12 @@ class Simulator:
     def _on_plate(self, x: np.ndarray, y: np.ndarray, out: np.ndarray | None = None,
                   tmp: np.ndarray | None = None) -> np.ndarray:
         """True where ``(x, y)`` lies on the plate ``[0, W] x [0, H]`` (False for NaN)."""
-        width, height = self.plate_size_mm
-        ftype = self.dtype.type
-        out = np.greater_equal(x, 0, out=out)
-        tmp = np.less_equal(x, ftype(width), out=tmp)
+        out = np.greater_equal(x, self._zero, out=out)
+        tmp = np.less_equal(x, self._width, out=tmp)
         out &= tmp
-        np.greater_equal(y, 0, out=tmp)
+        np.greater_equal(y, self._zero, out=tmp)
         out &= tmp
-        np.less_equal(y, ftype(height), out=tmp)
+        np.less_equal(y, self._height, out=tmp)
         out &= tmp
         return out
 
