@@ -213,7 +213,12 @@ class Simulator:
         x, y, t, s, i, j = ws["x"], ws["y"], ws["t"], ws["s"], ws["i"], ws["j"]
         x[...] = flat[:, 0]
         y[...] = flat[:, 1]
-        self._on_plate(x, y, ws["on"], ws["tmp"])
+        if self._all_on_plate(x, y):  # the usual case: 4 reductions instead of 7 passes
+            ws["on"].fill(True)
+            ws["all_on"] = True
+        else:
+            self._on_plate(x, y, ws["on"], ws["tmp"])
+            ws["all_on"] = False
         np.subtract(x, self._x0f, out=t)
         np.subtract(y, self._y0f, out=s)
         t *= self._inv_hxf
@@ -251,6 +256,13 @@ class Simulator:
             res += b
             out.append(res)
         return out, ws
+
+    def _all_on_plate(self, x: np.ndarray, y: np.ndarray) -> bool:
+        """True when every ``(x, y)`` lies on the plate (False for any NaN, and for no positions)."""
+        if x.size == 0:
+            return False
+        return bool(x.min() >= self._zero and x.max() <= self._width and y.min() >= self._zero
+                    and y.max() <= self._height)
 
     def _on_plate(self, x: np.ndarray, y: np.ndarray, out: np.ndarray | None = None,
                   tmp: np.ndarray | None = None) -> np.ndarray:
@@ -334,24 +346,29 @@ class Simulator:
             fields, ws = self._evaluate(plates[blk], k[blk], which)
             dx, dy = fields[0], fields[1]
             if noise:
-                sy = ws["f3"]
-                if self._isotropic:
-                    sy[...] = fields[2]
-                self._add_noise(dx, dy, fields[2], sy, k[blk], plates.shape[1], ws)
+                self._add_noise(dx, dy, fields[2], None if self._isotropic else fields[3], k[blk],
+                                plates.shape[1], ws)
             x, y = ws["x"], ws["y"]
             x += dx
             y += dy
-            on_after = self._on_plate(x, y, tmp=ws["tmp"])
-            on_after &= ws["on"]
-            np.logical_not(on_after, out=off[blk].reshape(-1))
+            if ws["all_on"] and self._all_on_plate(x, y):
+                off[blk] = False
+            else:
+                on_after = self._on_plate(x, y, tmp=ws["tmp"])
+                on_after &= ws["on"]
+                np.logical_not(on_after, out=off[blk].reshape(-1))
             o = new[blk].reshape(-1, 2)
             o[:, 0] = x
             o[:, 1] = y
         return new.reshape(shape), off.reshape(shape[:-1])
 
-    def _add_noise(self, dx: np.ndarray, dy: np.ndarray, sx: np.ndarray, sy: np.ndarray, k: np.ndarray,
+    def _add_noise(self, dx: np.ndarray, dy: np.ndarray, sx: np.ndarray, sy: np.ndarray | None, k: np.ndarray,
                    n_particles: int, ws: dict[str, np.ndarray]) -> None:
+        """Add the noise to the mean displacement in place; ``sy`` None means ``std_y = std_x`` (isotropic)."""
         n = dx.size
+        if sy is None:
+            sy = ws["f3"]
+            sy[...] = sx
         if self.noise == "gaussian":
             u = self.rng.random(2 * n, dtype=_F32, out=ws["u"])
             radius, angle = u[:n], u[n:]

@@ -159,3 +159,15 @@ def test_simulate_cli_bad_input_exits_2(tmp_path, capsys, plates):
     assert main([*base, "--rollouts", "0"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.count("error:") == 5
+
+
+@pytest.mark.slow
+def test_real_plate_dp_on_the_full_lattice(real_model):
+    dp = DPController(real_model, TARGET, TOL, grid=201)
+    start = np.tile(START, (200, 1, 1))
+    best = rollout(Simulator(real_model, seed=1), dp, start, [TARGET], TOL, 300)
+    greedy = rollout(Simulator(real_model, seed=1), GreedyController(real_model, [TARGET]), start, [TARGET],
+                     TOL, 300)
+    assert best.success.mean() >= 0.95
+    assert best.steps[best.success].mean() <= greedy.steps[greedy.success].mean()
+    assert best.steps[best.success].mean() == pytest.approx(float(dp.value_at(np.array(START))), rel=0.1)
