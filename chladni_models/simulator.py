@@ -243,10 +243,10 @@ class Simulator:
         out = []
         for w in which:
             coef = self._coef[4 * w: 4 * w + 4]
-            np.take(coef[0], j, out=a, mode="wrap")
-            np.take(coef[1], j, out=b, mode="wrap")
-            np.take(coef[2], j, out=c, mode="wrap")
-            np.take(coef[3], j, out=d, mode="wrap")
+            coef[0].take(j, out=a, mode="wrap")
+            coef[1].take(j, out=b, mode="wrap")
+            coef[2].take(j, out=c, mode="wrap")
+            coef[3].take(j, out=d, mode="wrap")
             c *= s
             d *= s
             b += d
