@@ -180,6 +180,8 @@ class DPController:
         Bellman updates at most.
     sweeps : int
         Policy-evaluation sweeps between Bellman updates.
+    progress : bool
+        Show a progress bar (stderr, TTY only) while the transitions are built.
 
     Attributes
     ----------
@@ -195,7 +197,9 @@ class DPController:
 
     def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any, tolerance_mm: float = 1.5,
                  grid: int = 201, loss_cost: float = 1000.0, tol: float = 1e-3, max_iterations: int = 500,
-                 sweeps: int = 30) -> None:
+                 sweeps: int = 30, progress: bool = False) -> None:
+        from tqdm import tqdm
+
         t0 = time.perf_counter()
         model = load_model(model)
         target = np.asarray(target_mm, dtype=float).reshape(-1)
@@ -222,7 +226,8 @@ class DPController:
             raise ValueError("no grid node lies within tolerance of the target; use a finer grid")
         counts, cols, vals = [], [], []
         cost = np.empty((self.n_notes, s))
-        for a in range(self.n_notes):
+        for a in tqdm(range(self.n_notes), desc="dp transitions", unit="note", leave=False,
+                      disable=None if progress else True):
             idx, w, p_in = self._successors(nodes, a)
             keep = w > 1e-9  # mass below this is dropped (at most 1.6e-8 per row)
             counts.append(keep.sum(1))

@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     sim_seed, ctrl_seed, start_seed = np.random.SeedSequence(args.seed).spawn(3)
     simulator = Simulator(model, seed=np.random.default_rng(sim_seed), noise=args.noise)
     t0 = time.perf_counter()
-    options = {"grid": args.dp_grid} if args.controller == "dp" else {}
+    options = {"grid": args.dp_grid, "progress": True} if args.controller == "dp" else {}
     controller = make_controller(args.controller, model, target, tolerance_mm=args.tolerance_mm, **options)
     setup_s = time.perf_counter() - t0
 
