@@ -53,7 +53,7 @@ import pandas as pd
 
 from .errors import InputError
 from .fileio import provenance as make_provenance
-from .notes import NOTE_COLUMNS, chromatic_notes
+from .notes import DEFAULT_N_NOTES, NOTE_COLUMNS, chromatic_notes
 from .plate_model import PlateModel
 
 __all__ = [
@@ -151,7 +151,9 @@ def _n_params(degree: int) -> int:
 
 
 def _min_neighbours(degree: int) -> int:
-    return 4 * _n_params(degree)
+    # Fewer neighbours than this make the local quadratic unstable where samples cluster (balls gather on the
+    # nodal lines, so a small neighbourhood can be nearly collinear).
+    return 15 if degree == 1 else 40
 
 
 def _equivalent_kernel(nodes: np.ndarray, xy: np.ndarray, weights: np.ndarray, q: int, degree: int,
@@ -359,7 +361,7 @@ class PlateFitter:
     span : float or "auto"
         Fraction of a note's samples in each local fit (0 < span <= 1), or ``"auto"`` to choose it per note
         by generalised cross-validation among :data:`AUTO_SPANS`. Raised per note to the minimum that leaves
-        ``4 x`` the local polynomial's parameters as neighbours.
+        40 neighbours in each local fit (15 for ``degree=1``).
     degree : int
         Local polynomial degree, 1 (linear) or 2 (quadratic).
     grid : int
@@ -634,7 +636,7 @@ class PlateFitter:
         elif metadata.get("notes"):
             notes = pd.DataFrame(metadata["notes"])
         else:
-            return chromatic_notes(max(52, needed))
+            return chromatic_notes(max(DEFAULT_N_NOTES, 1))
         missing = [c for c in NOTE_COLUMNS if c not in notes.columns]
         if missing:
             raise InputError(source, f"note table lacks {', '.join(missing)}")

@@ -33,11 +33,11 @@ def span_value(text: str) -> float | str:
     return value
 
 
-def add_fit_arguments(parser: argparse.ArgumentParser) -> None:
+def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str = 0.01) -> None:
     """Options shared by `chladni fit` and `chladni fit-video`."""
-    parser.add_argument("--span", type=span_value, default=0.01, metavar="auto|FRACTION",
+    parser.add_argument("--span", type=span_value, default=default_span, metavar="auto|FRACTION",
                         help="fraction of a note's samples in each local fit, or 'auto' to choose it per note "
-                             "by generalised cross-validation (default: 0.01)")
+                             f"by generalised cross-validation (default: {default_span})")
     parser.add_argument("--degree", type=int, choices=(1, 2), default=2,
                         help="local polynomial degree (default: 2)")
     parser.add_argument("--grid", type=int, default=21, help="grid nodes per axis (default: 21, as the lab's "

@@ -2,7 +2,8 @@
 
 The lab's one command: `chladni track` + `chladni samples` + `chladni fit` in one go, with progress bars and
 a summary paragraph at the end (samples per note, notes with too little data, median fit error estimate).
---tracks-out and --samples-out keep the intermediate tables when wanted. Fit options as for `chladni fit`.
+--tracks-out and --samples-out keep the intermediate tables when wanted. Fit options as for `chladni fit`,
+except that --span defaults to auto: a recording's data budget varies, and balls gather on the nodal lines.
 """
 
 from __future__ import annotations
@@ -24,34 +25,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="PLATE.parquet", help="output plate model")
     parser.add_argument("--tracks-out", metavar="TRACKS.parquet", help="also write the tracks table")
     parser.add_argument("--samples-out", metavar="SAMPLES.parquet", help="also write the samples table")
-    add_fit_arguments(parser)
+    add_fit_arguments(parser, default_span="auto")
 
 
 def summary_paragraph(fitter, samples_counts: dict, elapsed_s: float) -> str:
-    """The end-of-run paragraph: samples per note, notes short of data, median fit error estimate."""
+    """The end-of-run paragraph: samples per note, notes with little data, median fit error estimate."""
     import numpy as np
 
     model = fitter.model_
+    names = model.notes["name"]
     per_note = np.array(fitter.counts_["per_note"])
-    few = [f"{model.notes['name'].iloc[k]} ({per_note[k]})" for k in range(model.n_notes)
-           if per_note[k] < max(fitter.min_samples, 200)]
+    fitted = [k for k in range(model.n_notes) if k not in set(fitter.unfitted_notes_)]
+    unplayed = int(np.sum(per_note == 0))
+    little = max(fitter.min_samples, 200)
+    few = [f"{names.iloc[k]} ({per_note[k]})" for k in range(model.n_notes) if 0 < per_note[k] < little]
+    unfitted_played = [names.iloc[k] for k in fitter.unfitted_notes_ if per_note[k] > 0]
     se = np.hypot(model.fields["se_dx_mm"], model.fields["se_dy_mm"])
     mag = np.hypot(model.dx_mm, model.dy_mm)
     rel = []
-    for k in range(model.n_notes):
+    for k in fitted:
         ok = np.isfinite(se[k]) & np.isfinite(mag[k])
         if ok.any() and np.sqrt(np.mean(mag[k][ok] ** 2)) > 0:
             rel.append(np.sqrt(np.mean(se[k][ok] ** 2)) / np.sqrt(np.mean(mag[k][ok] ** 2)))
-    rel_text = f"{np.median(rel):.3f}" if rel else "n/a"
-    se_text = f"{np.nanmedian(se):.4f} mm" if np.isfinite(se).any() else "n/a"
-    return (f"Fitted {model.n_notes} notes from {fitter.counts_['used']} samples "
-            f"({int(per_note.min())}-{int(per_note.max())} per note, median {int(np.median(per_note))}); "
-            f"sample extraction counts: {samples_counts}. "
-            f"Notes with little data (< {max(fitter.min_samples, 200)} samples): "
-            f"{', '.join(few) if few else 'none'}; unfitted: "
-            f"{', '.join(model.notes['name'].iloc[k] for k in fitter.unfitted_notes_) or 'none'}. "
-            f"Median fit error estimate (standard error of the mean field): {se_text}, "
-            f"median over notes of RMS error / RMS displacement {rel_text}. Total {elapsed_s:.1f} s.")
+    played = per_note[per_note > 0]
+    spans = fitter.spans_[np.isfinite(fitter.spans_)]
+    return (f"Fitted {len(fitted)} of {model.n_notes} notes from {fitter.counts_['used']} samples "
+            f"({int(played.min()) if played.size else 0}-{int(played.max()) if played.size else 0} per played "
+            f"note, median {int(np.median(played)) if played.size else 0}; {unplayed} note(s) not played); "
+            f"sample extraction: {samples_counts}. "
+            f"Notes with little data (< {little} samples): {', '.join(few) if few else 'none'}; "
+            f"played but unfitted: {', '.join(unfitted_played) if unfitted_played else 'none'}. "
+            f"Span per note {spans.min():g}-{spans.max():g}. " if spans.size else "No note fitted. "
+            ) + (f"Median fit error estimate (standard error of the mean field): "
+                 f"{np.nanmedian(se):.4f} mm, i.e. {np.median(rel):.3f} of the RMS displacement (median over "
+                 f"fitted notes). Total {elapsed_s:.1f} s." if rel else f"Total {elapsed_s:.1f} s.")
 
 
 def run(args: argparse.Namespace) -> int:

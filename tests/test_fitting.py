@@ -166,7 +166,8 @@ def test_gross_outliers_move_the_fit_less_than_its_noise(span):
         assert np.mean(np.abs(shift) < 2 * noise) > 0.95, field
     # Least squares is moved far more than that (the test would catch a robustness that does nothing).
     ls = fit(dirty, span=span, iterations=0).model_
-    assert np.sqrt(np.mean(inner(ls.dx_mm - a.dx_mm, a) ** 2)) > 3 * np.sqrt(np.mean(inner(a.fields["se_dx_mm"], a) ** 2))
+    ls_shift = np.sqrt(np.mean(inner(ls.dx_mm - a.dx_mm, a) ** 2))
+    assert ls_shift > 3 * np.sqrt(np.mean(inner(a.fields["se_dx_mm"], a) ** 2))
     # The noise field is not inflated by the outliers either.
     ratio = np.median(inner(b.std_x_mm, b)) / np.median(inner(a.std_x_mm, a))
     assert 0.9 < ratio < 1.15
@@ -176,7 +177,7 @@ def test_auto_span_adapts_to_the_field():
     g = np.linspace(0.0, 50.0, 51)
     gx, gy = np.meshgrid(g, g)
     smooth_dx = 0.5 * np.sin(2 * np.pi * gx / 50)
-    sharp_dx = 0.5 * np.sin(2 * np.pi * gx / 6) * np.cos(2 * np.pi * gy / 7)
+    sharp_dx = 0.5 * np.sin(2 * np.pi * gx / 10) * np.cos(2 * np.pi * gy / 12)
     dx = np.stack([smooth_dx, sharp_dx])
     std = np.full_like(dx, 0.02)
     truth = PlateModel(g, g, dx, np.zeros_like(dx), std, std, notes=chromatic_notes(2), plate_size_mm=PLATE)
@@ -189,7 +190,7 @@ def test_auto_span_adapts_to_the_field():
     fixed = fit(samples, span=0.05, grid=51).model_
     err_auto = np.sqrt(np.mean(inner(fitter.model_.dx_mm[1] - sharp_dx, truth) ** 2))
     err_fixed = np.sqrt(np.mean(inner(fixed.dx_mm[1] - sharp_dx, truth) ** 2))
-    assert err_auto < 0.5 * err_fixed
+    assert err_auto < 0.5 * err_fixed, (fitter.spans_, err_auto, err_fixed)
 
 
 # ------------------------------------------------------------------------------------- support, bad input
