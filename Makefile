@@ -54,7 +54,7 @@ $(DEMO)/reference_fields.png: $(DEMO)/reference.parquet
 	@head -n 5 $(DEMO)/reference_info.txt
 
 $(RECORDING)/plays.csv: $(DEMO)/reference.parquet
-	$(CHLADNI) synth-recording --truth $< --out $(RECORDING) --seed $(SEED)
+	$(CHLADNI) synth-recording --truth $< --out $(RECORDING) --seed $(SEED) --force
 
 $(DEMO)/tracks.parquet: $(RECORDING)/plays.csv
 	$(CHLADNI) track $(RECORDING) --out $@ --jobs $(JOBS)
