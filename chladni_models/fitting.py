@@ -24,7 +24,9 @@ For each note, on that note's samples ``(x_mm, y_mm) -> (dx_mm, dy_mm)``:
    each sample.
 5. Support: ``n_samples`` of a node is the number of samples within the radius that holds ``span * n``
    samples at the plate's mean sample density. A node with fewer than ``support_fraction * span * n`` (the
-   data do not surround it) gets ``n_samples = 0`` and NaN fields: it is never extrapolated.
+   data do not surround it), or whose local fit is noisier than a single sample (``sum l_j^2 > 1``: an
+   extrapolation across a gap in clustered data), gets ``n_samples = 0`` and NaN fields: it is never
+   extrapolated.
 
 ``span="auto"`` selects the span per note from :data:`AUTO_SPANS` by generalised cross-validation (GCV) of the
 robustly weighted mean fit.
@@ -77,6 +79,8 @@ AUTO_SPANS = (0.004, 0.006, 0.008, 0.011, 0.015, 0.02, 0.03, 0.045, 0.07, 0.1)
 ROBUST_CUTOFF = 9.0
 #: Weight floor of rejected samples in the mean fits (keeps every local system solvable).
 _WEIGHT_FLOOR = 1e-6
+#: Largest sum of squared equivalent-kernel weights of a supported node (1: as noisy as one sample).
+_MAX_VARIANCE_INFLATION = 1.0
 #: Lattice points per axis of the local robust scale.
 _SCALE_LATTICE = 25
 #: kd-tree cell of the least-squares pilot fit and of the (smoother) noise fits.
@@ -153,7 +157,7 @@ def _n_params(degree: int) -> int:
 def _min_neighbours(degree: int) -> int:
     # Fewer neighbours than this make the local quadratic unstable where samples cluster (balls gather on the
     # nodal lines, so a small neighbourhood can be nearly collinear).
-    return 15 if degree == 1 else 40
+    return 10 if degree == 1 else 20
 
 
 def _equivalent_kernel(nodes: np.ndarray, xy: np.ndarray, weights: np.ndarray, q: int, degree: int,
@@ -289,7 +293,7 @@ def fit_note(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, nodes: np.ndarray, 
     nan = np.full(m, np.nan)
     empty = {"dx_mm": nan, "dy_mm": nan.copy(), "std_x_mm": nan.copy(), "std_y_mm": nan.copy(),
              "se_dx_mm": nan.copy(), "se_dy_mm": nan.copy(), "n_samples": np.zeros(m, dtype=np.int64),
-             "span": None, "n": n, "n_outliers": 0, "gcv": None}
+             "span": None, "n": n, "n_outliers": 0, "gcv": None, "unstable_nodes": 0}
     if n < max(min_samples, _min_neighbours(degree)):
         return {**empty, "reason": f"only {n} usable samples (minimum {max(min_samples, _min_neighbours(degree))})"}
     min_span = _min_neighbours(degree) / n
@@ -333,10 +337,14 @@ def fit_note(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, nodes: np.ndarray, 
     idx, kernel = _equivalent_kernel(nodes[supported], xy, result["weights"], q, degree, tree)
     values["se_dx_mm"] = np.sqrt(np.sum(kernel**2 * result["var_x"][idx], axis=1))
     values["se_dy_mm"] = np.sqrt(np.sum(kernel**2 * result["var_y"][idx], axis=1))
+    # Variance inflation: a node whose local fit is noisier than a single sample (sum l^2 > 1) is an
+    # extrapolation across a gap (e.g. between nodal lines where balls gathered), not a supported estimate.
+    stable = np.sum(kernel**2, axis=1) <= _MAX_VARIANCE_INFLATION
     for key, v in values.items():
         arr = np.full(m, np.nan)
-        arr[supported] = v
+        arr[supported] = np.where(stable, v, np.nan)
         out[key] = arr
+    out["unstable_nodes"] = int((~stable).sum())
     finite = np.isfinite(out["dx_mm"]) & np.isfinite(out["dy_mm"])
     for key in values:
         out[key][~finite] = np.nan
@@ -361,7 +369,7 @@ class PlateFitter:
     span : float or "auto"
         Fraction of a note's samples in each local fit (0 < span <= 1), or ``"auto"`` to choose it per note
         by generalised cross-validation among :data:`AUTO_SPANS`. Raised per note to the minimum that leaves
-        40 neighbours in each local fit (15 for ``degree=1``).
+        20 neighbours in each local fit (10 for ``degree=1``).
     degree : int
         Local polynomial degree, 1 (linear) or 2 (quadratic).
     grid : int
@@ -396,7 +404,8 @@ class PlateFitter:
     counts_ : dict
         Rows read, dropped (``non_finite``, ``off_plate``) and used, and per-note sample counts.
     per_note_ : list of dict
-        Per note: ``note, name, n_samples, span, n_outliers, supported_nodes, unfitted_reason``
+        Per note: ``note, name, n_samples, span, n_outliers, supported_nodes, unstable_nodes`` (left
+        unsupported by the variance-inflation rule), ``unfitted_reason``
         (and ``gcv`` scores per candidate span with ``span="auto"``).
     unfitted_notes_ : list of int
         Notes left without any supported node.
@@ -559,6 +568,7 @@ class PlateFitter:
             entry = {"note": k, "name": name, "n_samples": int(res["n"]),
                      "span": None if res["span"] is None else float(res["span"]),
                      "n_outliers": int(res["n_outliers"]), "supported_nodes": n_supported,
+                     "unstable_nodes": int(res.get("unstable_nodes", 0)),
                      "unfitted_reason": reason if n_supported == 0 else None}
             if res.get("gcv"):
                 entry["gcv"] = res["gcv"]
