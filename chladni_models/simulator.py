@@ -133,6 +133,7 @@ class Simulator:
         self._zero, self._width, self._height = ftype(0), ftype(self.plate_size_mm[0]), ftype(self.plate_size_mm[1])
         self._x0f, self._y0f = ftype(self._x0), ftype(self._y0)
         self._inv_hxf, self._inv_hyf = ftype(self._inv_hx), ftype(self._inv_hy)
+        self._float_cells = self.n_notes * self._cells < 2 ** (np.finfo(self.dtype).nmant + 1)
         #: Particles per block of work (whole plates): bounds the scratch memory for huge batches.
         self.block_particles = 1 << 18
 
@@ -219,10 +220,14 @@ class Simulator:
         else:
             self._on_plate(x, y, ws["on"], ws["tmp"])
             ws["all_on"] = False
-        np.subtract(x, self._x0f, out=t)
-        np.subtract(y, self._y0f, out=s)
-        t *= self._inv_hxf
-        s *= self._inv_hyf
+        if self._x0 == 0.0 and self._y0 == 0.0:  # the usual grid, from the plate's corner
+            np.multiply(x, self._inv_hxf, out=t)
+            np.multiply(y, self._inv_hyf, out=s)
+        else:
+            np.subtract(x, self._x0f, out=t)
+            np.subtract(y, self._y0f, out=s)
+            t *= self._inv_hxf
+            s *= self._inv_hyf
         # Clamp into the grid (NaN stays NaN: its cell index is arbitrary, its fields come out NaN).
         np.maximum(t, self._zero, out=t)
         np.minimum(t, self._max_fx, out=t)
@@ -231,15 +236,22 @@ class Simulator:
         a, b, c, d = ws["a"], ws["b"], ws["c"], ws["d"]
         np.floor(t, out=a)
         np.floor(s, out=b)
-        np.copyto(i, a, casting="unsafe")
-        np.copyto(j, b, casting="unsafe")
         t -= a
         s -= b
-        j *= self._nx - 1
-        j += i
-        base = ws["base"].reshape(-1, n_particles)
-        base[...] = (k.astype(np.intp) * self._cells)[:, None]
-        j += ws["base"]
+        if self._float_cells:  # the table row in float arithmetic (exact: fewer than 2**24 rows)
+            b *= self._nx - 1
+            b += a
+            c.reshape(-1, n_particles)[...] = (k * self._cells).astype(self.dtype)[:, None]
+            b += c
+            np.copyto(j, b, casting="unsafe")
+        else:
+            np.copyto(i, a, casting="unsafe")
+            np.copyto(j, b, casting="unsafe")
+            j *= self._nx - 1
+            j += i
+            base = ws["base"].reshape(-1, n_particles)
+            base[...] = (k.astype(np.intp) * self._cells)[:, None]
+            j += ws["base"]
         out = []
         for w in which:
             coef = self._coef[4 * w: 4 * w + 4]

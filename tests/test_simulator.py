@@ -168,3 +168,17 @@ def test_work_split_in_blocks_gives_the_same_positions(reference0):
     noisy.block_particles = 12
     new, off = noisy.step(xy, notes)
     assert new.shape == xy.shape and off.shape == (9, 5) and np.isfinite(new).all()
+
+
+def test_integer_cell_index_path_matches_the_float_path(reference0):
+    # Tables of 2**24 rows or more index cells in integer arithmetic; both paths must agree.
+    xy = np.random.default_rng(4).uniform(0, 50, (6, 8, 2))
+    notes = np.arange(6) * 9
+    fast = Simulator(reference0, noise="none")
+    wide = Simulator(reference0, noise="none")
+    assert fast._float_cells
+    wide._float_cells = False
+    np.testing.assert_array_equal(fast.step(xy, notes)[0], wide.step(xy, notes)[0])
+    shifted = reference0.resampled(np.linspace(2, 48, 24), np.linspace(3, 50, 25))  # grid not at the corner
+    np.testing.assert_allclose(Simulator(shifted).mean_displacement(xy, notes),
+                               shifted.displacement(notes[:, None], xy), atol=2e-5)
