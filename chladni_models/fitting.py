@@ -82,12 +82,12 @@ _WEIGHT_FLOOR = 1e-6
 #: Largest sum of squared equivalent-kernel weights of a supported node (1: as noisy as one sample).
 _MAX_VARIANCE_INFLATION = 1.0
 #: Lattice points per axis of the local robust scale.
-_SCALE_LATTICE = 25
+_SCALE_LATTICE = 17
 #: kd-tree cell of the least-squares pilot fit and of the (smoother) noise fits.
 _PILOT_CELL = 1.0
-_NOISE_CELL = 0.5
+_NOISE_CELL = 1.0
 #: At most this many neighbours in each local robust scale.
-_SCALE_NEIGHBOURS = 150
+_SCALE_NEIGHBOURS = 100
 
 
 class NotFittedError(RuntimeError):
@@ -188,29 +188,31 @@ def _equivalent_kernel(nodes: np.ndarray, xy: np.ndarray, weights: np.ndarray, q
 
 
 def _local_scale(xy: np.ndarray, r: np.ndarray, k: int, tree: Any) -> np.ndarray:
-    """Robust local scale ``1.4826 * median |r|`` over the ``k`` nearest samples, per column of ``r``.
+    """Robust local scale ``1.4826 * median |r|`` over the ``k`` nearest samples, per column of ``r`` (n, 2).
 
-    Evaluated on a lattice over the samples' bounding box (about 2 mm spacing on a 50 mm plate) and
+    Evaluated on a lattice over the samples' bounding box (about 3 mm spacing on a 50 mm plate) and
     interpolated bilinearly at the samples, so gross outliers cannot inflate it and it follows the noise.
     """
-    from scipy.interpolate import RegularGridInterpolator
-
     lo = xy.min(axis=0)
-    hi = xy.max(axis=0)
+    hi = np.maximum(xy.max(axis=0), lo + 1e-9)
     k = int(min(max(k, 15), _SCALE_NEIGHBOURS, len(xy)))
-    nodes_1d = [np.linspace(lo[a], hi[a], _SCALE_LATTICE) if hi[a] > lo[a] else np.array([lo[a], lo[a] + 1])
-                for a in range(2)]
-    gx, gy = np.meshgrid(*nodes_1d, indexing="ij")
+    m = _SCALE_LATTICE
+    u = np.linspace(0.0, 1.0, m)
+    gx, gy = np.meshgrid(lo[0] + u * (hi[0] - lo[0]), lo[1] + u * (hi[1] - lo[1]), indexing="ij")
     _, idx = tree.query(np.stack([gx.ravel(), gy.ravel()], axis=1), k=k)
-    idx = idx.reshape(-1, k)
-    out = np.empty_like(r)
+    med = 1.4826 * np.median(np.abs(r[idx.reshape(-1, k)]), axis=1).reshape(m, m, r.shape[1])
     for c in range(r.shape[1]):
-        med = 1.4826 * np.median(np.abs(r[idx, c]), axis=1).reshape(gx.shape)
-        positive = med[med > 0]
-        med = np.maximum(med, 1e-3 * float(np.median(positive)) if positive.size else 1e-12)
-        interp = RegularGridInterpolator(nodes_1d, med, bounds_error=False, fill_value=None)
-        out[:, c] = np.maximum(interp(xy), 1e-12)
-    return out
+        positive = med[..., c][med[..., c] > 0]
+        med[..., c] = np.maximum(med[..., c], 1e-3 * float(np.median(positive)) if positive.size else 1e-12)
+    # Bilinear interpolation at the samples.
+    f = (xy - lo) / (hi - lo) * (m - 1)
+    i0 = np.clip(np.floor(f).astype(np.int64), 0, m - 2)
+    t = np.clip(f - i0, 0.0, 1.0)
+    tx, ty = t[:, :1], t[:, 1:]
+    ix, iy = i0[:, 0], i0[:, 1]
+    out = ((1 - tx) * (1 - ty) * med[ix, iy] + tx * (1 - ty) * med[ix + 1, iy]
+           + (1 - tx) * ty * med[ix, iy + 1] + tx * ty * med[ix + 1, iy + 1])
+    return np.maximum(out, 1e-12)
 
 
 def _robust_pass(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, span: float, degree: int, iterations: int,
@@ -547,6 +549,7 @@ class PlateFitter:
         per_note = []
         spans = np.full(n_notes, np.nan)
         unfitted = []
+        partial: list[str] = []
         for k in range(n_notes):
             res = results[k]
             for key in arrays:
@@ -562,9 +565,7 @@ class PlateFitter:
                 logger.warning("note %d (%s) not fitted: %s; its nodes are unsupported (NaN)", k, name,
                                reason or "no supported node")
             elif n_supported < support[k].size:
-                logger.warning("note %d (%s): %d of %d grid nodes lie outside the samples' support and are "
-                               "left unsupported (NaN, n_samples 0)", k, name, support[k].size - n_supported,
-                               support[k].size)
+                partial.append(f"{name} {support[k].size - n_supported}")
             entry = {"note": k, "name": name, "n_samples": int(res["n"]),
                      "span": None if res["span"] is None else float(res["span"]),
                      "n_outliers": int(res["n_outliers"]), "supported_nodes": n_supported,
@@ -573,6 +574,9 @@ class PlateFitter:
             if res.get("gcv"):
                 entry["gcv"] = res["gcv"]
             per_note.append(entry)
+        if partial:
+            logger.warning("%d note(s) have grid nodes outside the samples' support, left unsupported (NaN, "
+                           "n_samples 0) of %d per note: %s", len(partial), self.grid**2, ", ".join(partial))
         params = {k: v for k, v in self.get_params().items() if k not in ("notes", "progress", "jobs")}
         params.update(plate_size_mm=list(plate), engine=_engine_version(),
                       method="robust 2-D LOESS (netlib via scikit-misc, least squares with bisquare "

@@ -201,6 +201,7 @@ def test_nodes_outside_the_data_are_unsupported_not_extrapolated(caplog):
     with caplog.at_level(logging.WARNING, logger="chladni_models.fitting"):
         model = fit(left).model_
     assert "outside the samples' support" in caplog.text
+    assert f"C6 {int((model.n_samples[0] == 0).sum())}" in caplog.text
     gx = np.meshgrid(model.x_mm, model.y_mm)[0]
     far = gx > 30
     assert np.all(model.n_samples[0][far] == 0)
