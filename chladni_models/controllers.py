@@ -235,8 +235,10 @@ class DPController:
             vals.append(w[keep])
             cost[a] = 1.0 + self.loss_cost * (1.0 - p_in)
         indptr = np.concatenate([[0], np.cumsum(np.concatenate(counts))])
-        self._matrix = sp.csr_matrix((np.concatenate(vals), np.concatenate(cols), indptr),
-                                     shape=(self.n_notes * s, s))
+        index_type = np.int32 if indptr[-1] < 2**31 else np.int64
+        indptr = indptr.astype(index_type)
+        columns = np.concatenate(cols).astype(index_type, copy=False)
+        self._matrix = sp.csr_matrix((np.concatenate(vals), columns, indptr), shape=(self.n_notes * s, s))
         self._cost = cost
         build = time.perf_counter() - t0
         value, policy = self._solve(tol, max_iterations, sweeps)
@@ -260,7 +262,7 @@ class DPController:
         width, height = self.plate_size_mm
         ix, wx, px = _axis_weights(mu[:, 0], std[:, 0], self.grid, width)
         iy, wy, py = _axis_weights(mu[:, 1], std[:, 1], self.grid, height)
-        idx = (iy[:, :, None] * self.grid + ix[:, None, :]).reshape(-1, 16)
+        idx = (iy.astype(np.int32)[:, :, None] * np.int32(self.grid) + ix.astype(np.int32)[:, None, :]).reshape(-1, 16)
         w = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
         return idx, w, px * py
 
