@@ -29,7 +29,8 @@ For each note, on that note's samples ``(x_mm, y_mm) -> (dx_mm, dy_mm)``:
    extrapolated.
 
 ``span="auto"`` selects the span per note from :data:`AUTO_SPANS` by generalised cross-validation (GCV) of the
-robustly weighted mean fit.
+robustly weighted mean fit, each residual weighted by the plate area its sample stands for (clustered
+samples would otherwise pull the choice towards what suits the crowded nodal lines).
 
 Missing-data policy
 -------------------
@@ -264,8 +265,8 @@ def _noise_fits(xy: np.ndarray, rx: np.ndarray, ry: np.ndarray, keep: np.ndarray
     return out[0], out[1], floor[0], floor[1]
 
 
-def _gcv(pass_: dict[str, Any], dx: np.ndarray, dy: np.ndarray) -> float:
-    w = pass_["weights"]
+def _gcv(pass_: dict[str, Any], dx: np.ndarray, dy: np.ndarray, area_weights: np.ndarray) -> float:
+    w = pass_["weights"] * area_weights
     score = 0.0
     for fit, z in ((pass_["fx"], dx), (pass_["fy"], dy)):
         r = z - fit.outputs.fitted_values
@@ -307,11 +308,17 @@ def fit_note(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, nodes: np.ndarray, 
         mid = candidates[len(candidates) // 2]
         pilot = _robust_pass(xy, dx, dy, mid, degree, 1, cell, min(1.0, noise_span_factor * mid), tree)
         w = pilot["weights"]
+        # The model is judged over the plate, but balls gather on nodal lines: weight each sample's residual
+        # by the area it stands for (~ squared distance to its 8th neighbour) so that the crowded lines,
+        # where the drift is small, do not dictate the span.
+        dist, _ = tree.query(xy, k=min(9, n))
+        area = np.maximum(dist[:, -1] ** 2, 1e-12)
+        area = np.minimum(area / np.median(area), 10.0)
         gcv_scores = {}
         for s in candidates:
             fx = loess_fit(xy, dx, span=s, degree=degree, weights=w, cell=cell)
             fy = loess_fit(xy, dy, span=s, degree=degree, weights=w, cell=cell)
-            gcv_scores[f"{s:g}"] = _gcv({"fx": fx, "fy": fy, "weights": w}, dx, dy)
+            gcv_scores[f"{s:g}"] = _gcv({"fx": fx, "fy": fy, "weights": w}, dx, dy, area)
         chosen = float(min(gcv_scores, key=gcv_scores.__getitem__))
     else:
         chosen = float(span)

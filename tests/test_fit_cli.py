@@ -206,7 +206,7 @@ def test_fit_video_default_recording_recovers_the_plate(tmp_path, capsys):
     model = PlateModel.read(out)
     c = compare_models(model, plate, inner_fraction=0.8)
     # The target is 0.15; with the default recording's ~1,200 samples per note (balls gathered on
-    # nodal lines) this plate gives about 0.18 (docs/benchmarks.md), close to what 1,000 uniform samples
+    # nodal lines) this plate gives about 0.19 (docs/benchmarks.md), close to what 1,000 uniform samples
     # per note allow. Guard what is achieved, and that the inner plate stays covered.
     assert c["median_relative_rmse"] <= 0.22, c["median_relative_rmse"]
     gx, gy = np.meshgrid(model.x_mm, model.y_mm)
