@@ -128,12 +128,14 @@ def _axis_weights(mu: np.ndarray, sigma: np.ndarray, n: int, length: float
     last = n - 1
     p_left = ndtr(u / sig)  # P(U >= 0)
     p_right = ndtr((u - last) / sig)  # P(U > n - 1)
-    left = idx == 0
-    right = idx == last
-    if left.any():
-        w = np.where(left, p_left[:, None] - g[:, 1:-1] + g[:, 2:], w)
-    if right.any():
-        w = np.where(right, g[:, :-2] - g[:, 1:-1] - p_right[:, None], w)
+    for edge in (0, last):  # only the few rows whose window holds an edge node
+        rows, cols = np.nonzero(idx == edge)
+        if rows.size == 0:
+            continue
+        if edge == 0:
+            w[rows, cols] = p_left[rows] - g[rows, cols + 1] + g[rows, cols + 2]
+        else:
+            w[rows, cols] = g[rows, cols] - g[rows, cols + 1] - p_right[rows]
     valid = (idx >= 0) & (idx <= last)
     np.maximum(w, 0.0, out=w)
     w *= valid

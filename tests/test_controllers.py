@@ -171,3 +171,20 @@ def test_real_plate_dp_on_the_full_lattice(real_model):
     assert best.success.mean() >= 0.95
     assert best.steps[best.success].mean() <= greedy.steps[greedy.success].mean()
     assert best.steps[best.success].mean() == pytest.approx(float(dp.value_at(np.array(START))), rel=0.1)
+
+
+def test_dp_stencil_is_the_expected_hat_weight_of_the_noisy_successor():
+    from chladni_models.controllers import _axis_weights
+
+    rng = np.random.default_rng(0)
+    h = 0.25
+    for mu, sigma in ((10.1, 0.02), (0.1, 0.1), (0.0, 0.05), (49.9, 0.08), (50.05, 0.05), (30.13, 0.07)):
+        idx, w, p_in = _axis_weights(np.array([mu]), np.array([sigma]), 201, 50.0)
+        x = rng.normal(mu, sigma, 400_000)
+        on = (x >= 0) & (x <= 50)
+        assert p_in[0] == pytest.approx(on.mean(), abs=5 * np.sqrt(0.25 / x.size))
+        assert w[0].sum() == pytest.approx(p_in[0], rel=1e-9)
+        for node in np.unique(idx[0]):
+            hat = np.clip(1 - np.abs(x - node * h) / h, 0, None) * on
+            assert w[0][idx[0] == node].sum() == pytest.approx(hat.mean(), abs=5 * hat.std() / np.sqrt(x.size)
+                                                               + 1e-12)
