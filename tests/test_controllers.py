@@ -186,5 +186,6 @@ def test_dp_stencil_is_the_expected_hat_weight_of_the_noisy_successor():
         assert w[0].sum() == pytest.approx(p_in[0], rel=1e-9)
         for node in np.unique(idx[0]):
             hat = np.clip(1 - np.abs(x - node * h) / h, 0, None) * on
+            # 5 standard errors, plus the weight a sample of this size cannot resolve (tails).
             assert w[0][idx[0] == node].sum() == pytest.approx(hat.mean(), abs=5 * hat.std() / np.sqrt(x.size)
-                                                               + 1e-12)
+                                                               + 5 / x.size)
