@@ -1,0 +1,139 @@
+"""Learning benchmark: success of the NFQ learners against episodes, beside the greedy and DP controllers.
+
+The lab's one-particle task (start (10, 10) mm, target (40, 10) mm, tolerance 1.5 mm, training episodes of 110
+plays from starts in the box between start and target): for every plate and seed, train, then roll the greedy
+policy out from the start (--rollouts, at most 300 plays) and report success rate and median plays, beside the
+greedy and DP controllers (which know the model) on the same plate, and the training time.
+
+    .venv/bin/python benchmarks/learn.py                       # nfq, 20 episodes, reference plates 0-4 + real
+    .venv/bin/python benchmarks/learn.py --algo nfq-paper --episodes 200 --seeds 0,1,2
+    .venv/bin/python benchmarks/learn.py --quick               # one reference plate, 2 seeds
+
+Plates are built on the fly (reference plates by seed; the real 2020 plate from ../shared/real_plates when
+present). Runs are spread over --jobs processes (torch single-threaded in each).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "real_plates"
+START, TARGET, TOL = [(10.0, 10.0)], [(40.0, 10.0)], 1.5
+
+
+def _plate_path(name: str, folder: Path) -> Path:
+    path = folder / f"{name}.parquet"
+    if path.exists():
+        return path
+    if name == "real":
+        from chladni_models.matlab import read_mat_maps
+
+        read_mat_maps(SHARED / "maps-2020-5.mat", plate_size_mm=50.0, mode_info=SHARED / "modeInfo.mat").write(path)
+    else:
+        from chladni_models.reference_plate import reference_plate
+
+        reference_plate(int(name.removeprefix("ref"))).write(path)
+    return path
+
+
+def _train_one(job: tuple) -> dict:
+    plate, name, algo, seed, episodes, rollouts, overrides, checkpoints = job
+    import gymnasium
+    import torch
+
+    import chladni_models.envs  # noqa: F401
+    from chladni_models import nfq
+
+    torch.set_num_threads(1)
+    kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
+    env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=110, start_mode="box", **kw)
+    ev = gymnasium.make("chladni/PlateManipulation-v0", max_steps=300, start_mode="fixed", **kw)
+    task = nfq.Task.from_env(env, TARGET, TOL, start_mm=START)
+    cfg = nfq.config_from_dict(algo, overrides)
+    t0 = time.perf_counter()
+    res = nfq.train(env, task, cfg, episodes, seed, max_steps=110, eval_env=ev, eval_every=checkpoints,
+                    eval_rollouts=10, eval_max_steps=300)
+    train_s = time.perf_counter() - t0
+    final = nfq.evaluate(ev, lambda xy: res.learner.act(xy, explore=False), task, rollouts, 300,
+                         seed=10_000 + seed).summary()
+    return {"plate": name, "algo": algo, "seed": seed, "episodes": episodes, "train_s": train_s,
+            "transitions": len(res.learner.data), "final": final,
+            "curve": {k: v["success_rate"] for k, v in res.checkpoints.items()}}
+
+
+def _controllers(plate: Path, rollouts: int) -> dict:
+    from chladni_models.controllers import make_controller, rollout
+    from chladni_models.simulator import Simulator
+
+    out = {}
+    start = np.broadcast_to(np.array(START), (rollouts, 1, 2)).copy()
+    for k, name in enumerate(("greedy", "dp")):
+        ctrl = make_controller(name, plate, TARGET, tolerance_mm=TOL)
+        res = rollout(Simulator(plate, seed=k), ctrl, start, TARGET, TOL, 300, rng=np.random.default_rng(k))
+        ok = res.steps[res.success]
+        out[name] = {"success_rate": float(res.success.mean()),
+                     "median_steps": float(np.median(ok)) if ok.size else float("nan")}
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algo", default="nfq", choices=("nfq", "nfq-paper"))
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--plates", default="ref0,ref1,ref2,ref3,ref4,real")
+    parser.add_argument("--seeds", default="0,1,2,3,4")
+    parser.add_argument("--rollouts", type=int, default=100)
+    parser.add_argument("--checkpoints", type=int, default=5, help="greedy evaluation every N episodes")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="hyper-parameter override")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="ref0 only, seeds 0,1, 30 rollouts")
+    parser.add_argument("--json", metavar="FILE", help="also write every result as JSON")
+    args = parser.parse_args()
+    if args.quick:
+        args.plates, args.seeds, args.rollouts = "ref0", "0,1", 30
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+    plates = [p for p in args.plates.split(",") if p != "real" or SHARED.exists()]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    folder = Path(tempfile.mkdtemp(prefix="chladni-learn-"))
+    paths = {name: _plate_path(name, folder) for name in plates}
+    jobs = [(paths[p], p, args.algo, s, args.episodes, args.rollouts, overrides, args.checkpoints)
+            for p in plates for s in seeds]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        results = list(pool.map(_train_one, jobs))
+        refs = dict(zip(plates, pool.map(_controllers, [paths[p] for p in plates], [args.rollouts] * len(plates)),
+                        strict=True))
+    print(f"{args.algo}, {args.episodes} episodes, overrides {overrides or 'none'}; greedy evaluation over "
+          f"{args.rollouts} rollouts of at most 300 plays (success rate, median plays)")
+    print("| plate | " + " | ".join(f"seed {s}" for s in seeds)
+          + " | min success | median plays / DP | greedy | DP | train s (mean) |")
+    print("|" + " --- |" * (len(seeds) + 6))
+    for p in plates:
+        rows = [r for r in results if r["plate"] == p]
+        cells = [f"{r['final']['success_rate']:.0%}, {r['final']['median_steps']:.0f}" for r in rows]
+        med = np.nanmedian([r["final"]["median_steps"] for r in rows])
+        dp, gr = refs[p]["dp"], refs[p]["greedy"]
+        print(f"| {p} | " + " | ".join(cells) + f" | {min(r['final']['success_rate'] for r in rows):.0%} | "
+              f"{med / dp['median_steps']:.2f} | {gr['success_rate']:.0%}, {gr['median_steps']:.0f} | "
+              f"{dp['success_rate']:.0%}, {dp['median_steps']:.0f} | "
+              f"{np.mean([r['train_s'] for r in rows]):.1f} |")
+    print("\nsuccess against episodes (10 greedy rollouts per checkpoint, mean over seeds):")
+    for p in plates:
+        rows = [r for r in results if r["plate"] == p]
+        eps = sorted({int(k) for r in rows for k in r["curve"]})
+        print(f"  {p}: " + ", ".join(f"{e}: {np.mean([r['curve'][e] for r in rows]):.0%}" for e in eps))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"results": results, "controllers": refs}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

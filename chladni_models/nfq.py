@@ -1,0 +1,976 @@
+"""Model-free control by Neural Fitted Q iteration: the lab's Algorithm 1 and a reliable variant.
+
+Both learners see the task only through a Gymnasium environment (observations = particle positions in mm,
+Discrete actions = notes, the paper's progress reward, ``terminated`` on success or a particle leaving the
+plate, ``truncated`` at the step limit). They never read the plate model: everything they know about the plate
+comes from the transitions they observe. The task itself (targets, tolerance) is given by the user, as it is on
+the real rig; the plate size is read from the observation space's bounds.
+
+Two algorithms, selected by the type of the configuration passed to :func:`train`:
+
+``nfq-paper`` (:class:`PaperConfig`)
+    The published Algorithm 1 (Latifi et al., IEEE Access 2020): one 2P-7-1 network per note (sigmoid hidden
+    units, linear output) on inputs scaled to the plate, epsilon-greedy exploration, and after every episode a
+    Levenberg-Marquardt refit of every note's network on all of its transitions so far, to the targets
+    ``R + gamma * max_b Q_{k-1}(s', b)`` computed with the networks of the previous episode.
+
+``nfq`` (:class:`NFQConfig`, the default)
+    One network with one output per note on the particle positions and the targets (goal-conditioned), data
+    multiplied by hindsight relabelling with the known reward formula, several fitted-Q iterations per episode
+    against a frozen copy of the previous iterate, clipped double-Q targets over a small ensemble, targets
+    normalised to unit scale, terminal (success, off plate) versus time-limit ends handled separately, all
+    trained batched in torch on the CPU.
+
+The choices made where the paper is ambiguous, and the measurements behind the ``nfq`` design, are in
+``docs/learning.md``. Everything is seeded: the same seed gives the same networks and the same numbers.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+
+__all__ = [
+    "ALGORITHMS",
+    "EpisodeRecord",
+    "EvaluationResult",
+    "NFQConfig",
+    "NFQLearner",
+    "PaperConfig",
+    "PaperLearner",
+    "Task",
+    "Transitions",
+    "config_from_dict",
+    "evaluate",
+    "make_learner",
+    "q_targets_paper",
+    "rollout",
+    "train",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Names of the algorithms, as accepted by ``chladni train --algo``.
+ALGORITHMS = ("nfq", "nfq-paper")
+
+
+# ====================================================================== configuration
+@dataclass(frozen=True)
+class PaperConfig:
+    """Hyper-parameters of the paper's Algorithm 1 (``--algo nfq-paper``)."""
+
+    #: Discount factor gamma of the Q-targets (paper: 0.9).
+    gamma: float = 0.9
+    #: The paper's epsilon = 0.8, read as the probability of playing the greedy note (20% random notes).
+    epsilon: float = 0.8
+    #: True: ``epsilon`` is the probability of the greedy note (our reading); False: of a random note.
+    epsilon_is_greedy_probability: bool = True
+    #: Hidden sigmoid units of each note's network (paper: 7).
+    hidden: int = 7
+    #: Maximum Levenberg-Marquardt iterations per refit (MATLAB trainlm default: 1000; the nets converge sooner).
+    lm_iterations: int = 100
+    #: Initial LM damping mu (MATLAB trainlm: 0.001).
+    lm_mu: float = 1e-3
+    #: Factor dividing mu after an accepted step (MATLAB: 0.1 multiplies).
+    lm_mu_decrease: float = 10.0
+    #: Factor multiplying mu after a rejected step (MATLAB: 10).
+    lm_mu_increase: float = 10.0
+    #: A note's refit stops once mu exceeds this (MATLAB: 1e10).
+    lm_mu_max: float = 1e10
+    #: Fraction of each note's transitions held out for validation stopping (MATLAB fitnet default 0.15; 0 = off).
+    validation_fraction: float = 0.15
+    #: Refit stops after this many consecutive validation increases (MATLAB max_fail: 6).
+    max_fail: int = 6
+    #: Refit from the previous episode's weights (True, as MATLAB's ``train(net, ...)``) or re-initialise.
+    warm_start: bool = True
+    #: Ridge penalty on the weights in the LM normal equations (0 = the published, unregularised fit).
+    ridge: float = 0.0
+
+    @property
+    def algo(self) -> str:
+        """The algorithm's name."""
+        return "nfq-paper"
+
+
+@dataclass(frozen=True)
+class NFQConfig:
+    """Hyper-parameters of the reliable variant (``--algo nfq``); see docs/learning.md for the measurements."""
+
+    #: Discount factor of the Q-targets.
+    gamma: float = 0.9
+    #: "rbf": normalised Gaussian radial-basis network (local units, output weights fitted exactly by ridge
+    #: regression; one particle); "mlp": tanh multi-layer ensemble trained by Adam (goal-conditioned, hindsight
+    #: relabelling, any number of particles); "auto": rbf for one particle, mlp otherwise.
+    network: str = "auto"
+    #: Spacing of the RBF centres, mm (a grid over the box spanned by start and target plus ``rbf_margin_mm``).
+    rbf_spacing_mm: float = 2.0
+    #: Width (standard deviation) of the RBF units, mm.
+    rbf_width_mm: float = 1.5
+    #: Margin around the box spanned by start and target covered by RBF centres, mm.
+    rbf_margin_mm: float = 8.0
+    #: Ridge penalty of the RBF output weights (pulls Q of rarely tried notes towards 0: pessimism).
+    rbf_ridge: float = 1.0
+    #: Fitted-Q iterations after each episode with the RBF network (each is one exact solve: cheap).
+    rbf_iterations: int = 30
+    #: Hidden layer widths of the shared network (one output per note).
+    hidden: tuple[int, ...] = (64, 64)
+    #: Independent networks in the ensemble; targets use the minimum over them (clipped double-Q) when >= 2.
+    ensemble: int = 2
+    #: Feed the targets as inputs so one network serves every target (required for hindsight relabelling).
+    goal_conditioned: bool = True
+    #: Also feed each particle's unit vector to its goal and its distance (scaled): the reward's own structure.
+    direction_inputs: bool = True
+    #: Random Fourier features of the positions (sin and cos of each), 0 = none; let the net resolve fine fields.
+    fourier_features: int = 0
+    #: Frequency scale of the Fourier features, cycles per plate width (standard deviation of the random matrix).
+    fourier_scale: float = 3.0
+    #: Extra relabelled copies of each transition with goals taken from later positions of the same episode.
+    hindsight_future: int = 4
+    #: Extra relabelled copies with goals drawn uniformly in the manipulation box.
+    hindsight_random: int = 2
+    #: Margin in mm around the box spanned by starts and targets where random relabelled goals are drawn.
+    goal_margin_mm: float = 5.0
+    #: Fitted-Q iterations after each episode (each recomputes the targets from the previous iterate).
+    iterations: int = 8
+    #: Adam steps per fitted-Q iteration (mini-batches drawn with replacement).
+    steps_per_iteration: int = 60
+    #: Mini-batch size.
+    batch_size: int = 1024
+    #: Adam learning rate.
+    learning_rate: float = 3e-3
+    #: Adam (decoupled) weight decay, a mild regulariser.
+    weight_decay: float = 1e-4
+    #: Use the clipped double-Q target (greedy note from the mean, value from the minimum over the ensemble).
+    double_q: bool = True
+    #: Standardise the Q-targets (learnt in units of their standard deviation) so the loss scale is stable.
+    normalise_targets: bool = True
+    #: Bootstrap through time-limit ends (True, correct) or treat them as terminal like failures (False).
+    bootstrap_truncated: bool = True
+    #: Kernel bandwidth (mm) of the visit counts n_a(s) = sum over stored plays of a of exp(-|s - s_i|^2 / 2h^2).
+    count_bandwidth_mm: float = 1.5
+    #: Exploration bonus while training: notes are ranked by Q / std + bonus / sqrt(1 + n_a(s)) (0 = off).
+    explore_bonus: float = 0.0
+    #: Pessimism of the greedy policy: Q / std - penalty / sqrt(1 + n_a(s)), so rarely tried notes are avoided.
+    greedy_penalty: float = 0.0
+    #: Probability of a random note in the first episode.
+    epsilon_start: float = 1.0
+    #: Probability of a random note from episode ``epsilon_decay_episodes`` on (linear in between).
+    epsilon_end: float = 0.1
+    #: Episodes over which the exploration probability decays linearly.
+    epsilon_decay_episodes: int = 6
+
+    @property
+    def algo(self) -> str:
+        """The algorithm's name."""
+        return "nfq"
+
+
+Config = PaperConfig | NFQConfig
+
+
+def config_from_dict(algo: str, values: dict[str, Any] | None = None) -> Config:
+    """Build the configuration of ``algo`` from a JSON-like dict (unknown keys raise ``ValueError``)."""
+    cls = {"nfq": NFQConfig, "nfq-paper": PaperConfig}.get(algo)
+    if cls is None:
+        raise ValueError(f"unknown algorithm {algo!r}; expected one of {', '.join(ALGORITHMS)}")
+    values = dict(values or {})
+    known = set(cls.__dataclass_fields__)
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {algo} setting(s): {', '.join(unknown)}")
+    if "hidden" in values and isinstance(values["hidden"], list):
+        values["hidden"] = tuple(values["hidden"])
+    return cls(**values)
+
+
+# ====================================================================== task and data
+@dataclass(frozen=True)
+class Task:
+    """What the user asks for: targets and tolerance (known on the real rig too), plus the plate size.
+
+    Parameters
+    ----------
+    target_mm : array (P, 2)
+        Target of each particle, mm.
+    tolerance_mm : float
+        Success when every particle is within this distance of its target.
+    plate_size_mm : (float, float)
+        Plate width and height in mm (inputs are scaled to it).
+    start_mm : array (P, 2), optional
+        The nominal start (used only to place the relabelled goals and the delta_Q probe states).
+    """
+
+    target_mm: np.ndarray
+    tolerance_mm: float
+    plate_size_mm: tuple[float, float]
+    start_mm: np.ndarray | None = None
+
+    @property
+    def n_particles(self) -> int:
+        """Number of particles P."""
+        return int(np.asarray(self.target_mm).reshape(-1, 2).shape[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {"target_mm": np.asarray(self.target_mm, float).reshape(-1, 2).tolist(),
+                "tolerance_mm": float(self.tolerance_mm),
+                "plate_size_mm": [float(v) for v in self.plate_size_mm],
+                "start_mm": None if self.start_mm is None else np.asarray(self.start_mm, float).reshape(-1, 2).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Task:
+        """Inverse of :meth:`to_dict`."""
+        return cls(np.asarray(d["target_mm"], float), float(d["tolerance_mm"]), tuple(d["plate_size_mm"]),
+                   None if d.get("start_mm") is None else np.asarray(d["start_mm"], float))
+
+    @classmethod
+    def from_env(cls, env: Any, target_mm: Any, tolerance_mm: float, start_mm: Any = None) -> Task:
+        """The task with the plate size taken from the bounds of ``env.observation_space``."""
+        space = env.observation_space
+        high = np.asarray(space.high, float).reshape(-1, 2)
+        low = np.asarray(space.low, float).reshape(-1, 2)
+        if not (np.all(np.isfinite(high)) and np.all(np.isfinite(low))):
+            raise ValueError("the observation space has no finite bounds: cannot scale inputs to the plate")
+        size = (float(high[:, 0].max() - low[:, 0].min()), float(high[:, 1].max() - low[:, 1].min()))
+        target = np.asarray(target_mm, float).reshape(-1, 2)
+        return cls(target, float(tolerance_mm), size,
+                   None if start_mm is None else np.asarray(start_mm, float).reshape(-1, 2))
+
+
+class Transitions(NamedTuple):
+    """A batch of transitions, numpy arrays with a leading batch axis of length n.
+
+    ``state_mm`` and ``next_state_mm`` are (n, P, 2) positions in mm, ``goal_mm`` (n, P, 2) the targets the
+    reward refers to, ``action`` (n,) note indices, ``reward`` (n,) in mm, ``terminal`` (n,) True when the episode
+    ended there (success or off plate: no bootstrapping), ``truncated`` (n,) True at the time limit.
+    """
+
+    state_mm: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_state_mm: np.ndarray
+    terminal: np.ndarray
+    truncated: np.ndarray
+    goal_mm: np.ndarray
+
+    @classmethod
+    def empty(cls, n_particles: int) -> Transitions:
+        """A batch of no transitions."""
+        z = np.zeros((0, n_particles, 2))
+        return cls(z, np.zeros(0, np.int64), np.zeros(0), z.copy(), np.zeros(0, bool), np.zeros(0, bool), z.copy())
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return int(self.action.shape[0])
+
+    def concat(self, other: Transitions) -> Transitions:
+        """This batch followed by ``other``."""
+        return Transitions(*(np.concatenate([a, b]) for a, b in zip(self, other, strict=True)))
+
+
+class EpisodeRecord(NamedTuple):
+    """Per-episode learning-log entry: ``episode`` (1-based), ``return_``, ``steps``, ``success``, ``n_transitions``
+    (stored so far, before relabelling), ``delta_q`` (Eq. 10 over the probe states), ``epsilon``."""
+
+    episode: int
+    return_: float
+    steps: int
+    success: bool
+    n_transitions: int
+    delta_q: float
+    epsilon: float
+
+
+class EvaluationResult(NamedTuple):
+    """Greedy rollouts: per-rollout ``success`` (bool), ``steps`` (plays until the end), ``return_60`` (sum of the
+    rewards over the first 60 plays) and ``off_plate`` (bool), arrays (n_rollouts,)."""
+
+    success: np.ndarray
+    steps: np.ndarray
+    return_60: np.ndarray
+    off_plate: np.ndarray
+
+    def summary(self) -> dict[str, Any]:
+        """Success rate, steps to target (median and quartiles over successful rollouts; NaN when none), share
+        of rollouts that lost a particle or timed out, mean and std of the 60-step return (the keys of
+        ``chladni simulate --json``)."""
+        ok = self.steps[self.success]
+        q = np.percentile(ok, [25, 50, 75]) if ok.size else [math.nan] * 3
+        return {"rollouts": int(self.success.size), "success_rate": float(self.success.mean()),
+                "lost_rate": float(self.off_plate.mean()),
+                "timeout_rate": float((~self.success & ~self.off_plate).mean()),
+                "median_steps": float(q[1]), "steps_q25": float(q[0]), "steps_q75": float(q[2]),
+                "mean_steps": float(ok.mean()) if ok.size else math.nan,
+                "return_60": float(self.return_60.mean()), "return_60_std": float(self.return_60.std())}
+
+
+def progress_reward(state_mm: np.ndarray, next_state_mm: np.ndarray, goal_mm: np.ndarray) -> np.ndarray:
+    """The paper's reward (Eq. 7-8) for any goal: signed projection of each displacement on the unit vector
+    towards that particle's goal, summed over particles. Arrays (n, P, 2) -> (n,) in mm."""
+    to_goal = goal_mm - state_mm
+    norm = np.linalg.norm(to_goal, axis=-1, keepdims=True)
+    unit = np.divide(to_goal, norm, out=np.zeros_like(to_goal), where=norm > 0)
+    return ((next_state_mm - state_mm) * unit).sum(axis=(-1, -2))
+
+
+def reached(xy_mm: np.ndarray, goal_mm: np.ndarray, tolerance_mm: float) -> np.ndarray:
+    """True where every particle is within ``tolerance_mm`` of its goal; arrays (..., P, 2) -> (...)."""
+    return np.all(np.linalg.norm(xy_mm - goal_mm, axis=-1) <= tolerance_mm, axis=-1)
+
+
+def _scale(xy_mm: np.ndarray, task: Task) -> np.ndarray:
+    """Positions (n, P, 2) mm -> inputs in [-1, 1] over the plate, flattened to (n, 2P)."""
+    size = np.asarray(task.plate_size_mm, float)
+    return (2.0 * np.asarray(xy_mm, float) / size - 1.0).reshape(len(xy_mm), -1)
+
+
+def _probe_states(task: Task, n: int = 256, margin_mm: float = 5.0, seed: int = 12345) -> np.ndarray:
+    """Fixed states (n, P, 2) in the manipulation area (the box spanned by start and target, plus a margin)."""
+    lo, hi = _manipulation_box(task, margin_mm)
+    rng = np.random.default_rng(seed)
+    return lo + rng.random((n, *lo.shape)) * (hi - lo)
+
+
+def _manipulation_box(task: Task, margin_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    target = np.asarray(task.target_mm, float).reshape(-1, 2)
+    start = target if task.start_mm is None else np.asarray(task.start_mm, float).reshape(-1, 2)
+    size = np.asarray(task.plate_size_mm, float)
+    lo = np.clip(np.minimum(start, target) - margin_mm, 0.0, size)
+    hi = np.clip(np.maximum(start, target) + margin_mm, 0.0, size)
+    return lo, hi
+
+
+# ====================================================================== paper mode: Algorithm 1
+class PaperNetworks:
+    """One 2P-H-1 network per note (sigmoid hidden, linear output), stored batched over the notes (float64).
+
+    Parameters are ``w1`` (A, H, D), ``b1`` (A, H), ``w2`` (A, H), ``b2`` (A,) with A notes, H hidden units and
+    D = 2P scaled inputs.
+    """
+
+    def __init__(self, n_notes: int, n_inputs: int, hidden: int, generator: torch.Generator) -> None:
+        self.shape = (n_notes, hidden, n_inputs)
+        self.params = self._init(generator)
+
+    def _init(self, generator: torch.Generator) -> torch.Tensor:
+        a, h, d = self.shape
+        # Uniform in +-1/sqrt(fan-in), the usual small initialisation (MATLAB's Nguyen-Widrow is similar in scale).
+        w1 = (torch.rand((a, h, d), generator=generator, dtype=torch.float64) * 2 - 1) / math.sqrt(d)
+        b1 = (torch.rand((a, h), generator=generator, dtype=torch.float64) * 2 - 1) / math.sqrt(d)
+        w2 = (torch.rand((a, h), generator=generator, dtype=torch.float64) * 2 - 1) / math.sqrt(h)
+        b2 = torch.zeros((a, 1), dtype=torch.float64)
+        return torch.cat([w1.reshape(a, -1), b1, w2, b2], dim=1)
+
+    @property
+    def n_params(self) -> int:
+        """Parameters per note's network: H*D + H + H + 1."""
+        _, h, d = self.shape
+        return h * d + 2 * h + 1
+
+    def _unpack(self, params: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        a, h, d = self.shape
+        w1 = params[:, : h * d].reshape(a, h, d)
+        b1 = params[:, h * d: h * d + h]
+        w2 = params[:, h * d + h: h * d + 2 * h]
+        b2 = params[:, -1]
+        return w1, b1, w2, b2
+
+    def q_all(self, x: torch.Tensor, params: torch.Tensor | None = None) -> torch.Tensor:
+        """Q of every note at inputs ``x`` (n, D): array (n, A)."""
+        w1, b1, w2, b2 = self._unpack(self.params if params is None else params)
+        hid = torch.sigmoid(torch.einsum("nd,ahd->nah", x, w1) + b1)
+        return torch.einsum("nah,ah->na", hid, w2) + b2
+
+    def forward_own(self, x: torch.Tensor, params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each note's network on its own inputs ``x`` (A, M, D): outputs (A, M) and Jacobian (A, M, n_params)."""
+        w1, b1, w2, b2 = self._unpack(params)
+        hid = torch.sigmoid(torch.einsum("amd,ahd->amh", x, w1) + b1[:, None, :])
+        out = torch.einsum("amh,ah->am", hid, w2) + b2[:, None]
+        g = w2[:, None, :] * hid * (1 - hid)                                  # d out / d (hidden pre-activation)
+        jac = torch.cat([(g[..., :, None] * x[..., None, :]).flatten(2), g, hid,
+                         torch.ones_like(out)[..., None]], dim=2)
+        return out, jac
+
+
+def q_targets_paper(reward: np.ndarray, next_q: np.ndarray, terminal: np.ndarray, gamma: float) -> np.ndarray:
+    """The paper's targets ``R + gamma * max_b Q_{k-1}(s', b)`` (no bootstrapping where ``terminal``).
+
+    Parameters
+    ----------
+    reward : array (n,)
+    next_q : array (n, A)
+        Q of every note at the next states, from the networks of the previous episode.
+    terminal : bool array (n,)
+    gamma : float
+    """
+    return reward + gamma * np.where(terminal, 0.0, next_q.max(axis=1))
+
+
+def levenberg_marquardt(nets: PaperNetworks, x: torch.Tensor, y: torch.Tensor, train_mask: torch.Tensor,
+                        val_mask: torch.Tensor, config: PaperConfig) -> tuple[torch.Tensor, np.ndarray]:
+    """Fit every note's network at once by Levenberg-Marquardt (batched over notes), with validation stopping.
+
+    Parameters
+    ----------
+    nets : PaperNetworks
+        Starting weights (``nets.params``); not modified.
+    x : tensor (A, M, D)
+        Each note's inputs, padded to the largest note's M.
+    y : tensor (A, M)
+        Targets.
+    train_mask, val_mask : bool tensors (A, M)
+        Which rows of each note are training and validation data (padding is in neither).
+    config : PaperConfig
+
+    Returns
+    -------
+    params : tensor (A, n_params)
+        The fitted weights (best on validation when validation is used).
+    iterations : int array (A,)
+        LM iterations used per note.
+    """
+    params = nets.params.clone()
+    n_notes, n_par = params.shape
+    tm = train_mask.to(torch.float64)
+    vm = val_mask.to(torch.float64)
+    has_val = val_mask.any(dim=1)
+    mu = torch.full((n_notes,), config.lm_mu, dtype=torch.float64)
+    active = train_mask.any(dim=1)
+    eye = torch.eye(n_par, dtype=torch.float64)
+    out, jac = nets.forward_own(x, params)
+    err = (y - out) * tm
+    sse = (err ** 2).sum(1)
+    val = (((y - out) ** 2) * vm).sum(1)
+    best_val = val.clone()
+    best = params.clone()
+    fails = torch.zeros(n_notes, dtype=torch.int64)
+    iterations = np.zeros(n_notes, dtype=np.int64)
+    for _ in range(config.lm_iterations):
+        if not bool(active.any()):
+            break
+        jm = jac * tm[..., None]
+        jtj = jm.transpose(1, 2) @ jm
+        jte = (jm * err[..., None]).sum(1)
+        reg = config.ridge * params if config.ridge > 0 else 0.0
+        lhs = jtj + (mu + config.ridge)[:, None, None] * eye
+        step = torch.linalg.solve(lhs, (jte - reg)[..., None])[..., 0]
+        trial = params + step * active[:, None]
+        t_out, t_jac = nets.forward_own(x, trial)
+        t_err = (y - t_out) * tm
+        t_sse = (t_err ** 2).sum(1) + config.ridge * (trial ** 2).sum(1)
+        cur = sse + config.ridge * (params ** 2).sum(1)
+        accept = active & torch.isfinite(t_sse) & (t_sse < cur)
+        a = accept[:, None]
+        params = torch.where(a, trial, params)
+        out = torch.where(a, t_out, out)
+        jac = torch.where(accept[:, None, None], t_jac, jac)
+        err = torch.where(a, t_err, err)
+        sse = torch.where(accept, (t_err ** 2).sum(1), sse)
+        mu = torch.where(accept, mu / config.lm_mu_decrease, mu * config.lm_mu_increase)
+        iterations += active.numpy().astype(np.int64)
+        # Validation stopping (MATLAB's max_fail): count accepted steps that do not improve the held-out error.
+        val = (((y - out) ** 2) * vm).sum(1)
+        improved = accept & (val < best_val)
+        worse = accept & ~improved & has_val
+        best_val = torch.where(improved, val, best_val)
+        best = torch.where((improved | ~has_val)[:, None], params, best)
+        fails = torch.where(improved, torch.zeros_like(fails), fails + worse.to(torch.int64))
+        active = active & (mu < config.lm_mu_max) & (fails < config.max_fail)
+    return best, iterations
+
+
+class PaperLearner:
+    """The paper's Algorithm 1: per-note networks, epsilon-greedy, LM refit of every note after every episode."""
+
+    algo = "nfq-paper"
+
+    def __init__(self, task: Task, n_notes: int, config: PaperConfig, seed: int) -> None:
+        self.task, self.n_notes, self.config = task, n_notes, config
+        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.nets = PaperNetworks(n_notes, 2 * task.n_particles, config.hidden, self.generator)
+        self.data = Transitions.empty(task.n_particles)
+        self.episode = 0
+
+    # -- acting
+    def q_values(self, xy_mm: np.ndarray, goal_mm: np.ndarray | None = None) -> np.ndarray:
+        """Q of every note at positions ``xy_mm`` (n, P, 2): array (n, A). The goal is fixed in this mode."""
+        with torch.no_grad():
+            return self.nets.q_all(torch.as_tensor(_scale(xy_mm, self.task))).numpy()
+
+    def exploration(self) -> float:
+        """Probability of a random note in the current episode."""
+        c = self.config
+        return 1.0 - c.epsilon if c.epsilon_is_greedy_probability else c.epsilon
+
+    def act(self, xy_mm: np.ndarray, explore: bool) -> int:
+        """The note to play at ``xy_mm`` (P, 2): greedy, or epsilon-greedy when ``explore``."""
+        if explore and self.rng.random() < self.exploration():
+            return int(self.rng.integers(self.n_notes))
+        return int(np.argmax(self.q_values(xy_mm[None])[0]))
+
+    # -- learning
+    def add_episode(self, episode: Transitions) -> None:
+        """Store one episode's transitions and refit every note's network (the end of Algorithm 1's loop)."""
+        self.data = self.data.concat(episode)
+        self.episode += 1
+        self.fit()
+
+    def fit(self) -> None:
+        """Refit every note's network on all its transitions to R + gamma max_b Q_{k-1}(s', b)."""
+        c, d = self.config, self.data
+        targets = q_targets_paper(d.reward, self.q_values(d.next_state_mm), d.terminal, c.gamma)
+        x_all = _scale(d.state_mm, self.task)
+        counts = np.bincount(d.action, minlength=self.n_notes)
+        m = max(int(counts.max()), 1)
+        x = np.zeros((self.n_notes, m, x_all.shape[1]))
+        y = np.zeros((self.n_notes, m))
+        train = np.zeros((self.n_notes, m), bool)
+        val = np.zeros((self.n_notes, m), bool)
+        for a in range(self.n_notes):
+            rows = np.flatnonzero(d.action == a)
+            k = rows.size
+            x[a, :k], y[a, :k] = x_all[rows], targets[rows]
+            held = self.rng.random(k) < c.validation_fraction if k >= 10 else np.zeros(k, bool)
+            train[a, :k], val[a, :k] = ~held, held
+        if not c.warm_start:
+            self.nets.params = self.nets._init(self.generator)
+        params, its = levenberg_marquardt(self.nets, torch.as_tensor(x), torch.as_tensor(y),
+                                          torch.as_tensor(train), torch.as_tensor(val), c)
+        self.nets.params = params
+        logger.debug("episode %d: LM refit, median %d iterations", self.episode, int(np.median(its)))
+
+    # -- persistence
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Weights to save."""
+        return {"params": self.nets.params.clone()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore weights saved by :meth:`state_dict`."""
+        self.nets.params = state["params"].to(torch.float64).clone()
+
+
+# ====================================================================== nfq: the reliable variant
+class EnsembleMLP(torch.nn.Module):
+    """E independent MLPs evaluated batched: inputs (n, D) -> Q (E, n, A). Tanh hidden layers, linear output."""
+
+    def __init__(self, n_inputs: int, hidden: tuple[int, ...], n_outputs: int, ensemble: int) -> None:
+        super().__init__()
+        sizes = [n_inputs, *hidden, n_outputs]
+        self.weights = torch.nn.ParameterList()
+        self.biases = torch.nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            bound = 1.0 / math.sqrt(fan_in)
+            self.weights.append(torch.nn.Parameter(torch.empty(ensemble, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(torch.nn.Parameter(torch.empty(ensemble, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Inputs (n, D) shared by every member, or (E, n, D) one batch per member -> (E, n, A)."""
+        h = x.expand(len(self.weights[0]), *x.shape) if x.dim() == 2 else x
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = torch.tanh(h)
+        return h
+
+
+class RBFNetwork:
+    """Normalised Gaussian RBF network with one linear output per note; the output weights are fitted exactly.
+
+    Hidden unit j responds ``exp(-|s - c_j|^2 / 2 w^2)``, normalised to sum 1 over the units (so Q far from the
+    centres is that of the nearest ones); note a's output is ``phi(s) . W[a]``, fitted by ridge regression on
+    that note's transitions. Local units keep one note's errors from leaking across the plate, and the exact
+    solve makes the fit deterministic and cheap (the normal equations are factorised once per episode).
+    """
+
+    def __init__(self, task: Task, n_notes: int, config: NFQConfig) -> None:
+        if task.n_particles != 1:
+            raise ValueError("the rbf network moves one particle; use network='mlp' for several")
+        lo, hi = _manipulation_box(task, config.rbf_margin_mm)
+        axes = [np.arange(lo[0, k], hi[0, k] + 1e-9, config.rbf_spacing_mm) for k in range(2)]
+        gx, gy = np.meshgrid(*axes)
+        self.centres = np.stack([gx.ravel(), gy.ravel()], axis=1)          # (F, 2) mm
+        self.width = config.rbf_width_mm
+        self.ridge = config.rbf_ridge
+        self.n_notes = n_notes
+        self.weights = torch.zeros((n_notes, len(self.centres)), dtype=torch.float64)
+        self._factors: list[tuple[np.ndarray, torch.Tensor | None]] = []
+
+    def features(self, xy_mm: np.ndarray) -> torch.Tensor:
+        """Normalised unit responses, (n, 1, 2) mm -> (n, F)."""
+        sq = ((np.asarray(xy_mm, float).reshape(-1, 1, 2) - self.centres[None]) ** 2).sum(-1)
+        logits = -0.5 * sq / self.width ** 2
+        logits -= logits.max(axis=1, keepdims=True)
+        phi = np.exp(logits)
+        return torch.as_tensor(phi / phi.sum(axis=1, keepdims=True))
+
+    def q(self, xy_mm: np.ndarray) -> torch.Tensor:
+        """Q of every note, (n, 1, 2) -> (n, A)."""
+        return self.features(xy_mm) @ self.weights.T
+
+    def prepare(self, xy_mm: np.ndarray, action: np.ndarray) -> None:
+        """Factorise each note's normal equations for the states ``xy_mm`` (n, 1, 2) and notes ``action``."""
+        phi = self.features(xy_mm)
+        eye = torch.eye(phi.shape[1], dtype=torch.float64)
+        self._phi = phi
+        self._factors = []
+        for a in range(self.n_notes):
+            rows = np.flatnonzero(action == a)
+            if rows.size == 0:
+                self._factors.append((rows, None))
+                continue
+            pa = phi[rows]
+            self._factors.append((rows, torch.linalg.cholesky(pa.T @ pa + self.ridge * eye)))
+
+    def fit(self, targets: np.ndarray) -> None:
+        """Ridge fit of every note's output weights to ``targets`` (n,) on the prepared states."""
+        y = torch.as_tensor(targets, dtype=torch.float64)
+        for a, (rows, chol) in enumerate(self._factors):
+            if chol is None:
+                continue
+            rhs = self._phi[rows].T @ y[rows]
+            self.weights[a] = torch.cholesky_solve(rhs[:, None], chol)[:, 0]
+
+
+class NFQLearner:
+    """Goal-conditioned, hindsight-relabelled, ensemble fitted-Q iteration with one output per note."""
+
+    algo = "nfq"
+
+    def __init__(self, task: Task, n_notes: int, config: NFQConfig, seed: int) -> None:
+        self.task, self.n_notes, self.config = task, n_notes, config
+        self.rng = np.random.default_rng(seed)
+        torch.manual_seed(seed)
+        p = task.n_particles
+        n_in = 2 * p * (2 if config.goal_conditioned else 1) + 2 * config.fourier_features
+        if config.goal_conditioned and config.direction_inputs:
+            n_in += 3 * p
+        self.fourier = torch.randn((2 * p, config.fourier_features), dtype=torch.float64) * config.fourier_scale
+        kind = config.network if config.network != "auto" else ("rbf" if p == 1 else "mlp")
+        if kind not in ("rbf", "mlp"):
+            raise ValueError(f"network must be 'rbf', 'mlp' or 'auto', got {config.network!r}")
+        self.rbf = RBFNetwork(task, n_notes, config) if kind == "rbf" else None
+        self.net = EnsembleMLP(n_in, tuple(config.hidden), n_notes, max(config.ensemble, 1)).double()
+        self.optimizer = torch.optim.AdamW(self.net.parameters(), lr=config.learning_rate,
+                                           weight_decay=config.weight_decay)
+        self.scale = (0.0, 1.0)  # (mean, std) of the Q-targets: Q = mean + std * network output
+        self.data = Transitions.empty(task.n_particles)     # as observed
+        self.replay = Transitions.empty(task.n_particles)   # observed + relabelled
+        self.episode = 0
+        self.generator = torch.Generator().manual_seed(seed)
+
+    # -- acting
+    def _inputs(self, xy_mm: np.ndarray, goal_mm: np.ndarray) -> torch.Tensor:
+        c = self.config
+        pos = _scale(xy_mm, self.task)
+        parts = [pos]
+        if c.fourier_features:
+            phase = np.pi * pos @ self.fourier.numpy()   # inputs span 2 per plate width: pi = one cycle per width
+            parts += [np.sin(phase), np.cos(phase)]
+        if c.goal_conditioned:
+            parts.append(_scale(goal_mm, self.task))
+            if c.direction_inputs:
+                to_goal = np.asarray(goal_mm, float) - np.asarray(xy_mm, float)
+                dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
+                unit = np.divide(to_goal, dist, out=np.zeros_like(to_goal), where=dist > 0)
+                size = float(max(self.task.plate_size_mm))
+                parts += [unit.reshape(len(pos), -1), (dist / size).reshape(len(pos), -1)]
+        return torch.as_tensor(np.concatenate(parts, axis=1))
+
+    def _q_ensemble(self, xy_mm: np.ndarray, goal_mm: np.ndarray, net: Any = None) -> torch.Tensor:
+        if self.rbf is not None:
+            return (net or self.rbf).q(xy_mm)[None]
+        with torch.no_grad():
+            out = (net or self.net)(self._inputs(xy_mm, goal_mm))
+        return self.scale[0] + self.scale[1] * out
+
+    def q_values(self, xy_mm: np.ndarray, goal_mm: np.ndarray | None = None) -> np.ndarray:
+        """Q of every note (ensemble mean) at positions (n, P, 2) for goals (n, P, 2) or the task's target."""
+        xy_mm = np.asarray(xy_mm, float)
+        if goal_mm is None:
+            goal_mm = np.broadcast_to(np.asarray(self.task.target_mm, float).reshape(-1, 2), xy_mm.shape)
+        return self._q_ensemble(xy_mm, np.asarray(goal_mm, float)).mean(0).numpy()
+
+    def exploration(self) -> float:
+        """Probability of a random note in the current episode (linear decay)."""
+        c = self.config
+        if c.epsilon_decay_episodes <= 0:
+            return c.epsilon_end
+        frac = min(self.episode / c.epsilon_decay_episodes, 1.0)
+        return c.epsilon_start + frac * (c.epsilon_end - c.epsilon_start)
+
+    def visit_counts(self, xy_mm: np.ndarray) -> np.ndarray:
+        """Kernel-weighted number of plays of each note stored near ``xy_mm`` (P, 2): array (A,)."""
+        d = self.data
+        if len(d) == 0:
+            return np.zeros(self.n_notes)
+        sq = ((d.state_mm - np.asarray(xy_mm, float)[None]) ** 2).sum(axis=(1, 2))
+        w = np.exp(-0.5 * sq / self.config.count_bandwidth_mm ** 2)
+        return np.bincount(d.action, weights=w, minlength=self.n_notes)
+
+    def act(self, xy_mm: np.ndarray, explore: bool) -> int:
+        """The note to play at ``xy_mm`` (P, 2): greedy (pessimistic about rarely tried notes), or while
+        training epsilon-greedy on Q plus a count-based exploration bonus."""
+        c = self.config
+        if explore and self.rng.random() < self.exploration():
+            return int(self.rng.integers(self.n_notes))
+        score = self.q_values(xy_mm[None])[0] / self.scale[1]
+        weight = c.explore_bonus if explore else -c.greedy_penalty
+        if weight and self.episode > 0:
+            score = score + weight / np.sqrt(1.0 + self.visit_counts(xy_mm))
+        return int(np.argmax(score))
+
+    # -- hindsight relabelling
+    def relabel(self, episode: Transitions) -> Transitions:
+        """The episode with extra copies for other goals; rewards and success recomputed with the known formula.
+
+        A relabelled copy is terminal when the original ended off the plate (true whatever the goal) or when its
+        next state is within tolerance of the new goal; it is not truncated unless the original was.
+        """
+        c = self.config
+        n = len(episode)
+        if not c.goal_conditioned or self.rbf is not None or n == 0:
+            return episode
+        success = reached(episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
+        off_plate = episode.terminal & ~success
+        goals = []
+        for _ in range(c.hindsight_future):
+            later = self.rng.integers(np.arange(n), n)                      # a later step of the same episode
+            goals.append(episode.next_state_mm[later])
+        lo, hi = _manipulation_box(self.task, c.goal_margin_mm)
+        for _ in range(c.hindsight_random):
+            goals.append(lo + self.rng.random((n, *lo.shape)) * (hi - lo))
+        out = episode
+        for goal in goals:
+            hit = reached(episode.next_state_mm, goal, self.task.tolerance_mm)
+            out = out.concat(Transitions(episode.state_mm, episode.action,
+                                         progress_reward(episode.state_mm, episode.next_state_mm, goal),
+                                         episode.next_state_mm, off_plate | hit, episode.truncated & ~hit, goal))
+        return out
+
+    # -- learning
+    def add_episode(self, episode: Transitions) -> None:
+        """Store one episode (and its relabelled copies), then run the fitted-Q iterations."""
+        self.data = self.data.concat(episode)
+        self.replay = self.replay.concat(self.relabel(episode))
+        self.episode += 1
+        self.fit()
+
+    def targets(self, frozen: torch.nn.Module) -> np.ndarray:
+        """Fitted-Q targets for the whole replay from the frozen previous iterate (clipped double-Q)."""
+        c, d = self.config, self.replay
+        q_next = self._q_ensemble(d.next_state_mm, d.goal_mm, frozen)          # (E, n, A)
+        if c.double_q and q_next.shape[0] > 1:
+            best = q_next.mean(0).argmax(1)
+            value = q_next[:, torch.arange(len(best)), best].min(0).values
+        else:
+            value = q_next.mean(0).max(1).values
+        end = d.terminal if c.bootstrap_truncated else (d.terminal | d.truncated)
+        return d.reward + c.gamma * np.where(end, 0.0, value.numpy())
+
+    def fit(self) -> None:
+        """Fitted-Q iterations on the replay, each regressing on targets from a frozen copy of the network."""
+        c, d = self.config, self.replay
+        if self.rbf is not None:
+            self.rbf.prepare(d.state_mm, d.action)
+            for _ in range(c.rbf_iterations):
+                self.rbf.fit(self.targets(copy.deepcopy(self.rbf)))
+            return
+        x = self._inputs(d.state_mm, d.goal_mm)
+        action = torch.as_tensor(d.action)
+        n = len(d)
+        e = len(self.net.weights[0])
+        for _ in range(c.iterations):
+            frozen = copy.deepcopy(self.net)
+            y = self.targets(frozen)
+            if c.normalise_targets:
+                # Refit the scale on the new targets and map the network onto it, so Q is unchanged by the rescaling.
+                new = (float(y.mean()), float(y.std()) + 1e-8)
+                self._rescale_output(new)
+            yt = torch.as_tensor((y - self.scale[0]) / self.scale[1])
+            for _ in range(c.steps_per_iteration):
+                idx = torch.randint(n, (e, min(c.batch_size, n)), generator=self.generator)
+                xb = x[idx]                                                     # (E, B, D)
+                out = self.net(xb)                                              # (E, B, A)
+                pred = out.gather(2, action[idx][..., None])[..., 0]
+                loss = ((pred - yt[idx]) ** 2).mean()
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+
+    def _rescale_output(self, new: tuple[float, float]) -> None:
+        old_mean, old_std = self.scale
+        new_mean, new_std = new
+        with torch.no_grad():
+            w, b = self.net.weights[-1], self.net.biases[-1]
+            w.mul_(old_std / new_std)
+            b.mul_(old_std / new_std).add_((old_mean - new_mean) / new_std)
+        self.scale = new
+
+    # -- persistence
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Weights and target scale to save."""
+        if self.rbf is not None:
+            return {"rbf_weights": self.rbf.weights.clone()}
+        state = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        state["q_scale"] = torch.tensor(self.scale, dtype=torch.float64)
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore weights saved by :meth:`state_dict`."""
+        state = dict(state)
+        if self.rbf is not None:
+            self.rbf.weights = state["rbf_weights"].to(torch.float64).clone()
+            return
+        scale = state.pop("q_scale")
+        self.net.load_state_dict(state)
+        self.scale = (float(scale[0]), float(scale[1]))
+
+
+Learner = PaperLearner | NFQLearner
+
+
+def make_learner(task: Task, n_notes: int, config: Config, seed: int) -> Learner:
+    """The learner for ``config``'s algorithm."""
+    if isinstance(config, PaperConfig):
+        return PaperLearner(task, n_notes, config, seed)
+    if isinstance(config, NFQConfig):
+        return NFQLearner(task, n_notes, config, seed)
+    raise TypeError(f"not a learner configuration: {config!r}")
+
+
+# ====================================================================== interaction with the environment
+def _as_xy(obs: Any, n_particles: int) -> np.ndarray:
+    return np.asarray(obs, dtype=float).reshape(n_particles, 2)
+
+
+def rollout(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_steps: int,
+            seed: int | None = None) -> tuple[Transitions, bool]:
+    """Play one episode of at most ``max_steps`` notes chosen by ``policy(xy_mm)``.
+
+    Returns the transitions (goal = the task's target) and whether the episode ended in success (every particle
+    within tolerance). The environment's own truncation is respected; ``max_steps`` adds a limit of ours.
+    """
+    obs, _ = env.reset(seed=seed)
+    p = task.n_particles
+    goal = np.asarray(task.target_mm, float).reshape(p, 2)
+    xy = _as_xy(obs, p)
+    rows: list[tuple] = []
+    success = False
+    for t in range(max_steps):
+        action = int(policy(xy))
+        obs, reward, terminated, truncated, _info = env.step(action)
+        nxt = _as_xy(obs, p)
+        if not np.all(np.isfinite(nxt)):       # a particle that left the plate may be reported as NaN
+            nxt = np.where(np.isfinite(nxt), nxt, xy)
+        success = bool(terminated) and bool(reached(nxt, goal, task.tolerance_mm))
+        truncated = bool(truncated) or (t + 1 == max_steps and not terminated)
+        rows.append((xy, action, float(reward), nxt, bool(terminated), truncated))
+        xy = nxt
+        if terminated or truncated:
+            break
+    n = len(rows)
+    batch = Transitions(np.array([r[0] for r in rows]).reshape(n, p, 2), np.array([r[1] for r in rows], np.int64),
+                        np.array([r[2] for r in rows], float), np.array([r[3] for r in rows]).reshape(n, p, 2),
+                        np.array([r[4] for r in rows], bool), np.array([r[5] for r in rows], bool),
+                        np.broadcast_to(goal, (n, p, 2)).copy())
+    return batch, success
+
+
+def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_steps: int,
+             seed: int) -> EvaluationResult:
+    """``rollouts`` episodes of ``policy`` from reset seeds ``seed, seed+1, ...``; per-rollout results."""
+    success = np.zeros(rollouts, bool)
+    steps = np.zeros(rollouts, np.int64)
+    ret60 = np.zeros(rollouts)
+    off = np.zeros(rollouts, bool)
+    for i in range(rollouts):
+        batch, ok = rollout(env, policy, task, max_steps, seed=seed + i)
+        success[i], steps[i] = ok, len(batch)
+        ret60[i] = batch.reward[:60].sum()
+        off[i] = bool(batch.terminal[-1]) and not ok if len(batch) else False
+    return EvaluationResult(success, steps, ret60, off)
+
+
+@dataclass
+class TrainingResult:
+    """What :func:`train` returns: the learner (its greedy policy is ``learner.act(xy, explore=False)``), the
+    per-episode log and the greedy-evaluation checkpoints (episode -> summary dict)."""
+
+    learner: Learner
+    log: list[EpisodeRecord] = field(default_factory=list)
+    checkpoints: dict[int, dict[str, Any]] = field(default_factory=dict)
+    q_snapshots: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
+
+
+def train(env: Any, task: Task, config: Config, episodes: int, seed: int, max_steps: int = 110,
+          eval_env: Any = None, eval_every: int = 5, eval_rollouts: int = 10, eval_max_steps: int = 300,
+          snapshot_episodes: tuple[int, ...] = (), progress: bool = False) -> TrainingResult:
+    """Learn a policy from ``episodes`` episodes of interaction with ``env``.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        The training environment (e.g. ``start_mode="box"``). Only ``reset``, ``step`` and the spaces are used.
+    task : Task
+        Targets, tolerance and plate size (see :meth:`Task.from_env`).
+    config : PaperConfig or NFQConfig
+        The algorithm and its hyper-parameters.
+    episodes : int
+    seed : int
+        Seeds the learner (torch and numpy) and the environment (first ``reset``).
+    max_steps : int
+        Step limit per training episode (the environment's own limit applies too).
+    eval_env : gymnasium.Env, optional
+        Environment of the greedy-evaluation rollouts (e.g. the fixed start); none when omitted.
+    eval_every, eval_rollouts, eval_max_steps : int
+        Evaluate the greedy policy every ``eval_every`` episodes (and after the last one).
+    snapshot_episodes : tuple of int
+        Episodes after which a copy of the weights is kept (for the report's Q maps).
+    progress : bool
+        Show a tqdm progress bar on stderr.
+    """
+    from tqdm import tqdm
+
+    n_notes = int(env.action_space.n)
+    learner = make_learner(task, n_notes, config, seed)
+    result = TrainingResult(learner)
+    probes = _probe_states(task)
+    q_before = learner.q_values(probes)
+    env_seed = int(np.random.default_rng(seed).integers(2**31))
+    bar = tqdm(range(1, episodes + 1), desc=f"train {config.algo}", disable=None if progress else True,
+               unit="episode")
+    for episode in bar:
+        eps = learner.exploration()
+        batch, success = rollout(env, lambda xy: learner.act(xy, explore=True), task, max_steps,
+                                 seed=env_seed if episode == 1 else None)
+        learner.add_episode(batch)
+        q_after = learner.q_values(probes)
+        delta_q = float(np.sqrt(np.mean((q_after - q_before) ** 2)))
+        q_before = q_after
+        result.log.append(EpisodeRecord(episode, float(batch.reward.sum()), len(batch), success,
+                                        len(learner.data), delta_q, eps))
+        if episode in snapshot_episodes:
+            result.q_snapshots[episode] = learner.state_dict()
+        if eval_env is not None and (episode % eval_every == 0 or episode == episodes):
+            ev = evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, eval_rollouts,
+                          eval_max_steps, seed=seed * 1000 + 7)
+            result.checkpoints[episode] = ev.summary()
+            bar.set_postfix(success=f"{result.checkpoints[episode]['success_rate']:.2f}")
+    return result
+
+
+def config_to_dict(config: Config) -> dict[str, Any]:
+    """JSON-ready form of a configuration (``hidden`` as a list)."""
+    d = asdict(config)
+    if "hidden" in d and isinstance(d["hidden"], tuple):
+        d["hidden"] = list(d["hidden"])
+    return d

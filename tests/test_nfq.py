@@ -1,0 +1,234 @@
+"""The NFQ learners (chladni_models.nfq): paper-mode networks, targets and LM, env-only access, learning, seeds."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+from chladni_models import nfq
+
+torch.set_num_threads(1)  # tiny networks: threads only add overhead on the shared 2-core machine
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------- a plate-free toy task and an access guard
+class DriftEnv(gymnasium.Env):
+    """Toy task without any plate model: note 0 moves right, 1 left, 2 down, 3 up (1 mm +- 0.1), notes 4-7 jitter.
+
+    Rewards, ends and spaces follow chladni/PlateManipulation-v0 (progress reward, success / off-plate ends).
+    """
+
+    MOVES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [0, 0], [0, 0], [0, 0], [0, 0]], float)
+
+    def __init__(self, start=(10.0, 25.0), target=(30.0, 25.0), tolerance_mm=1.5, max_steps=60, box=True):
+        self.start, self.target = np.array([start], float), np.array([target], float)
+        self.tolerance_mm, self.max_steps, self.box = tolerance_mm, max_steps, box
+        self.observation_space = gymnasium.spaces.Box(0.0, 50.0, shape=(1, 2), dtype=np.float32)
+        self.action_space = gymnasium.spaces.Discrete(len(self.MOVES))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        lo, hi = np.minimum(self.start, self.target), np.maximum(self.start, self.target)
+        self.xy = self.np_random.uniform(lo, hi) if self.box else self.start.copy()
+        self.t = 0
+        return self.xy.astype(np.float32), {}
+
+    def step(self, action):
+        new = self.xy + self.MOVES[int(action)] + 0.1 * self.np_random.standard_normal((1, 2))
+        u = (self.target - self.xy) / np.linalg.norm(self.target - self.xy)
+        reward = float(((new - self.xy) * u).sum())
+        self.xy, self.t = new, self.t + 1
+        off = bool(np.any((new < 0) | (new > 50)))
+        success = bool(np.linalg.norm(new - self.target) <= self.tolerance_mm) and not off
+        terminated = success or off
+        return (np.clip(new, 0, 50).astype(np.float32), reward, terminated,
+                not terminated and self.t >= self.max_steps, {"success": success, "failure": off})
+
+
+class OnlyGymAPI:
+    """Exposes reset, step and the two spaces of an environment and nothing else (any other attribute raises)."""
+
+    def __init__(self, env):
+        object.__setattr__(self, "_env", env)
+        object.__setattr__(self, "accessed", [])
+
+    def __getattribute__(self, name):
+        if name in ("reset", "step", "observation_space", "action_space"):
+            object.__getattribute__(self, "accessed").append(name)
+            return getattr(object.__getattribute__(self, "_env"), name)
+        if name in ("accessed", "__class__"):
+            return object.__getattribute__(self, name)
+        raise AssertionError(f"the learner reached past the environment API: .{name}")
+
+
+FAST_NFQ = {"iterations": 3, "steps_per_iteration": 40, "batch_size": 256, "hidden": [32, 32],
+            "epsilon_decay_episodes": 3}
+
+
+def _train_toy(config, episodes=6, seed=0, env=None):
+    env = env if env is not None else DriftEnv()
+    task = nfq.Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    return nfq.train(env, task, config, episodes, seed, max_steps=60), task
+
+
+def _random_return_60(env, task, rollouts, seed):
+    rng = np.random.default_rng(seed)
+    return nfq.evaluate(env, lambda xy: int(rng.integers(env.action_space.n)), task, rollouts, 60, seed)
+
+
+# ---------------------------------------------------------------- paper mode
+def test_paper_networks_are_2_7_1_per_note_and_jacobian_is_exact():
+    gen = torch.Generator().manual_seed(0)
+    nets = nfq.PaperNetworks(52, 2, 7, gen)
+    assert nets.params.shape == (52, 7 * 2 + 7 + 7 + 1)
+    x = torch.rand((5, 2), dtype=torch.float64, generator=gen) * 2 - 1
+    q = nets.q_all(x)
+    assert q.shape == (5, 52)
+    # One network per note: changing note 3's weights changes only column 3.
+    params = nets.params.clone()
+    params[3] += 0.5
+    changed = (nets.q_all(x, params) - q).abs().amax(0) > 0
+    assert changed.tolist() == [i == 3 for i in range(52)]
+    # Sigmoid hidden layer, linear output: Q is affine in the output weights.
+    w1, b1, w2, b2 = nets._unpack(nets.params)
+    hidden = torch.sigmoid(x @ w1[0].T + b1[0])
+    assert torch.allclose(q[:, 0], hidden @ w2[0] + b2[0])
+    # The analytic Jacobian that LM uses equals autograd's.
+    xa = x.expand(52, 5, 2).contiguous()
+    _, jac = nets.forward_own(xa, nets.params)
+    p = nets.params.clone().requires_grad_(True)
+    auto = torch.autograd.functional.jacobian(lambda par: nets.forward_own(xa, par)[0][7], p)[:, 7, :]
+    assert torch.allclose(jac[7], auto, atol=1e-12)
+
+
+def test_paper_targets_formula():
+    reward = np.array([0.5, -0.2, 1.0])
+    next_q = np.array([[1.0, 3.0, 2.0], [-1.0, -2.0, -0.5], [7.0, 8.0, 9.0]])
+    terminal = np.array([False, False, True])
+    got = nfq.q_targets_paper(reward, next_q, terminal, 0.9)
+    assert np.allclose(got, [0.5 + 0.9 * 3.0, -0.2 + 0.9 * -0.5, 1.0])
+
+
+def test_paper_refit_uses_previous_networks_for_targets():
+    task = nfq.Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0))
+    learner = nfq.PaperLearner(task, 4, nfq.PaperConfig(validation_fraction=0.0), seed=1)
+    rng = np.random.default_rng(0)
+    n = 200
+    s = rng.uniform(5, 45, (n, 1, 2))
+    s2 = s + rng.normal(0, 0.5, (n, 1, 2))
+    batch = nfq.Transitions(s, rng.integers(0, 4, n), rng.normal(0, 1, n), s2, np.zeros(n, bool),
+                            np.zeros(n, bool), np.broadcast_to(task.target_mm, (n, 1, 2)).copy())
+    learner.data = batch
+    expected = nfq.q_targets_paper(batch.reward, learner.q_values(s2), batch.terminal, 0.9)
+    learner.fit()
+    fitted = learner.q_values(s)[np.arange(n), batch.action]
+    # The nets regress on the targets from the previous networks: the fit explains most of their variance.
+    resid = expected - fitted
+    assert resid.var() < 0.5 * expected.var()
+
+
+def test_levenberg_marquardt_fits_a_smooth_function_per_note():
+    gen = torch.Generator().manual_seed(3)
+    nets = nfq.PaperNetworks(3, 2, 7, gen)
+    x = torch.rand((3, 150, 2), dtype=torch.float64, generator=gen) * 2 - 1
+    y = torch.stack([torch.sin(2 * x[0, :, 0]), x[1, :, 0] * x[1, :, 1], torch.tanh(3 * x[2, :, 1])])
+    mask = torch.ones((3, 150), dtype=torch.bool)
+    cfg = nfq.PaperConfig(lm_iterations=200)
+    params, its = nfq.levenberg_marquardt(nets, x, y, mask, torch.zeros_like(mask), cfg)
+    out, _ = nets.forward_own(x, params)
+    rmse = ((out - y) ** 2).mean(1).sqrt()
+    assert torch.all(rmse < 0.02), rmse
+    assert np.all(its > 0)
+
+
+# ---------------------------------------------------------------- the learner sees only the environment
+def test_learner_module_does_not_import_the_plate_model_or_simulator():
+    tree = ast.parse((REPO / "chladni_models" / "nfq.py").read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            imported.add(("." * node.level) + (node.module or ""))
+    forbidden = {m for m in imported if any(k in m for k in ("plate_model", "simulator", "controllers",
+                                                              "reference_plate", "envs", "PlateModel"))}
+    assert not forbidden
+
+
+@pytest.mark.parametrize("algo", ["nfq", "nfq-paper"])
+def test_training_goes_through_the_environment_api_only(algo, reference0):
+    import chladni_models.envs  # noqa: F401
+
+    inner = gymnasium.make("chladni/PlateManipulation-v0", model=reference0, start=[(10, 10)], target=[(20, 10)],
+                           tolerance_mm=1.5, max_steps=30, start_mode="box")
+    env = OnlyGymAPI(inner)
+    task = nfq.Task.from_env(env, [(20, 10)], 1.5, start_mm=[(10, 10)])
+    cfg = nfq.config_from_dict(algo, FAST_NFQ if algo == "nfq" else {"lm_iterations": 5})
+    result = nfq.train(env, task, cfg, 2, seed=0, max_steps=30, eval_env=OnlyGymAPI(inner), eval_every=2,
+                       eval_rollouts=2, eval_max_steps=30)
+    assert set(env.accessed) >= {"reset", "step"}
+    assert len(result.learner.data) > 0 and 2 in result.checkpoints
+
+
+# ---------------------------------------------------------------- learning
+@pytest.mark.parametrize(("algo", "overrides"), [("nfq", FAST_NFQ), ("nfq-paper", {"lm_iterations": 30})])
+def test_learner_beats_random_controller_on_toy_task(algo, overrides):
+    result, task = _train_toy(nfq.config_from_dict(algo, overrides), episodes=8 if algo == "nfq" else 12)
+    env = DriftEnv(box=False)
+    learnt = nfq.evaluate(env, lambda xy: result.learner.act(xy, explore=False), task, 10, 60, seed=100)
+    rand = _random_return_60(env, task, 10, seed=100)
+    assert learnt.return_60.mean() > rand.return_60.mean() + 5.0
+    if algo == "nfq":
+        assert learnt.success.mean() >= 0.8 > rand.success.mean()
+
+
+def test_nfq_beats_random_controller_on_a_reference_plate(reference0):
+    import chladni_models.envs  # noqa: F401
+
+    kw = {"model": reference0, "start": [(10, 10)], "target": [(25, 10)], "tolerance_mm": 1.5}
+    env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=60, start_mode="box", **kw)
+    task = nfq.Task.from_env(env, [(25, 10)], 1.5, start_mm=[(10, 10)])
+    result = nfq.train(env, task, nfq.config_from_dict("nfq", {"gamma": 0.0}), 8, seed=0, max_steps=60)
+    ev_env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=60, start_mode="fixed", **kw)
+    learnt = nfq.evaluate(ev_env, lambda xy: result.learner.act(xy, explore=False), task, 8, 60, seed=5)
+    rand = _random_return_60(ev_env, task, 8, seed=5)
+    assert learnt.return_60.mean() > rand.return_60.mean() + 2.0
+
+
+# ---------------------------------------------------------------- seeds
+def test_same_seed_same_numbers_different_seed_different():
+    cfg = nfq.config_from_dict("nfq", FAST_NFQ)
+    a, task = _train_toy(cfg, episodes=3, seed=4)
+    b, _ = _train_toy(cfg, episodes=3, seed=4)
+    c, _ = _train_toy(cfg, episodes=3, seed=5)
+    probe = np.random.default_rng(0).uniform(5, 45, (20, 1, 2))
+    assert np.array_equal(a.learner.q_values(probe), b.learner.q_values(probe))
+    assert not np.array_equal(a.learner.q_values(probe), c.learner.q_values(probe))
+    env = DriftEnv(box=False)
+    ev = [nfq.evaluate(env, lambda xy, r=r: r.learner.act(xy, explore=False), task, 4, 60, seed=9).summary()
+          for r in (a, b)]
+    assert ev[0] == ev[1]
+    assert [r.return_ for r in a.log] == [r.return_ for r in b.log]
+
+
+def test_hindsight_relabelling_recomputes_rewards_and_success():
+    task = nfq.Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    learner = nfq.NFQLearner(task, 8, nfq.NFQConfig(network="mlp", hindsight_future=2, hindsight_random=1), seed=0)
+    s = np.array([[[10.0, 25.0]], [[11.0, 25.0]], [[12.0, 25.0]]])
+    s2 = s + np.array([1.0, 0.0])
+    ep = nfq.Transitions(s, np.zeros(3, np.int64), np.ones(3), s2, np.zeros(3, bool), np.array([0, 0, 1], bool),
+                         np.broadcast_to(task.target_mm, (3, 1, 2)).copy())
+    out = learner.relabel(ep)
+    assert len(out) == 3 * 4
+    assert np.allclose(out.reward, nfq.progress_reward(out.state_mm, out.next_state_mm, out.goal_mm))
+    hit = nfq.reached(out.next_state_mm, out.goal_mm, 1.5)
+    assert np.array_equal(out.terminal[3:], hit[3:])
+    # A copy whose goal is its own next position is reached: terminal and not truncated.
+    own = np.all(out.goal_mm == out.next_state_mm, axis=(1, 2))
+    assert own[3:].any() and np.all(out.terminal[own]) and not np.any(out.truncated[own])
+    assert np.all(out.truncated[3:] <= np.tile(ep.truncated, 3))
