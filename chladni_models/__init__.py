@@ -2,11 +2,14 @@
 
 Coordinates are millimetres, origin at the plate's top-left corner as the camera sees it, x right, y down.
 The most used names are importable from here; :mod:`chladni_models.api` groups everything public by stage.
+Importing the package registers the Gymnasium environment ``"chladni/PlateManipulation-v0"``.
 """
 
 __version__ = "0.1.0"
 
+from . import envs  # registers the Gymnasium environment
 from .errors import InputError
 from .plate_model import PlateModel
+from .simulator import Simulator
 
-__all__ = ["InputError", "PlateModel", "__version__"]
+__all__ = ["InputError", "PlateModel", "Simulator", "__version__", "envs"]

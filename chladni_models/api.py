@@ -3,6 +3,10 @@
 # ruff: noqa: F401
 # Plate model and its format
 from .compare import compare_models
+
+# Simulation, environment and model-based reference controllers
+from .controllers import CONTROLLERS, DPController, GreedyController, RandomController, make_controller, rollout
+from .envs import ENV_ID, PlateEnv, Rig, SimulatedRig
 from .errors import InputError
 from .fileio import atomic_path, provenance, read_parquet_table, sha256_file, write_parquet_table
 
@@ -15,3 +19,4 @@ from .realism import REAL_PLATE_RANGES, plate_statistics
 
 # Physical reference plate (ground truth)
 from .reference_plate import ReferencePlateParameters, draw_parameters, reference_plate
+from .simulator import Simulator, distance_to_target, progress_reward
