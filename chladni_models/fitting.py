@@ -24,8 +24,8 @@ For each note, on that note's samples ``(x_mm, y_mm) -> (dx_mm, dy_mm)``:
    each sample.
 5. Support: ``n_samples`` of a node is the number of samples within the radius that holds ``span * n``
    samples at the plate's mean sample density. A node with fewer than ``support_fraction * span * n`` (the
-   data do not surround it), or whose local fit is noisier than a single sample (``sum l_j^2 > 1``: an
-   extrapolation across a gap in clustered data), gets ``n_samples = 0`` and NaN fields: it is never
+   data do not surround it), or whose local fit is much noisier than a single sample (``sum l_j^2 > 2``:
+   an extrapolation across a gap in clustered data), gets ``n_samples = 0`` and NaN fields: it is never
    extrapolated.
 
 ``span="auto"`` selects the span per note from :data:`AUTO_SPANS` by generalised cross-validation (GCV) of the
@@ -80,8 +80,10 @@ AUTO_SPANS = (0.004, 0.006, 0.008, 0.011, 0.015, 0.02, 0.03, 0.045, 0.07, 0.1)
 ROBUST_CUTOFF = 9.0
 #: Weight floor of rejected samples in the mean fits (keeps every local system solvable).
 _WEIGHT_FLOOR = 1e-6
-#: Largest sum of squared equivalent-kernel weights of a supported node (1: as noisy as one sample).
-_MAX_VARIANCE_INFLATION = 1.0
+#: Largest sum of squared equivalent-kernel weights of a supported node (2: standard error 1.4 x one sample's noise).
+_MAX_VARIANCE_INFLATION = 2.0
+#: ``span="auto"`` skips spans leaving more than this fraction of the supported nodes unstable.
+_MAX_UNSTABLE_FRACTION = 0.1
 #: Lattice points per axis of the local robust scale.
 _SCALE_LATTICE = 17
 #: kd-tree cell of the least-squares pilot fit and of the (smoother) noise fits.
@@ -277,6 +279,23 @@ def _gcv(pass_: dict[str, Any], dx: np.ndarray, dy: np.ndarray, area_weights: np
     return score
 
 
+def _support_radius(q: int, n: int, plate_area_mm2: float) -> float:
+    return math.sqrt(q / (math.pi * n / plate_area_mm2))
+
+
+def _unstable_fraction(nodes: np.ndarray, xy: np.ndarray, weights: np.ndarray, span: float, degree: int,
+                       tree: Any, plate_area_mm2: float, support_fraction: float) -> float:
+    """Fraction of the count-supported nodes whose local fit at ``span`` fails the variance-inflation rule."""
+    n = len(xy)
+    q = max(math.floor(span * n), _n_params(degree) + 1)
+    count = np.asarray(tree.query_ball_point(nodes, _support_radius(q, n, plate_area_mm2), return_length=True))
+    supported = count >= max(support_fraction * q, _n_params(degree) + 1)
+    if not supported.any():
+        return 1.0
+    _, kernel = _equivalent_kernel(nodes[supported], xy, weights, q, degree, tree)
+    return float(np.mean(np.sum(kernel**2, axis=1) > _MAX_VARIANCE_INFLATION))
+
+
 def fit_note(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, nodes: np.ndarray, plate_area_mm2: float, *,
              span: float | str, degree: int, iterations: int, cell: float, noise_span_factor: float,
              support_fraction: float, min_samples: int,
@@ -315,19 +334,28 @@ def fit_note(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, nodes: np.ndarray, 
         area = np.maximum(dist[:, -1] ** 2, 1e-12)
         area = np.minimum(area / np.median(area), 10.0)
         gcv_scores = {}
+        rejected = {}
         for s in candidates:
+            # GCV only sees the samples: a span whose local fits turn unstable at the grid nodes (in the gaps
+            # of clustered data) would trade coverage for a better score. Skip those (unless all are).
+            unstable = _unstable_fraction(nodes, xy, w, s, degree, tree, plate_area_mm2, support_fraction)
+            if unstable > _MAX_UNSTABLE_FRACTION and s != candidates[-1]:
+                rejected[f"{s:g}"] = round(unstable, 4)
+                continue
             fx = loess_fit(xy, dx, span=s, degree=degree, weights=w, cell=cell)
             fy = loess_fit(xy, dy, span=s, degree=degree, weights=w, cell=cell)
             gcv_scores[f"{s:g}"] = _gcv({"fx": fx, "fy": fy, "weights": w}, dx, dy, area)
         chosen = float(min(gcv_scores, key=gcv_scores.__getitem__))
+        if rejected:
+            gcv_scores["rejected_unstable"] = rejected  # type: ignore[assignment]
     else:
         chosen = float(span)
     used = min(1.0, max(chosen, min_span))
     noise_span = min(1.0, max(noise_span_factor * used, min_span))
     result = _robust_pass(xy, dx, dy, used, degree, iterations, cell, noise_span, tree)
     q = max(math.floor(used * n), _n_params(degree) + 1)
-    radius = math.sqrt(q / (math.pi * n / plate_area_mm2))
-    count = np.asarray(tree.query_ball_point(nodes, radius, return_length=True), dtype=np.int64)
+    count = np.asarray(tree.query_ball_point(nodes, _support_radius(q, n, plate_area_mm2), return_length=True),
+                       dtype=np.int64)
     supported = count >= max(support_fraction * q, _n_params(degree) + 1)
     out = dict(empty)
     out.update(span=used, n_outliers=result["n_outliers"],
@@ -346,7 +374,7 @@ def fit_note(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, nodes: np.ndarray, 
     idx, kernel = _equivalent_kernel(nodes[supported], xy, result["weights"], q, degree, tree)
     values["se_dx_mm"] = np.sqrt(np.sum(kernel**2 * result["var_x"][idx], axis=1))
     values["se_dy_mm"] = np.sqrt(np.sum(kernel**2 * result["var_y"][idx], axis=1))
-    # Variance inflation: a node whose local fit is noisier than a single sample (sum l^2 > 1) is an
+    # Variance inflation: a node whose local fit is much noisier than a single sample (sum l^2 > 2) is an
     # extrapolation across a gap (e.g. between nodal lines where balls gathered), not a supported estimate.
     stable = np.sum(kernel**2, axis=1) <= _MAX_VARIANCE_INFLATION
     for key, v in values.items():
