@@ -80,7 +80,8 @@ AUTO_SPANS = (0.004, 0.006, 0.008, 0.011, 0.015, 0.02, 0.03, 0.045, 0.07, 0.1)
 ROBUST_CUTOFF = 9.0
 #: Weight floor of rejected samples in the mean fits (keeps every local system solvable).
 _WEIGHT_FLOOR = 1e-6
-#: Largest sum of squared equivalent-kernel weights of a supported node (2: standard error 1.4 x one sample's noise).
+#: Largest sum of squared equivalent-kernel weights of a supported node
+#: (2: its standard error is 1.4 times the noise of a single sample).
 _MAX_VARIANCE_INFLATION = 2.0
 #: ``span="auto"`` skips spans leaving more than this fraction of the supported nodes unstable.
 _MAX_UNSTABLE_FRACTION = 0.1
@@ -335,13 +336,19 @@ def fit_note(xy: np.ndarray, dx: np.ndarray, dy: np.ndarray, nodes: np.ndarray, 
         area = np.minimum(area / np.median(area), 10.0)
         gcv_scores = {}
         rejected = {}
+        # At most about 441 nodes for the stability check (it only estimates a fraction).
+        probe = nodes[:: max(1, len(nodes) // 441)]
+        stable_from = None
         for s in candidates:
             # GCV only sees the samples: a span whose local fits turn unstable at the grid nodes (in the gaps
-            # of clustered data) would trade coverage for a better score. Skip those (unless all are).
-            unstable = _unstable_fraction(nodes, xy, w, s, degree, tree, plate_area_mm2, support_fraction)
-            if unstable > _MAX_UNSTABLE_FRACTION and s != candidates[-1]:
-                rejected[f"{s:g}"] = round(unstable, 4)
-                continue
+            # of clustered data) would trade coverage for a better score. Skip those (unless all are); larger
+            # spans are only more stable, so the check stops at the first span that passes.
+            if stable_from is None:
+                unstable = _unstable_fraction(probe, xy, w, s, degree, tree, plate_area_mm2, support_fraction)
+                if unstable > _MAX_UNSTABLE_FRACTION and s != candidates[-1]:
+                    rejected[f"{s:g}"] = round(unstable, 4)
+                    continue
+                stable_from = s
             fx = loess_fit(xy, dx, span=s, degree=degree, weights=w, cell=cell)
             fy = loess_fit(xy, dy, span=s, degree=degree, weights=w, cell=cell)
             gcv_scores[f"{s:g}"] = _gcv({"fx": fx, "fy": fy, "weights": w}, dx, dy, area)
