@@ -69,6 +69,18 @@ $(DEMO)/fit_vs_truth.txt: $(DEMO)/plate.parquet $(DEMO)/reference.parquet
 	$(CHLADNI) compare $^ --inner-fraction 0.8 > $@.tmp && mv $@.tmp $@
 	@head -n 2 $@
 
+# The lab's one-particle task (upper left to upper right), learned on the plate model fitted from the video.
+TASK := --start "10,10" --target "40,10" --tolerance-mm 1.5
+
+$(DEMO)/run/policy.json: $(DEMO)/plate.parquet
+	$(CHLADNI) train --model $< $(TASK) --seed $(SEED) --out $(DEMO)/run
+
+$(DEMO)/evaluation.json: $(DEMO)/run/policy.json $(DEMO)/plate.parquet
+	$(CHLADNI) evaluate $(DEMO)/run --model $(DEMO)/plate.parquet --seed $(SEED) --out $@
+
+$(DEMO)/report/index.html: $(DEMO)/evaluation.json $(DEMO)/reference.parquet
+	$(CHLADNI) report $(DEMO)/run --truth $(DEMO)/reference.parquet --out $(DEMO)/report
+
 # Stages in demo order as COMMAND:TARGET; the demo stops (and says so) at the first stage not yet built.
 DEMO_STAGES := synth-plate:$(DEMO)/reference_fields.png synth-recording:$(RECORDING)/plays.csv \
 	track:$(DEMO)/tracks.parquet samples:$(DEMO)/samples.parquet fit:$(DEMO)/fit_vs_truth.txt \
