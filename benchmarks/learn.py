@@ -85,6 +85,53 @@ def _controllers(plate: Path, rollouts: int) -> dict:
     return out
 
 
+def speed(plate: Path, episodes: int) -> None:
+    """Time nfq-paper (no evaluation rollouts) and compare one refit with per-note scipy LM on the same data."""
+    import gymnasium
+    import torch
+    from scipy.optimize import least_squares
+
+    import chladni_models.envs  # noqa: F401
+    from chladni_models import nfq
+
+    torch.set_num_threads(1)
+    kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
+    env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=110, start_mode="box", **kw)
+    task = nfq.Task.from_env(env, TARGET, TOL, start_mm=START)
+    for algo in ("nfq-paper", "nfq"):
+        t0 = time.perf_counter()
+        res = nfq.train(env, task, nfq.config_from_dict(algo), episodes, 0, max_steps=110)
+        print(f"{algo}: {episodes} episodes ({len(res.learner.data)} transitions) in "
+              f"{time.perf_counter() - t0:.1f} s, no evaluation rollouts")
+        if algo != "nfq-paper":
+            continue
+        learner = res.learner
+        t0 = time.perf_counter()
+        learner.fit()
+        ours = time.perf_counter() - t0
+        d = learner.data
+        targets = nfq.q_targets_paper(d.reward, learner.q_values(d.next_state_mm), d.terminal, 0.9)
+        x_all = nfq._scale(d.state_mm, task)
+        n_par = learner.nets.n_params
+        _, h, dim = learner.nets.shape
+        start_params = learner.nets.params.numpy()
+
+        def resid(p: np.ndarray, x: np.ndarray, y: np.ndarray, h: int = h, dim: int = dim) -> np.ndarray:
+            w1, b1 = p[: h * dim].reshape(h, dim), p[h * dim: h * dim + h]
+            w2, b2 = p[h * dim + h: h * dim + 2 * h], p[-1]
+            return (1.0 / (1.0 + np.exp(-(x @ w1.T + b1)))) @ w2 + b2 - y
+
+        t0 = time.perf_counter()
+        for a in range(learner.n_notes):
+            rows = np.flatnonzero(d.action == a)
+            if rows.size >= n_par:  # scipy's 'lm' needs at least as many residuals as parameters
+                least_squares(resid, start_params[a], method="lm", args=(x_all[rows], targets[rows]),
+                              max_nfev=100 * n_par)
+        ref = time.perf_counter() - t0
+        print(f"  one refit of all 52 notes on {len(d)} transitions: batched torch LM {ours:.2f} s, "
+              f"scipy least_squares(method='lm') note by note {ref:.2f} s")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", default="nfq", choices=("nfq", "nfq-paper"))
@@ -97,7 +144,13 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="ref0 only, seeds 0,1, 30 rollouts")
     parser.add_argument("--json", metavar="FILE", help="also write every result as JSON")
+    parser.add_argument("--speed", action="store_true", help="only time --episodes (default 200 here) episodes "
+                                                                "on the first plate")
     args = parser.parse_args()
+    if args.speed:
+        folder = Path(tempfile.mkdtemp(prefix="chladni-learn-"))
+        speed(_plate_path(args.plates.split(",")[0], folder), 200 if args.episodes == 20 else args.episodes)
+        return 0
     if args.quick:
         args.plates, args.seeds, args.rollouts = "ref0", "0,1", 30
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}

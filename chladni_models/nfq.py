@@ -104,8 +104,8 @@ class PaperConfig:
 class NFQConfig:
     """Hyper-parameters of the reliable variant (``--algo nfq``); see docs/learning.md for the measurements."""
 
-    #: Discount factor of the Q-targets.
-    gamma: float = 0.9
+    #: Discount factor of the Q-targets; 0 (the measured best, docs/learning.md): Q = expected one-step progress.
+    gamma: float = 0.0
     #: "rbf": normalised Gaussian radial-basis network (local units, output weights fitted exactly by ridge
     #: regression; one particle); "mlp": tanh multi-layer ensemble trained by Adam (goal-conditioned, hindsight
     #: relabelling, any number of particles); "auto": rbf for one particle, mlp otherwise.

@@ -86,3 +86,19 @@ def test_bad_input_exits_2(plate, tmp_path, capsys):
     (tmp_path / "bad" / "policy.json").write_text("{not json")
     assert main(["evaluate", str(tmp_path / "bad"), "--model", str(plate)]) == 2
     assert "corrupt policy" in capsys.readouterr().err
+
+
+def test_report_renders_a_self_contained_page(plate, tmp_path, capsys):
+    assert _train(plate, tmp_path / "run", extra=FAST) == 0
+    capsys.readouterr()
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "run"), "--model", str(plate), "--truth", str(plate), "--rollouts", "2",
+                 "--dp-grid", "41", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip().endswith("index.html")
+    page = (out / "index.html").read_text()
+    assert page.count("data:image/png;base64,") >= 5 and "<table>" in page and "dp" in page
+    for png in ("fields", "delta_q", "return_60", "q_maps", "trajectories"):
+        assert (out / f"{png}.png").stat().st_size > 1000
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["evaluation"]["baselines"]) == {"random", "greedy", "dp"}
+    assert metrics["fit_vs_truth"]["median_relative_rmse"] == 0.0
