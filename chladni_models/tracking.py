@@ -75,7 +75,9 @@ class DetectionParameters:
     def resolved(self) -> DetectionParameters:
         """A copy with every automatic (0) size parameter filled in from the diameter."""
         d = self.diameter_px
-        box = self.smoothing_size_px or int(2 * math.ceil(d) + 1)
+        # A box of 1.7 diameters: wide enough to hold the ball, narrow enough to follow the texture and keep
+        # neighbours out (measured: 0.045-0.05 px RMS against 0.06-0.08 px for trackpy's habitual 2-3 d).
+        box = self.smoothing_size_px or max(2 * math.ceil(2 * self.noise_size_px) + 3, int(1.7 * d))
         box += 1 - box % 2
         return DetectionParameters(
             diameter_px=d, noise_size_px=self.noise_size_px, smoothing_size_px=box,
@@ -253,13 +255,38 @@ def detect_frame(image: np.ndarray, params: DetectionParameters) -> pd.DataFrame
     return pd.DataFrame({"x_px": x, "y_px": y, "mass": mass, "size": size})
 
 
+def _split_populations(values: np.ndarray) -> float | None:
+    """Otsu split of ``log(values)`` into a dim population (texture, dust) and a bright one (balls).
+
+    Returns the split value, or None when the values do not form two clearly separate groups (the medians
+    of the two sides less than 2.5 times apart): then every value belongs to the balls.
+    """
+    v = np.log(values[values > 0])
+    if v.size < 4:
+        return None
+    order = np.sort(v)
+    n = order.size
+    csum = np.cumsum(order)
+    k = np.arange(1, n)
+    w0, w1 = k / n, 1 - k / n
+    m0 = csum[:-1] / k
+    m1 = (csum[-1] - csum[:-1]) / (n - k)
+    best = int(np.argmax(w0 * w1 * (m0 - m1) ** 2))
+    low, high = order[: best + 1], order[best + 1:]
+    if np.exp(np.median(high) - np.median(low)) < 2.5:
+        return None
+    return float(np.exp((order[best] + order[best + 1]) / 2))
+
+
 def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.ndarray | None = None,
               roi: tuple[slice, slice] | None = None) -> DetectionParameters:
     """Set the detection threshold and minimum mass from a few frames.
 
-    The band-pass noise level is estimated robustly over the plate; candidate peaks above 8 noise
-    standard deviations are taken as balls and the threshold is placed at a third of their median peak
-    (but at least 5 noise standard deviations), the minimum mass at a quarter of their median mass.
+    The band-pass noise level ``sigma`` is estimated robustly over the plate. Local maxima above
+    ``5 sigma`` are split into a dim population (surface texture, scratches, dust) and the bright balls
+    (Otsu on the log of their peak values, kept only when the two groups are clearly apart); the threshold
+    goes at 40% of the balls' median peak (at least ``6 sigma``) and the minimum mass at 30% of their median
+    mass, which keeps motion-blurred balls while rejecting the texture.
     """
     p = params.resolved()
     det = _Detector(p, mask, roi)
@@ -270,7 +297,7 @@ def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.nd
         sample = region[:: max(1, region.size // 200_000)]
         # bp is clipped at 0, so its noise is read from the upper half of the background's distribution.
         noises.append(float(np.percentile(sample, 75)) / 0.6745 + 1e-3)
-        ys, xs = det.candidates(bp, 8 * noises[-1])
+        ys, xs = det.candidates(bp, 5 * noises[-1])
         if len(ys):
             _, _, mass, _, peak = det.refiner.refine(bp, ys, xs)
             peaks.append(peak)
@@ -279,10 +306,16 @@ def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.nd
     if not peaks or sum(len(v) for v in peaks) == 0:
         return DetectionParameters(**{**asdict(p), "threshold": p.threshold or 8 * noise,
                                       "min_mass": p.min_mass or 1.0})
-    peak = float(np.median(np.concatenate(peaks)))
-    mass = float(np.median(np.concatenate(masses)))
-    return DetectionParameters(**{**asdict(p), "threshold": p.threshold or max(5 * noise, peak / 3),
-                                  "min_mass": p.min_mass or mass / 4})
+    peak = np.concatenate(peaks)
+    mass = np.concatenate(masses)
+    split = _split_populations(peak)
+    balls = peak > split if split is not None else np.ones(peak.size, bool)
+    ref_peak = float(np.median(peak[balls]))
+    ref_mass = float(np.median(mass[balls]))
+    logger.debug("calibration: noise %.2f, %d candidates, split %s, ball peak %.1f, mass %.0f", noise, peak.size,
+                 split, ref_peak, ref_mass)
+    return DetectionParameters(**{**asdict(p), "threshold": p.threshold or max(6 * noise, 0.4 * ref_peak),
+                                  "min_mass": p.min_mass or 0.3 * ref_mass})
 
 
 def _detect_chunk(args: tuple) -> tuple[pd.DataFrame, list[int], list[int]]:
@@ -309,6 +342,12 @@ def _detect_chunk(args: tuple) -> tuple[pd.DataFrame, list[int], list[int]]:
         frame = pd.DataFrame({c: np.empty(0, np.int64 if c == "frame" else float) for c in _DET_COLUMNS})
         empty = []
     return frame, sorted(damaged), empty
+
+
+def _worker_init() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def detect_frames(recording: Recording, params: DetectionParameters, *, frames: list[int] | None = None,
@@ -341,7 +380,12 @@ def detect_frames(recording: Recording, params: DetectionParameters, *, frames: 
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+        # Not fork: OpenCV's thread pool in this process would deadlock the children. The fork server
+        # imports this module once and forks the workers from that clean process.
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["chladni_models.tracking"])
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
+                                 initializer=_worker_init) as pool:
             for (a, b), res in zip(ranges, pool.map(_detect_chunk, tasks), strict=True):
                 results.append(res)
                 bar.update(b - a)
@@ -364,10 +408,20 @@ def link_video(detections: pd.DataFrame, search_range_px: float, memory: int = 3
         out = detections.copy()
         out["particle"] = np.empty(0, np.int64)
         return out
+    import warnings
+
     trackpy.quiet()
     frame = detections.rename(columns={"x_px": "x", "y_px": "y"})
-    linked = trackpy.link(frame, search_range_px, memory=memory, link_strategy="auto",
-                          adaptive_stop=search_range_px / 4, adaptive_step=0.9)
+    with warnings.catch_warnings():
+        # trackpy's own pandas deprecations, not ours.
+        warnings.simplefilter("ignore", category=DeprecationWarning)
+        warnings.simplefilter("ignore", category=FutureWarning)
+        try:
+            warnings.simplefilter("ignore", category=pd.errors.Pandas4Warning)
+        except AttributeError:
+            pass
+        linked = trackpy.link(frame, search_range_px, memory=memory, link_strategy="auto",
+                              adaptive_stop=search_range_px / 4, adaptive_step=0.9)
     linked = linked.rename(columns={"x": "x_px", "y": "y_px"})
     linked["particle"] = linked["particle"].astype(np.int64)
     return linked.reset_index(drop=True)
