@@ -34,11 +34,12 @@ samples would otherwise pull the choice towards what suits the crowded nodal lin
 
 Missing-data policy
 -------------------
-Rows with a NaN or infinite ``x_mm, y_mm, dx_mm, dy_mm`` are dropped and counted (``counts_["non_finite"]``);
-rows outside the plate are dropped and counted (``counts_["off_plate"]``); a note with fewer than
-``min_samples`` usable samples is not fitted (all its nodes unsupported, a warning naming it); a note with no
-samples at all is treated the same way. Nothing NaN is ever propagated into a fit. Input that cannot be fitted
-at all (missing column, non-integer or unknown note, no usable sample) raises :class:`InputError`.
+Rows with a NaN or infinite ``x_mm, y_mm, dx_mm, dy_mm`` (or a missing ``note``) are dropped and counted
+(``counts_["non_finite"]``); rows outside the plate are dropped and counted (``counts_["off_plate"]``); a
+note with fewer than ``min_samples`` usable samples is not fitted (all its nodes unsupported, a warning naming
+it); a note with no samples at all is treated the same way. Nothing NaN is ever propagated into a fit. Input
+that cannot be fitted at all (missing column, non-integer or unknown note, no usable sample) raises
+:class:`InputError`.
 """
 
 from __future__ import annotations
@@ -542,20 +543,24 @@ class PlateFitter:
         n_rows = len(frame)
         if n_rows == 0:
             raise InputError(source, "samples table is empty")
-        note_values = pd.to_numeric(frame["note"], errors="coerce").to_numpy(float)
-        if not np.all(np.isfinite(note_values)) or not np.all(note_values == np.round(note_values)):
+        if not (pd.api.types.is_numeric_dtype(frame["note"]) or frame["note"].isna().all()):
             raise InputError(source, "column note must hold whole 0-based note indices")
-        note_idx = note_values.astype(np.int64)
+        note_values = pd.to_numeric(frame["note"], errors="coerce").to_numpy(float)
+        note_ok = np.isfinite(note_values)
+        if not np.all(note_values[note_ok] == np.round(note_values[note_ok])):
+            raise InputError(source, "column note must hold whole 0-based note indices")
+        note_idx = np.where(note_ok, note_values, -1).astype(np.int64)
         notes = self._notes_table(metadata, int(note_idx.max()) + 1, source)
         n_notes = len(notes)
-        if note_idx.min() < 0 or note_idx.max() >= n_notes:
-            bad = note_idx[(note_idx < 0) | (note_idx >= n_notes)][0]
-            raise InputError(source, f"unknown note {bad} (the note table has notes 0-{n_notes - 1})")
+        bad_note = note_ok & ((note_idx < 0) | (note_idx >= n_notes))
+        if bad_note.any():
+            raise InputError(source, f"unknown note {note_idx[bad_note][0]} (the note table has notes "
+                                     f"0-{n_notes - 1})")
         values = {}
         for col in ("x_mm", "y_mm", "dx_mm", "dy_mm"):
             arr = pd.to_numeric(frame[col], errors="coerce").to_numpy(float)
             values[col] = arr
-        finite = np.logical_and.reduce([np.isfinite(v) for v in values.values()])
+        finite = np.logical_and.reduce([note_ok, *(np.isfinite(v) for v in values.values())])
         w, h = plate
         on_plate = (values["x_mm"] >= 0) & (values["x_mm"] <= w) & (values["y_mm"] >= 0) & (values["y_mm"] <= h)
         keep = finite & on_plate

@@ -232,9 +232,10 @@ def test_non_finite_and_off_plate_rows_are_dropped_and_counted():
     extra.loc[extra.index[:3], "dx_mm"] = [np.nan, np.inf, -np.inf]
     extra.loc[extra.index[3], "y_mm"] = np.nan
     extra.loc[extra.index[4:], "x_mm"] = [-1.0, 50.5, 80.0]
-    dirty = pd.concat([samples, extra], ignore_index=True)
-    fitter = fit(dirty)
-    assert fitter.counts_["non_finite"] == 4 and fitter.counts_["off_plate"] == 3
+    no_note = samples.head(1).assign(note=np.nan)
+    dirty = pd.concat([samples, extra, no_note], ignore_index=True)
+    fitter = fit(dirty, n_notes=1)
+    assert fitter.counts_["non_finite"] == 5 and fitter.counts_["off_plate"] == 3
     assert fitter.counts_["used"] == len(samples)
     np.testing.assert_array_equal(fitter.model_.dx_mm, reference.model_.dx_mm)
 
@@ -243,6 +244,7 @@ def test_non_finite_and_off_plate_rows_are_dropped_and_counted():
     (lambda s: s.drop(columns=["dy_mm"]), "lacks column(s) dy_mm"),
     (lambda s: s.iloc[:0], "empty"),
     (lambda s: s.assign(note=s["note"] + 0.5), "whole 0-based note indices"),
+    (lambda s: s.assign(note="C6"), "whole 0-based note indices"),
     (lambda s: s.assign(note=np.where(s.index == 0, 60, s["note"])), "unknown note 60"),
     (lambda s: s.assign(note=np.where(s.index == 0, -1, s["note"])), "unknown note -1"),
     (lambda s: s.assign(dx_mm=np.nan), "no usable samples"),
