@@ -71,6 +71,9 @@ class DetectionParameters:
     dark: bool = False
     """Balls darker than the plate."""
     refine_iterations: int = 3
+    coarse_threshold: float = 0.0
+    """Candidate threshold on the 2x-downsampled band-pass (balls of 7 px and more are first found there and
+    the full-resolution band-pass is evaluated only around them); 0: calibrated."""
 
     def resolved(self) -> DetectionParameters:
         """A copy with every automatic (0) size parameter filled in from the diameter."""
@@ -84,7 +87,7 @@ class DetectionParameters:
             mask_radius_px=self.mask_radius_px or (d / 2 + 1.5),
             separation_px=self.separation_px or max(2.0, 0.8 * d),
             threshold=self.threshold, min_mass=self.min_mass, dark=self.dark,
-            refine_iterations=self.refine_iterations)
+            refine_iterations=self.refine_iterations, coarse_threshold=self.coarse_threshold)
 
 
 def _bandpass(image: np.ndarray, p: DetectionParameters) -> np.ndarray:
@@ -111,28 +114,57 @@ class _Refiner:
         self.oy, self.ox = np.meshgrid(k, k, indexing="ij")
         self.hard = (self.ox**2 + self.oy**2 <= self.rm**2).astype(np.float32)
 
+    #: Largest integer re-centring, px (the patches carry this margin).
+    SHIFT = 2
+
+    @property
+    def big_half(self) -> int:
+        """Half-size of the patches :meth:`refine_patches` takes."""
+        return self.m + self.SHIFT
+
     def refine(self, bp: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> tuple[np.ndarray, ...]:
-        m = self.m
-        h, w = bp.shape
-        pad = np.pad(bp, m + 2, mode="constant")
+        """Refine candidates at integer ``(ys, xs)`` of a band-passed image; see :meth:`refine_patches`."""
+        big = self.big_half
+        pad = np.pad(bp, big, mode="constant")
+        k = np.arange(-big, big + 1)
         iy = ys.astype(np.int64)
         ix = xs.astype(np.int64)
+        patches = pad[(iy + big)[:, None, None] + k[None, :, None], (ix + big)[:, None, None] + k[None, None, :]]
+        return self.refine_patches(patches, iy, ix)
+
+    def refine_patches(self, patches: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Sub-pixel centroids from band-passed patches (n, 2B+1, 2B+1) centred on integer ``(iy, ix)``.
+
+        Returns x, y (px, in the coordinates of ``ix, iy``), mass, size (radius of gyration, px) and the
+        peak band-passed value of each candidate.
+        """
+        m = self.m
+        big = self.big_half
+        n = len(iy)
         k = np.arange(-m, m + 1)
+        rows = np.arange(n)[:, None, None]
+        sx = np.zeros(n, np.int64)
+        sy = np.zeros(n, np.int64)
+
+        def gather() -> np.ndarray:
+            r = (big + sy)[:, None, None] + k[None, :, None]
+            c = (big + sx)[:, None, None] + k[None, None, :]
+            return patches[rows, r, c]
+
         # Integer re-centring, as trackpy does, while the centroid is more than half a pixel off.
-        for _ in range(5):
-            patch = pad[(iy + m + 2)[:, None, None] + k[None, :, None], (ix + m + 2)[:, None, None] + k[None, None, :]]
+        for _ in range(self.SHIFT + 1):
+            patch = gather()
             wgt = patch * self.hard
             tot = wgt.sum(axis=(1, 2)) + 1e-12
             cx = (wgt * self.ox).sum(axis=(1, 2)) / tot
             cy = (wgt * self.oy).sum(axis=(1, 2)) / tot
-            sx = np.round(cx).astype(np.int64)
-            sy = np.round(cy).astype(np.int64)
             moving = (np.abs(cx) > 0.6) | (np.abs(cy) > 0.6)
             if not moving.any():
                 break
-            ix = np.clip(ix + np.where(moving, sx, 0), 0, w - 1)
-            iy = np.clip(iy + np.where(moving, sy, 0), 0, h - 1)
-        patch = pad[(iy + m + 2)[:, None, None] + k[None, :, None], (ix + m + 2)[:, None, None] + k[None, None, :]]
+            sx = np.clip(sx + np.where(moving, np.round(cx).astype(np.int64), 0), -self.SHIFT, self.SHIFT)
+            sy = np.clip(sy + np.where(moving, np.round(cy).astype(np.int64), 0), -self.SHIFT, self.SHIFT)
+        else:
+            patch = gather()
         # Sub-pixel: an anti-aliased mask centred on the current estimate (removes pixel locking).
         for _ in range(self.p.refine_iterations):
             dx = self.ox[None] - cx[:, None, None]
@@ -145,7 +177,48 @@ class _Refiner:
         dx = self.ox[None] - cx[:, None, None]
         dy = self.oy[None] - cy[:, None, None]
         size = np.sqrt((wgt * (dx * dx + dy * dy)).sum(axis=(1, 2)) / tot)
-        return ix + cx, iy + cy, tot, size, patch.max(axis=(1, 2))
+        return ix + sx + cx, iy + sy + cy, tot, size, patch.max(axis=(1, 2))
+
+
+class _LocalBandpass:
+    """The band-pass of :func:`_bandpass`, evaluated only in patches around candidates (vectorised)."""
+
+    def __init__(self, p: DetectionParameters, half: int) -> None:
+        import cv2
+
+        self.half = half
+        self.g = math.ceil(4 * p.noise_size_px)
+        self.kernel = cv2.getGaussianKernel(2 * self.g + 1, p.noise_size_px, cv2.CV_32F).ravel()
+        self.b = p.smoothing_size_px // 2
+        self.reach = half + max(self.g, self.b)
+        self.dark = p.dark
+
+    def patches(self, image: np.ndarray, iy: np.ndarray, ix: np.ndarray) -> np.ndarray:
+        """Band-passed patches (n, 2 half + 1, 2 half + 1) centred on ``(iy, ix)`` of the full image."""
+        r = self.reach
+        h, w = image.shape
+        k = np.arange(-r, r + 1)
+        if len(iy) and (iy.min() < r or ix.min() < r or iy.max() >= h - r or ix.max() >= w - r):
+            image = np.pad(image, r, mode="reflect")
+            iy, ix = iy + r, ix + r
+        win = image[iy[:, None, None] + k[None, :, None], ix[:, None, None] + k[None, None, :]].astype(np.float32)
+        if self.dark:
+            win = 255.0 - win
+        g, b, half = self.g, self.b, self.half
+        size = 2 * r + 1
+        gx = sum(self.kernel[t] * win[:, :, t:t + size - 2 * g] for t in range(2 * g + 1))
+        gxy = sum(self.kernel[t] * gx[:, t:t + size - 2 * g, :] for t in range(2 * g + 1))
+        c = r - g
+        smooth = gxy[:, c - half:c + half + 1, c - half:c + half + 1]
+        s = np.cumsum(win, axis=2, dtype=np.float64)
+        s = np.concatenate([np.zeros((*s.shape[:2], 1)), s], axis=2)
+        bx = s[:, :, 2 * b + 1:] - s[:, :, :-2 * b - 1]
+        s = np.cumsum(bx, axis=1)
+        s = np.concatenate([np.zeros((s.shape[0], 1, s.shape[2])), s], axis=1)
+        box = (s[:, 2 * b + 1:, :] - s[:, :-2 * b - 1, :]) / (2 * b + 1) ** 2
+        c = r - b
+        box = box[:, c - half:c + half + 1, c - half:c + half + 1]
+        return np.maximum(smooth - box.astype(np.float32), 0.0)
 
 
 def detection_parameters(recording: Recording, **overrides: Any) -> DetectionParameters:
@@ -186,6 +259,49 @@ class _Detector:
         self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (max(3, s), max(3, s)))
         self.refiner = _Refiner(p)
         self.mask255 = None if mask is None else (mask.astype(bool) * 255).astype(np.uint8)
+        # Coarse-to-fine for balls of 7 px and more: candidates on the 2x-downsampled band-pass.
+        self.coarse = p.diameter_px >= 7.0
+        if self.coarse:
+            self.local = _LocalBandpass(p, self.refiner.big_half)
+            box = max(3, int(1.7 * p.diameter_px / 2))
+            self.coarse_box = box + 1 - box % 2
+            sc = max(3, round(p.separation_px / 2))
+            sc += 1 - sc % 2
+            self.coarse_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (sc, sc))
+            self.coarse_mask = None
+
+    def coarse_bandpass(self, image: np.ndarray) -> np.ndarray:
+        """Band-pass of the 2x-downsampled plate region (box of 1.7 half-diameters subtracted)."""
+        import cv2
+
+        sub = image[self.roi] if self.roi is not None else image
+        # Even sizes: an exact 2x area reduction takes OpenCV's fast path.
+        sub = sub[: sub.shape[0] - sub.shape[0] % 2, : sub.shape[1] - sub.shape[1] % 2]
+        small = cv2.resize(sub, (sub.shape[1] // 2, sub.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        small = small.astype(np.float32)
+        if self.p.dark:
+            small = 255.0 - small
+        bg = cv2.boxFilter(small, cv2.CV_32F, (self.coarse_box, self.coarse_box), borderType=cv2.BORDER_REFLECT)
+        return cv2.max(cv2.subtract(small, bg), 0.0)
+
+    def coarse_candidates(self, bpc: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+        """Full-image integer positions of the coarse candidates."""
+        import cv2
+
+        dil = cv2.dilate(bpc, self.coarse_kernel)
+        peaks = cv2.bitwise_and(cv2.compare(bpc, dil, cv2.CMP_GE), cv2.compare(bpc, float(threshold), cv2.CMP_GT))
+        if self.mask255 is not None:
+            if self.coarse_mask is None or self.coarse_mask.shape != bpc.shape:
+                self.coarse_mask = cv2.resize(self.mask255, (bpc.shape[1], bpc.shape[0]),
+                                              interpolation=cv2.INTER_NEAREST)
+            peaks = cv2.bitwise_and(peaks, self.coarse_mask)
+        found = cv2.findNonZero(peaks)
+        if found is None:
+            return np.empty(0, np.int64), np.empty(0, np.int64)
+        found = found.reshape(-1, 2).astype(np.int64)
+        y0 = self.roi[0].start if self.roi is not None else 0
+        x0 = self.roi[1].start if self.roi is not None else 0
+        return 2 * found[:, 1] + y0, 2 * found[:, 0] + x0
 
     def bandpass(self, image: np.ndarray) -> np.ndarray:
         if self.roi is not None:
@@ -211,13 +327,25 @@ class _Detector:
                min_mass: float | None = None) -> tuple[np.ndarray, ...]:
         """Arrays x_px, y_px, mass, size, peak of the balls in one frame (full-frame pixel coordinates)."""
         p = self.p
-        bp = self.bandpass(image)
         thr = p.threshold if threshold is None else threshold
-        ys, xs = self.candidates(bp, thr)
-        if not len(ys):
-            empty = np.empty(0)
-            return empty, empty, empty, empty, empty
-        x, y, mass, size, peak = self.refiner.refine(bp, ys, xs)
+        if self.coarse and p.coarse_threshold > 0:
+            iy, ix = self.coarse_candidates(self.coarse_bandpass(image), p.coarse_threshold)
+            if not len(iy):
+                empty = np.empty(0)
+                return empty, empty, empty, empty, empty
+            patches = self.local.patches(image, iy, ix)
+            x, y, mass, size, peak = self.refiner.refine_patches(patches, iy, ix)
+            ok = peak > thr
+            x, y, mass, size, peak = x[ok], y[ok], mass[ok], size[ok], peak[ok]
+            offset = False
+        else:
+            bp = self.bandpass(image)
+            ys, xs = self.candidates(bp, thr)
+            if not len(ys):
+                empty = np.empty(0)
+                return empty, empty, empty, empty, empty
+            x, y, mass, size, peak = self.refiner.refine(bp, ys, xs)
+            offset = True
         keep = mass >= (p.min_mass if min_mass is None else min_mass)
         x, y, mass, size, peak = x[keep], y[keep], mass[keep], size[keep], peak[keep]
         if len(x) > 1:
@@ -230,7 +358,7 @@ class _Detector:
                 keep = np.ones(len(x), bool)
                 keep[drop] = False
                 x, y, mass, size, peak = x[keep], y[keep], mass[keep], size[keep], peak[keep]
-        if self.roi is not None:
+        if offset and self.roi is not None:
             x = x + self.roi[1].start
             y = y + self.roi[0].start
         return x, y, mass, size, peak
@@ -290,7 +418,7 @@ def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.nd
     """
     p = params.resolved()
     det = _Detector(p, mask, roi)
-    peaks, masses, noises = [], [], []
+    peaks, masses, noises, positions = [], [], [], []
     for image in images:
         bp = det.bandpass(image)
         region = bp[mask.astype(bool)] if mask is not None else bp.ravel()
@@ -299,9 +427,12 @@ def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.nd
         noises.append(float(np.percentile(sample, 75)) / 0.6745 + 1e-3)
         ys, xs = det.candidates(bp, 5 * noises[-1])
         if len(ys):
-            _, _, mass, _, peak = det.refiner.refine(bp, ys, xs)
+            x, y, mass, _, peak = det.refiner.refine(bp, ys, xs)
             peaks.append(peak)
             masses.append(mass)
+            positions.append((x, y, peak))
+        else:
+            positions.append((np.empty(0), np.empty(0), np.empty(0)))
     noise = float(np.median(noises)) if noises else 1.0
     if not peaks or sum(len(v) for v in peaks) == 0:
         return DetectionParameters(**{**asdict(p), "threshold": p.threshold or 8 * noise,
@@ -312,10 +443,22 @@ def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.nd
     balls = peak > split if split is not None else np.ones(peak.size, bool)
     ref_peak = float(np.median(peak[balls]))
     ref_mass = float(np.median(mass[balls]))
+    coarse = p.coarse_threshold
+    if det.coarse and not coarse:
+        # The balls' peaks on the downsampled band-pass (max over the 3x3 coarse pixels around each ball).
+        values = []
+        for image, (x, y, pk) in zip(images, positions, strict=True):
+            bpc = det.coarse_bandpass(image)
+            sel = pk > split if split is not None else np.ones(pk.size, bool)
+            yc = np.clip(np.round(y[sel] / 2).astype(int), 1, bpc.shape[0] - 2)
+            xc = np.clip(np.round(x[sel] / 2).astype(int), 1, bpc.shape[1] - 2)
+            values.append(np.max([bpc[yc + a, xc + b] for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0))
+        values = np.concatenate(values)
+        coarse = 0.3 * float(np.median(values)) if values.size else 0.0
     logger.debug("calibration: noise %.2f, %d candidates, split %s, ball peak %.1f, mass %.0f", noise, peak.size,
                  split, ref_peak, ref_mass)
     return DetectionParameters(**{**asdict(p), "threshold": p.threshold or max(6 * noise, 0.4 * ref_peak),
-                                  "min_mass": p.min_mass or 0.3 * ref_mass})
+                                  "min_mass": p.min_mass or 0.3 * ref_mass, "coarse_threshold": coarse})
 
 
 def _detect_chunk(args: tuple) -> tuple[pd.DataFrame, list[int], list[int]]:
