@@ -48,6 +48,7 @@ import logging
 import math
 import multiprocessing
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
@@ -660,8 +661,10 @@ class PlateFitter:
                     results[k] = res
                     bar.update()
             else:
+                # fork is fast; spawn is safe when torch (whose threads do not survive a fork) is loaded.
                 methods = multiprocessing.get_all_start_methods()
-                ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
+                use_fork = "fork" in methods and "torch" not in sys.modules
+                ctx = multiprocessing.get_context("fork" if use_fork else "spawn")
                 # Largest notes first so the workers finish together.
                 ordered = sorted(jobs_args, key=lambda a: -len(a[1]))
                 with ProcessPoolExecutor(max_workers=min(self.jobs, len(jobs_args)), mp_context=ctx) as pool:
