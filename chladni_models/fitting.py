@@ -598,6 +598,7 @@ class PlateFitter:
         spans = np.full(n_notes, np.nan)
         unfitted = []
         partial: list[str] = []
+        unfitted_text: list[str] = []
         for k in range(n_notes):
             res = results[k]
             for key in arrays:
@@ -610,8 +611,7 @@ class PlateFitter:
             reason = res.get("reason")
             if n_supported == 0:
                 unfitted.append(k)
-                logger.warning("note %d (%s) not fitted: %s; its nodes are unsupported (NaN)", k, name,
-                               reason or "no supported node")
+                unfitted_text.append(f"note {k} ({name}) not fitted ({reason or 'no supported node'})")
             elif n_supported < support[k].size:
                 partial.append(f"{name} {support[k].size - n_supported}")
             entry = {"note": k, "name": name, "n_samples": int(res["n"]),
@@ -622,6 +622,9 @@ class PlateFitter:
             if res.get("gcv"):
                 entry["gcv"] = res["gcv"]
             per_note.append(entry)
+        if unfitted_text:
+            logger.warning("%d note(s) left unsupported (NaN, n_samples 0): %s", len(unfitted_text),
+                           "; ".join(unfitted_text))
         if partial:
             logger.warning("%d note(s) have grid nodes outside the samples' support, left unsupported (NaN, "
                            "n_samples 0) of %d per note: %s", len(partial), self.grid**2, ", ".join(partial))
