@@ -288,11 +288,16 @@ def _support_radius(q: int, n: int, plate_area_mm2: float) -> float:
 
 def _unstable_fraction(nodes: np.ndarray, xy: np.ndarray, weights: np.ndarray, span: float, degree: int,
                        tree: Any, plate_area_mm2: float, support_fraction: float) -> float:
-    """Fraction of the count-supported nodes whose local fit at ``span`` fails the variance-inflation rule."""
+    """Fraction of the well-surrounded nodes whose local fit at ``span`` fails the variance-inflation rule.
+
+    Only nodes with at least half a local fit's samples within the support radius count (not the plate's rim,
+    where a coarse grid has many nodes and every span leaves some unstable): instability there means gaps in
+    clustered data.
+    """
     n = len(xy)
     q = max(math.floor(span * n), _n_params(degree) + 1)
     count = np.asarray(tree.query_ball_point(nodes, _support_radius(q, n, plate_area_mm2), return_length=True))
-    supported = count >= max(support_fraction * q, _n_params(degree) + 1)
+    supported = count >= max(0.5 * q, support_fraction * q, _n_params(degree) + 1)
     if not supported.any():
         return 1.0
     _, kernel = _equivalent_kernel(nodes[supported], xy, weights, q, degree, tree)
