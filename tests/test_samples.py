@@ -212,3 +212,25 @@ def test_default_recording_end_to_end(tmp_path):
     err = np.concatenate(errors)
     # 512 px frames (8.8 px/mm): a 0.02 mm bound is 0.18 px.
     assert np.mean(err <= 0.02) >= 0.99
+
+
+def test_balls_pushed_off_the_plate_are_gone(tmp_path):
+    """A plate that pushes every ball 8 mm to the right: those within 8 mm of the edge fall off."""
+    from chladni_models.notes import chromatic_notes
+
+    grid = np.array([0.0, 50.0])
+    shape = (1, 2, 2)
+    plate = PlateModel(grid, grid, np.full(shape, 8.0), np.zeros(shape), np.full(shape, 0.01),
+                       np.full(shape, 0.01), notes=chromatic_notes(1))
+    folder = tmp_path / "push"
+    summary = synth_recording(plate, folder, SynthRecordingParameters(n_particles=50, plays_per_note=3,
+                                                                      size_px=256, seed=8, reset_every=0),
+                              progress=False)
+    assert summary["n_fallen"] > 0
+    truth = pd.read_parquet(folder / TRUTH_FILE)
+    assert truth["x_mm"].between(0, 50).all()
+    samples, meta = extract_samples(truth, folder)
+    # The balls that fell were seen before their last play but not after it; every other ball moved 8 mm.
+    assert meta["counts"]["lost"] == summary["n_fallen"]
+    np.testing.assert_allclose(samples["dx_mm"], 8.0, atol=0.1)
+    assert (samples["x_mm"] <= 42.1).all()
