@@ -75,8 +75,8 @@ class PaperConfig:
     epsilon_is_greedy_probability: bool = True
     #: Hidden sigmoid units of each note's network (paper: 7).
     hidden: int = 7
-    #: Maximum Levenberg-Marquardt iterations per refit (MATLAB trainlm default: 1000; the nets converge sooner).
-    lm_iterations: int = 100
+    #: Maximum LM iterations per refit (MATLAB trainlm: 1000 epochs; warm-started refits change little per episode).
+    lm_iterations: int = 25
     #: Initial LM damping mu (MATLAB trainlm: 0.001).
     lm_mu: float = 1e-3
     #: Factor dividing mu after an accepted step (MATLAB: 0.1 multiplies).
@@ -85,6 +85,10 @@ class PaperConfig:
     lm_mu_increase: float = 10.0
     #: A note's refit stops once mu exceeds this (MATLAB: 1e10).
     lm_mu_max: float = 1e10
+    #: A note's refit stops once the gradient of its squared error is below this (MATLAB min_grad: 1e-7).
+    lm_min_grad: float = 1e-7
+    #: A note's refit also stops when an accepted step lowers its squared error by less than this fraction (ours).
+    lm_rel_tol: float = 1e-4
     #: Fraction of each note's transitions held out for validation stopping (MATLAB fitnet default 0.15; 0 = off).
     validation_fraction: float = 0.15
     #: Refit stops after this many consecutive validation increases (MATLAB max_fail: 6).
@@ -388,14 +392,15 @@ class PaperNetworks:
         hid = torch.sigmoid(torch.einsum("nd,ahd->nah", x, w1) + b1)
         return torch.einsum("nah,ah->na", hid, w2) + b2
 
-    def forward_own(self, x: torch.Tensor, params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each note's network on its own inputs ``x`` (A, M, D): outputs (A, M) and Jacobian (A, M, n_params)."""
-        w1, b1, w2, b2 = self._unpack(params)
-        hid = torch.sigmoid(torch.einsum("amd,ahd->amh", x, w1) + b1[:, None, :])
-        out = torch.einsum("amh,ah->am", hid, w2) + b2[:, None]
-        g = w2[:, None, :] * hid * (1 - hid)                                  # d out / d (hidden pre-activation)
-        jac = torch.cat([(g[..., :, None] * x[..., None, :]).flatten(2), g, hid,
-                         torch.ones_like(out)[..., None]], dim=2)
+    def forward_rows(self, x: torch.Tensor, note: torch.Tensor,
+                     params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Row i through note ``note[i]``'s network: inputs (n, D) -> outputs (n,) and Jacobian (n, n_params)
+        with respect to that note's weights."""
+        w1, b1, w2, b2 = (t[note] for t in self._unpack(params))
+        hid = torch.sigmoid(torch.einsum("nd,nhd->nh", x, w1) + b1)
+        out = (hid * w2).sum(1) + b2
+        g = w2 * hid * (1 - hid)                                           # d out / d (hidden pre-activation)
+        jac = torch.cat([(g[:, :, None] * x[:, None, :]).flatten(1), g, hid, torch.ones_like(out)[:, None]], dim=1)
         return out, jac
 
 
@@ -413,76 +418,97 @@ def q_targets_paper(reward: np.ndarray, next_q: np.ndarray, terminal: np.ndarray
     return reward + gamma * np.where(terminal, 0.0, next_q.max(axis=1))
 
 
-def levenberg_marquardt(nets: PaperNetworks, x: torch.Tensor, y: torch.Tensor, train_mask: torch.Tensor,
-                        val_mask: torch.Tensor, config: PaperConfig) -> tuple[torch.Tensor, np.ndarray]:
+def levenberg_marquardt(nets: PaperNetworks, x: torch.Tensor, note: torch.Tensor, y: torch.Tensor,
+                        train: torch.Tensor, config: PaperConfig) -> tuple[torch.Tensor, np.ndarray]:
     """Fit every note's network at once by Levenberg-Marquardt (batched over notes), with validation stopping.
+
+    The rows of all notes are kept flat (no padding to the most played note): per-note normal equations are
+    accumulated with ``index_add``, solved in one batch, and each note has its own damping and stopping.
 
     Parameters
     ----------
     nets : PaperNetworks
         Starting weights (``nets.params``); not modified.
-    x : tensor (A, M, D)
-        Each note's inputs, padded to the largest note's M.
-    y : tensor (A, M)
+    x : tensor (n, D)
+        Scaled inputs of every transition.
+    note : int tensor (n,)
+        The note (network) of each row.
+    y : tensor (n,)
         Targets.
-    train_mask, val_mask : bool tensors (A, M)
-        Which rows of each note are training and validation data (padding is in neither).
+    train : bool tensor (n,)
+        Training rows; the others are the validation rows of their note.
     config : PaperConfig
 
     Returns
     -------
     params : tensor (A, n_params)
-        The fitted weights (best on validation when validation is used).
+        The fitted weights (best on validation for notes that have validation rows).
     iterations : int array (A,)
         LM iterations used per note.
     """
+    order = torch.argsort(note, stable=True)                  # rows grouped by note: J_a^T J_a per segment
+    x, note, y, train = x[order], note[order], y[order], train[order]
+    bounds = np.searchsorted(note.numpy(), np.arange(nets.shape[0] + 1))
     params = nets.params.clone()
     n_notes, n_par = params.shape
-    tm = train_mask.to(torch.float64)
-    vm = val_mask.to(torch.float64)
-    has_val = val_mask.any(dim=1)
+    tm = train.to(torch.float64)
+    vm = 1.0 - tm
+    has_val = torch.zeros(n_notes, dtype=torch.float64).index_add_(0, note, vm) > 0
+    active = torch.zeros(n_notes, dtype=torch.float64).index_add_(0, note, tm) > 0
     mu = torch.full((n_notes,), config.lm_mu, dtype=torch.float64)
-    active = train_mask.any(dim=1)
     eye = torch.eye(n_par, dtype=torch.float64)
-    out, jac = nets.forward_own(x, params)
+
+    def per_note(values: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(n_notes, dtype=torch.float64).index_add_(0, note, values)
+
+    out, jac = nets.forward_rows(x, note, params)
     err = (y - out) * tm
-    sse = (err ** 2).sum(1)
-    val = (((y - out) ** 2) * vm).sum(1)
-    best_val = val.clone()
+    sse = per_note(err ** 2)
+    best_val = per_note((y - out) ** 2 * vm)
     best = params.clone()
     fails = torch.zeros(n_notes, dtype=torch.int64)
     iterations = np.zeros(n_notes, dtype=np.int64)
     for _ in range(config.lm_iterations):
         if not bool(active.any()):
             break
-        jm = jac * tm[..., None]
-        jtj = jm.transpose(1, 2) @ jm
-        jte = (jm * err[..., None]).sum(1)
-        reg = config.ridge * params if config.ridge > 0 else 0.0
+        jm = jac * tm[:, None]
+        jtj = torch.zeros((n_notes, n_par, n_par), dtype=torch.float64)
+        for a in np.flatnonzero(active.numpy()):
+            seg = jm[bounds[a]:bounds[a + 1]]
+            jtj[a] = seg.T @ seg
+        jte = torch.zeros((n_notes, n_par), dtype=torch.float64).index_add_(0, note, jm * err[:, None])
+        active = active & (jte.abs().amax(1) >= config.lm_min_grad)
+        reg = config.ridge * params
         lhs = jtj + (mu + config.ridge)[:, None, None] * eye
-        step = torch.linalg.solve(lhs, (jte - reg)[..., None])[..., 0]
-        trial = params + step * active[:, None]
-        t_out, t_jac = nets.forward_own(x, trial)
+        lhs = torch.where(torch.isfinite(lhs), lhs, 0.0)
+        step, info = torch.linalg.solve_ex(lhs, (jte - reg)[..., None])
+        step = step[..., 0]
+        solved = (info == 0) & torch.isfinite(step).all(1)          # a singular system counts as a rejected step
+        step = torch.where((solved & active)[:, None], step, 0.0)
+        trial = params + step
+        t_out, t_jac = nets.forward_rows(x, note, trial)
         t_err = (y - t_out) * tm
-        t_sse = (t_err ** 2).sum(1) + config.ridge * (trial ** 2).sum(1)
-        cur = sse + config.ridge * (params ** 2).sum(1)
-        accept = active & torch.isfinite(t_sse) & (t_sse < cur)
-        a = accept[:, None]
-        params = torch.where(a, trial, params)
-        out = torch.where(a, t_out, out)
-        jac = torch.where(accept[:, None, None], t_jac, jac)
-        err = torch.where(a, t_err, err)
-        sse = torch.where(accept, (t_err ** 2).sum(1), sse)
+        t_sse = per_note(t_err ** 2)
+        penalty_now = config.ridge * (params ** 2).sum(1)
+        penalty_new = config.ridge * (trial ** 2).sum(1)
+        accept = active & solved & torch.isfinite(t_sse) & (t_sse + penalty_new < sse + penalty_now)
+        params = torch.where(accept[:, None], trial, params)
+        row_ok = accept[note]
+        out = torch.where(row_ok, t_out, out)
+        jac = torch.where(row_ok[:, None], t_jac, jac)
+        err = torch.where(row_ok, t_err, err)
+        converged = accept & (sse - t_sse <= config.lm_rel_tol * sse)
+        sse = torch.where(accept, t_sse, sse)
         mu = torch.where(accept, mu / config.lm_mu_decrease, mu * config.lm_mu_increase)
         iterations += active.numpy().astype(np.int64)
         # Validation stopping (MATLAB's max_fail): count accepted steps that do not improve the held-out error.
-        val = (((y - out) ** 2) * vm).sum(1)
+        val = per_note((y - out) ** 2 * vm)
         improved = accept & (val < best_val)
         worse = accept & ~improved & has_val
         best_val = torch.where(improved, val, best_val)
-        best = torch.where((improved | ~has_val)[:, None], params, best)
+        best = torch.where((improved | (accept & ~has_val))[:, None], params, best)
         fails = torch.where(improved, torch.zeros_like(fails), fails + worse.to(torch.int64))
-        active = active & (mu < config.lm_mu_max) & (fails < config.max_fail)
+        active = active & (mu < config.lm_mu_max) & (fails < config.max_fail) & ~converged
     return best, iterations
 
 
@@ -527,23 +553,14 @@ class PaperLearner:
         """Refit every note's network on all its transitions to R + gamma max_b Q_{k-1}(s', b)."""
         c, d = self.config, self.data
         targets = q_targets_paper(d.reward, self.q_values(d.next_state_mm), d.terminal, c.gamma)
-        x_all = _scale(d.state_mm, self.task)
+        x = _scale(d.state_mm, self.task)
         counts = np.bincount(d.action, minlength=self.n_notes)
-        m = max(int(counts.max()), 1)
-        x = np.zeros((self.n_notes, m, x_all.shape[1]))
-        y = np.zeros((self.n_notes, m))
-        train = np.zeros((self.n_notes, m), bool)
-        val = np.zeros((self.n_notes, m), bool)
-        for a in range(self.n_notes):
-            rows = np.flatnonzero(d.action == a)
-            k = rows.size
-            x[a, :k], y[a, :k] = x_all[rows], targets[rows]
-            held = self.rng.random(k) < c.validation_fraction if k >= 10 else np.zeros(k, bool)
-            train[a, :k], val[a, :k] = ~held, held
+        # Validation rows: a fraction of each note's transitions, for notes with at least 10 of them.
+        held = (self.rng.random(len(d)) < c.validation_fraction) & (counts[d.action] >= 10)
         if not c.warm_start:
             self.nets.params = self.nets._init(self.generator)
-        params, its = levenberg_marquardt(self.nets, torch.as_tensor(x), torch.as_tensor(y),
-                                          torch.as_tensor(train), torch.as_tensor(val), c)
+        params, its = levenberg_marquardt(self.nets, torch.as_tensor(x), torch.as_tensor(d.action),
+                                          torch.as_tensor(targets), torch.as_tensor(~held), c)
         self.nets.params = params
         logger.debug("episode %d: LM refit, median %d iterations", self.episode, int(np.median(its)))
 

@@ -98,12 +98,12 @@ def test_paper_networks_are_2_7_1_per_note_and_jacobian_is_exact():
     w1, b1, w2, b2 = nets._unpack(nets.params)
     hidden = torch.sigmoid(x @ w1[0].T + b1[0])
     assert torch.allclose(q[:, 0], hidden @ w2[0] + b2[0])
-    # The analytic Jacobian that LM uses equals autograd's.
-    xa = x.expand(52, 5, 2).contiguous()
-    _, jac = nets.forward_own(xa, nets.params)
-    p = nets.params.clone().requires_grad_(True)
-    auto = torch.autograd.functional.jacobian(lambda par: nets.forward_own(xa, par)[0][7], p)[:, 7, :]
-    assert torch.allclose(jac[7], auto, atol=1e-12)
+    # Row i through its own note's network, and the analytic Jacobian that LM uses equals autograd's.
+    note = torch.tensor([7, 7, 0, 51, 7])
+    out, jac = nets.forward_rows(x, note, nets.params)
+    assert torch.allclose(out, q[torch.arange(5), note])
+    auto = torch.autograd.functional.jacobian(lambda par: nets.forward_rows(x, note, par)[0], nets.params.clone())
+    assert torch.allclose(jac, auto[torch.arange(5), note], atol=1e-12)
 
 
 def test_paper_targets_formula():
@@ -135,13 +135,13 @@ def test_paper_refit_uses_previous_networks_for_targets():
 def test_levenberg_marquardt_fits_a_smooth_function_per_note():
     gen = torch.Generator().manual_seed(3)
     nets = nfq.PaperNetworks(3, 2, 7, gen)
-    x = torch.rand((3, 150, 2), dtype=torch.float64, generator=gen) * 2 - 1
-    y = torch.stack([torch.sin(2 * x[0, :, 0]), x[1, :, 0] * x[1, :, 1], torch.tanh(3 * x[2, :, 1])])
-    mask = torch.ones((3, 150), dtype=torch.bool)
+    x = torch.rand((450, 2), dtype=torch.float64, generator=gen) * 2 - 1
+    note = torch.arange(450) % 3
+    y = torch.stack([torch.sin(2 * x[:, 0]), x[:, 0] * x[:, 1], torch.tanh(3 * x[:, 1])])[note, torch.arange(450)]
     cfg = nfq.PaperConfig(lm_iterations=200)
-    params, its = nfq.levenberg_marquardt(nets, x, y, mask, torch.zeros_like(mask), cfg)
-    out, _ = nets.forward_own(x, params)
-    rmse = ((out - y) ** 2).mean(1).sqrt()
+    params, its = nfq.levenberg_marquardt(nets, x, note, y, torch.ones(450, dtype=torch.bool), cfg)
+    out, _ = nets.forward_rows(x, note, params)
+    rmse = torch.stack([((out - y)[note == a] ** 2).mean().sqrt() for a in range(3)])
     assert torch.all(rmse < 0.02), rmse
     assert np.all(its > 0)
 
