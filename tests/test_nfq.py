@@ -116,7 +116,7 @@ def test_paper_targets_formula():
 
 def test_paper_refit_uses_previous_networks_for_targets():
     task = nfq.Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0))
-    learner = nfq.PaperLearner(task, 4, nfq.PaperConfig(validation_fraction=0.0), seed=1)
+    learner = nfq.PaperLearner(task, 4, nfq.PaperConfig(validation_fraction=0.0, lm_iterations=100), seed=1)
     rng = np.random.default_rng(0)
     n = 200
     s = rng.uniform(5, 45, (n, 1, 2))
