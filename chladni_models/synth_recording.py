@@ -49,7 +49,7 @@ TRUTH_FILE = "truth_tracks.parquet"
 class SynthRecordingParameters:
     """Everything that shapes a synthetic recording (lengths in mm, times in frames unless named)."""
 
-    n_particles: int = 200
+    n_particles: int = 600
     """Balls kept on the plate (fresh ones are sprinkled between plays to top up)."""
     plays_per_note: int = 6
     """Plays of every note, in a random order."""
@@ -61,7 +61,7 @@ class SynthRecordingParameters:
     fps: float = 42.0
     rest_frames: int = 3
     """Silent frames between two plays (the balls are sprinkled after the first of them)."""
-    reset_every: int = 8
+    reset_every: int = 4
     """Every this many plays all balls are swept off and a fresh set is sprinkled, as the lab does to keep
     the plate evenly covered (balls gather on nodal lines otherwise); 0: never."""
     particle_diameter_mm: float = DEFAULT_PARTICLE_DIAMETER_MM
@@ -282,7 +282,7 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
     out : path-like
         Recording folder to create. It is built beside under a temporary name and renamed when complete.
     params : SynthRecordingParameters, optional
-        Defaults: 200 balls, 6 plays per note, 512 x 512 px MPEG-4 video.
+        Defaults: 600 balls, 6 plays per note, 512 x 512 px MPEG-4 video, swept every 4 plays.
     progress : bool
         Show a progress bar on stderr.
     truth_source : path-like, optional

@@ -200,7 +200,7 @@ def test_default_recording_end_to_end(tmp_path):
     tracks, _ = track_recording(folder, jobs=2, progress=False)
     samples, _meta = extract_samples(tracks, folder)
     per_note = samples.groupby("note").size()
-    assert len(per_note) == 52 and per_note.min() >= 1000
+    assert len(per_note) == 52 and per_note.min() >= 3000
     _, true_samples = _truth_samples(folder)
     assert len(samples) >= 0.99 * len(true_samples)
     errors = []
