@@ -85,7 +85,7 @@ def _controllers(plate: Path, rollouts: int) -> dict:
     return out
 
 
-def speed(plate: Path, episodes: int) -> None:
+def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
     """Time nfq-paper (no evaluation rollouts) and compare one refit with per-note scipy LM on the same data."""
     import gymnasium
     import torch
@@ -98,7 +98,7 @@ def speed(plate: Path, episodes: int) -> None:
     kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
     env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=110, start_mode="box", **kw)
     task = nfq.Task.from_env(env, TARGET, TOL, start_mm=START)
-    for algo in ("nfq-paper", "nfq"):
+    for algo in algos:
         t0 = time.perf_counter()
         res = nfq.train(env, task, nfq.config_from_dict(algo), episodes, 0, max_steps=110)
         print(f"{algo}: {episodes} episodes ({len(res.learner.data)} transitions) in "
@@ -149,7 +149,8 @@ def main() -> int:
     args = parser.parse_args()
     if args.speed:
         folder = Path(tempfile.mkdtemp(prefix="chladni-learn-"))
-        speed(_plate_path(args.plates.split(",")[0], folder), 200 if args.episodes == 20 else args.episodes)
+        speed(_plate_path(args.plates.split(",")[0], folder), 200 if args.episodes == 20 else args.episodes,
+              (args.algo,))
         return 0
     if args.quick:
         args.plates, args.seeds, args.rollouts = "ref0", "0,1", 30

@@ -798,8 +798,11 @@ class NFQLearner:
         c, d = self.config, self.replay
         if self.rbf is not None:
             self.rbf.prepare(d.state_mm, d.action)
-            for _ in range(c.rbf_iterations):
-                self.rbf.fit(self.targets(copy.deepcopy(self.rbf)))
+            phi_next = self.rbf.features(d.next_state_mm)                    # fixed over the iterations
+            end = d.terminal if c.bootstrap_truncated else (d.terminal | d.truncated)
+            for _ in range(c.rbf_iterations if c.gamma > 0 else 1):          # gamma 0: targets do not depend on Q
+                value = (phi_next @ self.rbf.weights.T).max(1).values.numpy()
+                self.rbf.fit(d.reward + c.gamma * np.where(end, 0.0, value))
             return
         x = self._inputs(d.state_mm, d.goal_mm)
         action = torch.as_tensor(d.action)
