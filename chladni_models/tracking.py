@@ -1,16 +1,17 @@
 """Particle tracking: sub-pixel detection of the balls in every frame and linking them into tracks.
 
 Detection follows trackpy's recipe (Crocker & Grier): a band-pass (Gaussian of ``noise_size`` minus a box
-of the particle's size) removes the uneven lighting and the sensor noise; local maxima above a threshold
-are the candidates; each is refined to sub-pixel precision by an iterated, intensity-weighted centroid in a
-circular mask. Unlike trackpy the mask is anti-aliased and re-centred on the sub-pixel estimate, which
-removes most of the pixel-locking bias, and everything is vectorised over the particles of a frame with
-OpenCV filters, so it is an order of magnitude faster at equal or better accuracy.
+of 1.7 ball diameters) removes the uneven lighting, the texture and the sensor noise; local maxima above a
+calibrated threshold are the candidates; each is refined to sub-pixel precision by an iterated,
+intensity-weighted centroid in a circular mask. Unlike trackpy the mask is anti-aliased and re-centred on
+the sub-pixel estimate, which removes most of the pixel-locking bias; balls of 7 px and more are first found
+on a 2x-downsampled band-pass and the full-resolution band-pass is evaluated only in patches around them;
+everything is vectorised over the balls of a frame. It is about 30 times faster than trackpy's numba
+``locate`` at a lower RMS error (``benchmarks/track.py``).
 
-Linking is a nearest-neighbour linker with memory whose ambiguous subnetworks are solved by an assignment,
-like trackpy's ``link`` but vectorised (about 20 times faster), for videos, and a predictive Hungarian
-assignment for the lab's before/after image pairs, where balls move up to a few mm
-between the two images.
+Videos are linked by a nearest-neighbour linker with memory whose ambiguous subnetworks are solved by a
+minimum-cost assignment (the tracks of trackpy's ``link``, about 8 times faster); the lab's before/after
+image pairs by a predictive Hungarian assignment, as balls move up to a few mm between the two images.
 
 The tracks table (see ``docs/recording-format.md``) has columns ``frame, particle, x_px, y_px, x_mm, y_mm,
 mass, size, recording``.
