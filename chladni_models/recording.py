@@ -57,6 +57,10 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+# FFmpeg (inside OpenCV) would print its own complaints about a damaged file on stderr, beside our one-line
+# error; silence it unless the user asked for its output.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
 #: Version of ``recording.json`` this package writes and reads.
 RECORDING_FORMAT_VERSION = 1
 #: Video containers read through OpenCV.

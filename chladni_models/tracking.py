@@ -721,9 +721,13 @@ def track(recording: Recording, *, jobs: int = 1, progress: bool = True,
         tail = 0
         while tail < len(damaged) and damaged[-1 - tail] == n - 1 - tail:
             tail += 1
-        if tail and recording.frames.kind == "video":
+        last_needed = int(recording.plays["end_frame"].max()) if len(recording.plays) else -1
+        if tail and recording.frames.kind == "video" and (tail > 2 or n - tail <= last_needed):
+            # A container may over-state its frame count by a frame or two; more, or plays reaching into the
+            # frames that do not decode, is a truncated file.
             raise InputError(recording.frames.path, f"truncated video: the container declares {n} frames but "
-                                                    f"the last {tail} do not decode")
+                                                    f"the last {tail} do not decode (plays need frames up to "
+                                                    f"{last_needed})")
         logger.warning("%s: %d damaged frame(s) skipped: %s", recording.name, len(damaged),
                        _frame_list(damaged))
     if det.empty:

@@ -186,3 +186,29 @@ def test_pairs_without_corners_need_them_on_the_command_line(tmp_path, pairs, ca
     assert main(["track", str(folder), "--out", str(out), "--corners-px", flat]) == 0
     frame, _ = read_parquet_table(out)
     np.testing.assert_allclose(frame["x_mm"].to_numpy(), pairs[2]["x_mm"].to_numpy())
+
+
+def test_truncated_avi_names_the_missing_frames(tmp_path, truth_plate, capsys):
+    import json
+
+    import cv2
+
+    folder = tmp_path / "avi"
+    synth_recording(truth_plate, folder, SynthRecordingParameters(n_particles=20, plays_per_note=1, size_px=256,
+                                                                  layout="images", seed=6), progress=False)
+    writer = cv2.VideoWriter(str(folder / "video.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 42.0, (256, 256),
+                             isColor=False)
+    for f in sorted((folder / "frames").iterdir()):
+        writer.write(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE))
+    writer.release()
+    shutil.rmtree(folder / "frames")
+    info = json.loads((folder / "recording.json").read_text())
+    info["frames"] = "video.avi"
+    (folder / "recording.json").write_text(json.dumps(info))
+    data = (folder / "video.avi").read_bytes()
+    (folder / "video.avi").write_bytes(data[: int(len(data) * 0.7)])
+    out = tmp_path / "tracks.parquet"
+    assert main(["track", str(folder), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "video.avi: truncated video" in err[0] and "do not decode" in err[0]
+    assert not out.exists()
