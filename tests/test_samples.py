@@ -30,8 +30,9 @@ def truth_plate():
 def tracked(request, tmp_path_factory, truth_plate):
     layout = request.param
     folder = tmp_path_factory.mktemp("samples") / layout
-    params = SynthRecordingParameters(n_particles=40 if layout == "video" else 80, plays_per_note=2,
-                                      size_px=1024, layout=layout, seed=5)
+    params = SynthRecordingParameters(n_particles=60 if layout == "video" else 80,
+                                      plays_per_note=1 if layout == "video" else 2, size_px=1024, layout=layout,
+                                      seed=5)
     synth_recording(truth_plate, folder, params, progress=False)
     tracks, _ = track_recording(folder, progress=False)
     return folder, tracks

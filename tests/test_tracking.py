@@ -24,7 +24,7 @@ def truth_plate():
 
 def _make(tmp_path_factory, truth, name, **kw):
     folder = tmp_path_factory.mktemp("rec") / name
-    params = SynthRecordingParameters(**{"n_particles": 40, "plays_per_note": 2, "size_px": 1024, "seed": 1, **kw})
+    params = SynthRecordingParameters(**{"n_particles": 40, "plays_per_note": 1, "size_px": 1024, "seed": 1, **kw})
     summary = synth_recording(truth, folder, params, progress=False)
     return folder, summary
 
