@@ -63,7 +63,7 @@ $(DEMO)/samples.parquet: $(DEMO)/tracks.parquet
 	$(CHLADNI) samples $< --recording $(RECORDING) --out $@
 
 $(DEMO)/plate.parquet: $(DEMO)/samples.parquet
-	$(CHLADNI) fit $< --out $@ --jobs $(JOBS)
+	$(CHLADNI) fit $< --out $@ --grid 51 --jobs $(JOBS)
 
 $(DEMO)/fit_vs_truth.txt: $(DEMO)/plate.parquet $(DEMO)/reference.parquet
 	$(CHLADNI) compare $^ --inner-fraction 0.8 > $@.tmp && mv $@.tmp $@

@@ -10,6 +10,9 @@ from .envs import ENV_ID, PlateEnv, Rig, SimulatedRig
 from .errors import InputError
 from .fileio import atomic_path, provenance, read_parquet_table, sha256_file, write_parquet_table
 
+# Plate-model fitting
+from .fitting import NotFittedError, PlateFitter
+
 # Import of the lab's MATLAB maps
 from .matlab import read_mat_maps, read_mode_info
 from .notes import chromatic_notes, frequency_to_name, note_name, notes_table, resolve_notes
@@ -17,6 +20,13 @@ from .plate_model import COLUMNS, FIELDS, FORMAT_VERSION, PlateModel
 from .plotting import plot_fields
 from .realism import REAL_PLATE_RANGES, plate_statistics
 
+# Recordings, synthetic recordings, tracking and samples
+from .recording import Recording, homography, mm_to_px, open_recording, px_to_mm, read_plays
+
 # Physical reference plate (ground truth)
 from .reference_plate import ReferencePlateParameters, draw_parameters, reference_plate
+from .samples import SAMPLE_COLUMNS, extract_samples, samples_from_recording
 from .simulator import Simulator, distance_to_target, progress_reward
+from .synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
+from .synthetic_samples import draw_samples, samples_metadata
+from .tracking import TRACK_COLUMNS, DetectionParameters, track, track_recording
