@@ -21,6 +21,7 @@ from .errors import InputError
 __all__ = [
     "METADATA_KEY",
     "atomic_path",
+    "json_safe",
     "provenance",
     "read_parquet_table",
     "sha256_file",
@@ -61,6 +62,17 @@ def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iter
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+
+
+def json_safe(data: Any) -> Any:
+    """``data`` with every float NaN replaced by ``None``, so ``json.dumps`` writes standard JSON (null)."""
+    if isinstance(data, dict):
+        return {k: json_safe(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [json_safe(v) for v in data]
+    if isinstance(data, float) and data != data:
+        return None
+    return data
 
 
 def sha256_file(path: str | os.PathLike[str], chunk_bytes: int = 1 << 20) -> str:

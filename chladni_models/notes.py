@@ -14,6 +14,7 @@ __all__ = [
     "DEFAULT_DURATION_MS",
     "DEFAULT_N_NOTES",
     "NOTE_COLUMNS",
+    "as_note_indices",
     "chromatic_notes",
     "frequency_to_name",
     "note_name",
@@ -118,3 +119,24 @@ def resolve_notes(values: Sequence[object] | pd.Series, notes: pd.DataFrame,
             raise InputError(source, f"unknown note {text!r} (index must be a whole number 0-{n - 1})")
         out[k] = int(number)
     return out
+
+
+def as_note_indices(notes: object, n_notes: int) -> np.ndarray:
+    """Check that ``notes`` are whole note indices in ``0 .. n_notes - 1``; returns them as an int array.
+
+    Float arrays holding whole numbers are accepted (a policy network's argmax often comes as float).
+
+    Raises
+    ------
+    ValueError
+        For non-integer values or indices out of range.
+    """
+    k = np.asarray(notes)
+    if k.dtype.kind not in "iu":
+        if k.dtype.kind == "f" and np.all(np.isfinite(k)) and np.all(k == np.round(k)):
+            k = k.astype(np.int64)
+        else:
+            raise ValueError("notes must be integer note indices")
+    if k.size and (k.min() < 0 or k.max() >= n_notes):
+        raise ValueError(f"note index out of range 0-{n_notes - 1}")
+    return k

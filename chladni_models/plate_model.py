@@ -23,7 +23,7 @@ import pandas as pd
 from .errors import InputError
 from .fileio import provenance as make_provenance
 from .fileio import read_parquet_table, write_parquet_table
-from .notes import NOTE_COLUMNS, chromatic_notes
+from .notes import NOTE_COLUMNS, as_note_indices, chromatic_notes
 
 __all__ = ["COLUMNS", "FIELDS", "FORMAT_VERSION", "PlateModel"]
 
@@ -173,14 +173,7 @@ class PlateModel:
         xy = np.asarray(xy_mm, dtype=float)
         if xy.shape[-1:] != (2,):
             raise ValueError(f"xy_mm must have shape (..., 2), got {xy.shape}")
-        notes = np.asarray(note)
-        if notes.dtype.kind not in "iu":
-            if notes.dtype.kind == "f" and np.all(np.isfinite(notes)) and np.all(notes == np.round(notes)):
-                notes = notes.astype(np.int64)
-            else:
-                raise ValueError("note must be an integer index or an integer array")
-        if notes.size and (notes.min() < 0 or notes.max() >= self.n_notes):
-            raise ValueError(f"note index out of range 0-{self.n_notes - 1}")
+        notes = as_note_indices(note, self.n_notes)
         shape = np.broadcast_shapes(xy.shape[:-1], notes.shape)
         x = np.broadcast_to(xy[..., 0], shape)
         y = np.broadcast_to(xy[..., 1], shape)

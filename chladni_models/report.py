@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .fileio import atomic_path
+from .fileio import atomic_path, json_safe
 
 __all__ = ["write_report"]
 
@@ -129,16 +129,6 @@ def _table(evaluation: dict[str, Any]) -> str:
             f"<th>return over 60 plays (mm)</th></tr>{body}</table>")
 
 
-def _json_clean(data: Any) -> Any:
-    if isinstance(data, dict):
-        return {k: _json_clean(v) for k, v in data.items()}
-    if isinstance(data, list | tuple):
-        return [_json_clean(v) for v in data]
-    if isinstance(data, float) and data != data:
-        return None
-    return data
-
-
 def write_report(run_dir: str | os.PathLike[str], model_path: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                  evaluation: dict[str, Any], truth_path: str | os.PathLike[str] | None = None, rollouts: int = 20,
                  seed: int = 0, note: int | None = None) -> Path:
@@ -206,7 +196,7 @@ def write_report(run_dir: str | os.PathLike[str], model_path: str | os.PathLike[
         fit_html = ("<h2>Fit quality against the truth</h2><p>" + ", ".join(
             f"{k.replace('_', ' ')}: {v:.3f}" for k, v in metrics["fit_vs_truth"].items()) + "</p>")
     with atomic_path(out / "metrics.json") as tmp:
-        tmp.write_text(json.dumps(_json_clean(metrics), indent=2) + "\n")
+        tmp.write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
     task = learner.task
     title = html.escape(str(run_dir))
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>chladni report: {title}</title>

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from .notes import as_note_indices
 from .plate_model import PlateModel
 
 __all__ = ["NOISE_MODES", "Simulator", "distance_to_target", "load_model", "progress_reward"]
@@ -147,20 +148,13 @@ class Simulator:
         if xy.ndim < 2 or xy.shape[-1] != 2:
             raise ValueError(f"xy_mm must have shape (..., P, 2), got {xy.shape}")
         batch = xy.shape[:-2]
-        k = np.asarray(notes)
-        if k.dtype.kind not in "iu":
-            if k.dtype.kind == "f" and np.all(np.isfinite(k)) and np.all(k == np.round(k)):
-                k = k.astype(np.int64)
-            else:
-                raise ValueError("notes must be integer note indices")
+        k = as_note_indices(notes, self.n_notes)
         if k.shape != batch:
             try:
                 k = np.broadcast_to(k, batch)
             except ValueError:
                 raise ValueError(f"notes must have the batch shape {batch} of xy_mm {xy.shape}, "
                                  f"got {k.shape}") from None
-        if k.size and (k.min() < 0 or k.max() >= self.n_notes):
-            raise ValueError(f"note index out of range 0-{self.n_notes - 1}")
         return xy, k, batch
 
     def _workspace(self, n: int) -> dict[str, np.ndarray]:

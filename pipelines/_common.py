@@ -7,6 +7,8 @@ import json
 import sys
 from typing import Any
 
+from chladni_models.fileio import json_safe
+
 
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0."""
@@ -30,15 +32,5 @@ def plate_size(text: str) -> tuple[float, float]:
 
 def print_json(data: Any) -> None:
     """Print ``data`` as indented JSON (NaN written as null) on stdout."""
-    json.dump(_clean(data), sys.stdout, indent=2, sort_keys=False)
+    json.dump(json_safe(data), sys.stdout, indent=2, sort_keys=False)
     sys.stdout.write("\n")
-
-
-def _clean(data: Any) -> Any:
-    if isinstance(data, dict):
-        return {k: _clean(v) for k, v in data.items()}
-    if isinstance(data, list | tuple):
-        return [_clean(v) for v in data]
-    if isinstance(data, float) and data != data:
-        return None
-    return data

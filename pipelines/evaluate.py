@@ -101,9 +101,9 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from chladni_models.errors import InputError
-    from chladni_models.fileio import atomic_path
+    from chladni_models.fileio import atomic_path, json_safe
 
-    from ._common import _clean, print_json
+    from ._common import print_json
 
     if args.rollouts < 1:
         raise InputError(None, f"--rollouts must be at least 1, got {args.rollouts}")
@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
                        args.dp_grid, progress=True)
     if args.out:
         with atomic_path(args.out) as tmp:
-            tmp.write_text(json.dumps(_clean(doc), indent=2) + "\n")
+            tmp.write_text(json.dumps(json_safe(doc), indent=2) + "\n")
     if args.json:
         print_json(doc)
         return 0
