@@ -220,3 +220,29 @@ def test_cli_bad_recording_exits_2_without_output(tmp_path, capsys):
     assert len(err) == 1 and "outside" in err[0] and "recording.json" in err[0]
     assert not out.exists()
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_damaged_frame_inside_a_video_is_reported_and_the_rest_stays_in_step(tmp_path):
+    # An MJPG AVI whose 11th frame has its JPEG data wiped (the container's chunk headers intact): the source
+    # must report exactly that frame as undecodable and keep the numbering of the others.
+    import cv2
+
+    from chladni_models.recording import FrameSource
+
+    path = tmp_path / "video.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 40, (64, 64), False)
+    for i in range(20):
+        writer.write(np.full((64, 64), 10 * i, np.uint8))
+    writer.release()
+    data = bytearray(path.read_bytes())
+    starts = [i for i in range(len(data) - 1) if data[i] == 0xFF and data[i + 1] == 0xD8]
+    assert len(starts) == 20
+    end = starts[11] - 8  # the next frame's 8-byte AVI chunk header ("00dc" + size) stays
+    assert bytes(data[end:end + 4]) == b"00dc"
+    data[starts[10]:end] = bytes(end - starts[10])
+    path.write_bytes(bytes(data))
+    frames = dict(FrameSource("video", path).iter_frames())
+    assert frames[10] is None
+    good = {k: round(float(f.mean())) for k, f in frames.items() if f is not None}
+    assert set(good) == set(range(20)) - {10}
+    assert all(abs(v - 10 * k) <= 2 for k, v in good.items())
