@@ -59,18 +59,23 @@ def test_truth_samples_are_the_true_motion(tracked):
     assert (got["note"] == row["note"]).all()
 
 
-def test_displacements_match_the_truth(tracked):
-    folder, tracks = tracked
-    _, true_samples = _truth_samples(folder)
-    samples, meta = extract_samples(tracks, folder)
-    assert len(samples) >= 0.99 * len(true_samples)
+def _displacement_errors(samples, true_samples):
+    """|measured - true displacement| (mm) per measured sample, matched by play and start position (inf if none)."""
     errors = []
     for play, g in samples.groupby("play"):
         t = true_samples[true_samples["play"] == play]
         d, i = cKDTree(t[["x_mm", "y_mm"]].to_numpy()).query(g[["x_mm", "y_mm"]].to_numpy())
         e = g[["dx_mm", "dy_mm"]].to_numpy() - t[["dx_mm", "dy_mm"]].to_numpy()[i]
         errors.append(np.where(d < 0.05, np.hypot(e[:, 0], e[:, 1]), np.inf))
-    err = np.concatenate(errors)
+    return np.concatenate(errors)
+
+
+def test_displacements_match_the_truth(tracked):
+    folder, tracks = tracked
+    _, true_samples = _truth_samples(folder)
+    samples, meta = extract_samples(tracks, folder)
+    assert len(samples) >= 0.99 * len(true_samples)
+    err = _displacement_errors(samples, true_samples)
     assert np.mean(err <= 0.01) >= 0.99  # mm
     assert meta["counts"]["kept"] == len(samples)
 
@@ -204,13 +209,7 @@ def test_default_recording_end_to_end(tmp_path):
     assert len(per_note) == 52 and per_note.min() >= 3000
     _, true_samples = _truth_samples(folder)
     assert len(samples) >= 0.99 * len(true_samples)
-    errors = []
-    for play, g in samples.groupby("play"):
-        t = true_samples[true_samples["play"] == play]
-        d, i = cKDTree(t[["x_mm", "y_mm"]].to_numpy()).query(g[["x_mm", "y_mm"]].to_numpy())
-        e = g[["dx_mm", "dy_mm"]].to_numpy() - t[["dx_mm", "dy_mm"]].to_numpy()[i]
-        errors.append(np.where(d < 0.05, np.hypot(e[:, 0], e[:, 1]), np.inf))
-    err = np.concatenate(errors)
+    err = _displacement_errors(samples, true_samples)
     # 512 px frames (8.8 px/mm): a 0.02 mm bound is 0.18 px.
     assert np.mean(err <= 0.02) >= 0.99
 
