@@ -66,7 +66,7 @@ def main() -> None:
 
     from chladni_models.recording import open_recording
     from chladni_models.reference_plate import reference_plate
-    from chladni_models.samples import samples_from_recording
+    from chladni_models.samples import displacement_errors, samples_from_recording
     from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
     from chladni_models.tracking import _Detector, _plate_mask, calibrate, detection_parameters, link_video, track
 
@@ -145,13 +145,7 @@ def main() -> None:
         e2e = rec.frames.n_frames / (time.perf_counter() - t0)
         samples, _smeta = samples_from_recording(tracks, rec)
         true_samples, _ = samples_from_recording(truth, rec, average_rest=False)
-        errs = []
-        for play, g in samples.groupby("play"):
-            t = true_samples[true_samples["play"] == play]
-            d, i = cKDTree(t[["x_mm", "y_mm"]].to_numpy()).query(g[["x_mm", "y_mm"]].to_numpy())
-            e = g[["dx_mm", "dy_mm"]].to_numpy() - t[["dx_mm", "dy_mm"]].to_numpy()[i]
-            errs.append(np.where(d < 0.1, np.hypot(e[:, 0], e[:, 1]), np.inf))
-        err = np.concatenate(errs)
+        err = displacement_errors(samples, true_samples, match_radius_mm=0.1)
         print()
         print(f"chladni track end to end on the mp4, 1 core: {e2e:.0f} frames/s over {rec.frames.n_frames} frames "
               f"(camera: {rec.fps:g} frames/s)")

@@ -23,7 +23,7 @@ from .reference_plate import ReferencePlateParameters, draw_parameters, referenc
 from .recording import Recording, homography, mm_to_px, open_recording, px_to_mm, read_plays
 from .synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
 from .tracking import TRACK_COLUMNS, DetectionParameters, track, track_recording
-from .samples import SAMPLE_COLUMNS, extract_samples, samples_from_recording
+from .samples import SAMPLE_COLUMNS, displacement_errors, extract_samples, samples_from_recording
 
 # --- Plate-model fitting
 from .fitting import NotFittedError, PlateFitter

@@ -24,7 +24,7 @@ from .errors import InputError
 from .notes import NOTE_COLUMNS
 from .recording import Recording, open_recording
 
-__all__ = ["SAMPLE_COLUMNS", "extract_samples", "samples_from_recording"]
+__all__ = ["SAMPLE_COLUMNS", "displacement_errors", "extract_samples", "samples_from_recording"]
 
 logger = logging.getLogger(__name__)
 
@@ -201,3 +201,36 @@ def extract_samples(tracks: pd.DataFrame, recording_dir: str | os.PathLike[str])
     """
     recording = open_recording(recording_dir, require_corners=False)
     return samples_from_recording(tracks, recording)
+
+
+def displacement_errors(samples: pd.DataFrame, true_samples: pd.DataFrame, match_radius_mm: float = 0.05) -> np.ndarray:
+    """Length of the displacement error of each measured sample against the truth, mm.
+
+    Each measured sample is matched, within its play, to the true sample nearest to its start position; a
+    sample with no true sample within ``match_radius_mm`` gets ``inf`` (it counts as wrong).
+
+    Parameters
+    ----------
+    samples, true_samples : DataFrame
+        Samples tables (columns ``play``, ``x_mm``, ``y_mm``, ``dx_mm``, ``dy_mm``), e.g. from
+        :func:`extract_samples` on the tracks and on ``truth_tracks.parquet`` of a synthetic recording.
+    match_radius_mm : float
+        Largest start-position distance at which two samples are the same ball's.
+
+    Returns
+    -------
+    array (n_samples,)
+        ``|measured - true displacement|`` in mm, in the order of ``samples.groupby("play")``.
+    """
+    from scipy.spatial import cKDTree
+
+    errors = [np.empty(0)]
+    for play, g in samples.groupby("play"):
+        t = true_samples[true_samples["play"] == play]
+        if t.empty:
+            errors.append(np.full(len(g), np.inf))
+            continue
+        d, i = cKDTree(t[["x_mm", "y_mm"]].to_numpy()).query(g[["x_mm", "y_mm"]].to_numpy())
+        e = g[["dx_mm", "dy_mm"]].to_numpy() - t[["dx_mm", "dy_mm"]].to_numpy()[i]
+        errors.append(np.where(d < match_radius_mm, np.hypot(e[:, 0], e[:, 1]), np.inf))
+    return np.concatenate(errors)

@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
-from scipy.spatial import cKDTree
 
 from chladni_models.cli import main
 from chladni_models.errors import InputError
@@ -16,7 +15,7 @@ from chladni_models.fileio import read_parquet_table, write_parquet_table
 from chladni_models.plate_model import PlateModel
 from chladni_models.recording import open_recording
 from chladni_models.reference_plate import reference_plate
-from chladni_models.samples import SAMPLE_COLUMNS, extract_samples, samples_from_recording
+from chladni_models.samples import SAMPLE_COLUMNS, displacement_errors, extract_samples, samples_from_recording
 from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
 from chladni_models.tracking import track_recording
 
@@ -59,23 +58,12 @@ def test_truth_samples_are_the_true_motion(tracked):
     assert (got["note"] == row["note"]).all()
 
 
-def _displacement_errors(samples, true_samples):
-    """|measured - true displacement| (mm) per measured sample, matched by play and start position (inf if none)."""
-    errors = []
-    for play, g in samples.groupby("play"):
-        t = true_samples[true_samples["play"] == play]
-        d, i = cKDTree(t[["x_mm", "y_mm"]].to_numpy()).query(g[["x_mm", "y_mm"]].to_numpy())
-        e = g[["dx_mm", "dy_mm"]].to_numpy() - t[["dx_mm", "dy_mm"]].to_numpy()[i]
-        errors.append(np.where(d < 0.05, np.hypot(e[:, 0], e[:, 1]), np.inf))
-    return np.concatenate(errors)
-
-
 def test_displacements_match_the_truth(tracked):
     folder, tracks = tracked
     _, true_samples = _truth_samples(folder)
     samples, meta = extract_samples(tracks, folder)
     assert len(samples) >= 0.99 * len(true_samples)
-    err = _displacement_errors(samples, true_samples)
+    err = displacement_errors(samples, true_samples, match_radius_mm=0.05)
     assert np.mean(err <= 0.01) >= 0.99  # mm
     assert meta["counts"]["kept"] == len(samples)
 
@@ -209,7 +197,7 @@ def test_default_recording_end_to_end(tmp_path):
     assert len(per_note) == 52 and per_note.min() >= 3000
     _, true_samples = _truth_samples(folder)
     assert len(samples) >= 0.99 * len(true_samples)
-    err = _displacement_errors(samples, true_samples)
+    err = displacement_errors(samples, true_samples, match_radius_mm=0.05)
     # 512 px frames (8.8 px/mm): a 0.02 mm bound is 0.18 px.
     assert np.mean(err <= 0.02) >= 0.99
 
