@@ -8,6 +8,12 @@ greedy and DP controllers (which know the model) on the same plate, and the trai
     .venv/bin/python benchmarks/learn.py                       # nfq, 20 episodes, reference plates 0-4 + real
     .venv/bin/python benchmarks/learn.py --algo nfq-paper --episodes 200 --seeds 0,1,2
     .venv/bin/python benchmarks/learn.py --quick               # one reference plate, 2 seeds
+    .venv/bin/python benchmarks/learn.py --task two --episodes 500 --checkpoints 100 --plates real,ref0 --seeds 0,1,2
+    .venv/bin/python benchmarks/learn.py --task three --episodes 5000 --checkpoints 500 --plates real,ref0 --seeds 0,1,2
+
+Tasks: "one" (above), "two" ((15,15)->(35,15) and (15,35)->(35,35), tolerance 2 mm) and "three" (a third
+particle (15,25)->(35,25)); one note moves every particle. DP is a one-particle controller (shown as nan for
+several particles).
 
 Plates are built on the fly (reference plates by seed; the real 2020 plate from ../shared/real_plates when
 present). Runs are spread over --jobs processes (torch single-threaded in each).
@@ -27,7 +33,13 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "real_plates"
-START, TARGET, TOL = [(10.0, 10.0)], [(40.0, 10.0)], 1.5
+#: Tasks: (starts, targets, tolerance mm). "one" is the paper's one-particle task, "two" and "three" the
+#: several-particle benchmarks of the learning issue (one note moves every particle).
+TASKS = {
+    "one": ([(10.0, 10.0)], [(40.0, 10.0)], 1.5),
+    "two": ([(15.0, 15.0), (15.0, 35.0)], [(35.0, 15.0), (35.0, 35.0)], 2.0),
+    "three": ([(15.0, 15.0), (15.0, 25.0), (15.0, 35.0)], [(35.0, 15.0), (35.0, 25.0), (35.0, 35.0)], 2.0),
+}
 
 
 def _plate_path(name: str, folder: Path) -> Path:
@@ -46,7 +58,8 @@ def _plate_path(name: str, folder: Path) -> Path:
 
 
 def _train_one(job: tuple) -> dict:
-    plate, name, algo, seed, episodes, rollouts, overrides, checkpoints = job
+    plate, name, algo, seed, episodes, rollouts, overrides, checkpoints, task_name = job
+    START, TARGET, TOL = TASKS[task_name]
     import gymnasium
     import torch
 
@@ -70,13 +83,17 @@ def _train_one(job: tuple) -> dict:
             "curve": {k: v["success_rate"] for k, v in res.checkpoints.items()}}
 
 
-def _controllers(plate: Path, rollouts: int) -> dict:
+def _controllers(plate: Path, rollouts: int, task_name: str = "one") -> dict:
     from chladni_models.controllers import make_controller, rollout
     from chladni_models.simulator import Simulator
 
+    START, TARGET, TOL = TASKS[task_name]
     out = {}
-    start = np.broadcast_to(np.array(START), (rollouts, 1, 2)).copy()
+    start = np.broadcast_to(np.array(START), (rollouts, len(START), 2)).copy()
     for k, name in enumerate(("greedy", "dp")):
+        if name == "dp" and len(START) > 1:
+            out[name] = {"success_rate": float("nan"), "median_steps": float("nan")}   # DP: one particle only
+            continue
         ctrl = make_controller(name, plate, TARGET, tolerance_mm=TOL)
         res = rollout(Simulator(plate, seed=k), ctrl, start, TARGET, TOL, 300, rng=np.random.default_rng(k))
         ok = res.steps[res.success]
@@ -95,6 +112,7 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
     from chladni_models import nfq
 
     torch.set_num_threads(1)
+    START, TARGET, TOL = TASKS["one"]
     kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
     env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=110, start_mode="box", **kw)
     task = nfq.Task.from_env(env, TARGET, TOL, start_mm=START)
@@ -135,6 +153,7 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", default="nfq", choices=("nfq", "nfq-paper"))
+    parser.add_argument("--task", default="one", choices=sorted(TASKS), help="one, two or three particles")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--plates", default="ref0,ref1,ref2,ref3,ref4,real")
     parser.add_argument("--seeds", default="0,1,2,3,4")
@@ -159,21 +178,23 @@ def main() -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     folder = Path(tempfile.mkdtemp(prefix="chladni-learn-"))
     paths = {name: _plate_path(name, folder) for name in plates}
-    jobs = [(paths[p], p, args.algo, s, args.episodes, args.rollouts, overrides, args.checkpoints)
+    jobs = [(paths[p], p, args.algo, s, args.episodes, args.rollouts, overrides, args.checkpoints, args.task)
             for p in plates for s in seeds]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         results = list(pool.map(_train_one, jobs))
-        refs = dict(zip(plates, pool.map(_controllers, [paths[p] for p in plates], [args.rollouts] * len(plates)),
-                        strict=True))
-    print(f"{args.algo}, {args.episodes} episodes, overrides {overrides or 'none'}; greedy evaluation over "
-          f"{args.rollouts} rollouts of at most 300 plays (success rate, median plays)")
+        refs = dict(zip(plates, pool.map(_controllers, [paths[p] for p in plates], [args.rollouts] * len(plates),
+                                         [args.task] * len(plates)), strict=True))
+    print(f"{args.algo}, task {args.task} {TASKS[args.task]}, {args.episodes} episodes, overrides "
+          f"{overrides or 'none'}; greedy evaluation over {args.rollouts} rollouts of at most 300 plays "
+          f"(success rate, median plays)")
     print("| plate | " + " | ".join(f"seed {s}" for s in seeds)
           + " | min success | median plays / DP | greedy | DP | train s (mean) |")
     print("|" + " --- |" * (len(seeds) + 6))
     for p in plates:
         rows = [r for r in results if r["plate"] == p]
         cells = [f"{r['final']['success_rate']:.0%}, {r['final']['median_steps']:.0f}" for r in rows]
-        med = np.nanmedian([r["final"]["median_steps"] for r in rows])
+        steps = [r["final"]["median_steps"] for r in rows if r["final"]["success_rate"] > 0]
+        med = float(np.median(steps)) if steps else float("nan")
         dp, gr = refs[p]["dp"], refs[p]["greedy"]
         print(f"| {p} | " + " | ".join(cells) + f" | {min(r['final']['success_rate'] for r in rows):.0%} | "
               f"{med / dp['median_steps']:.2f} | {gr['success_rate']:.0%}, {gr['median_steps']:.0f} | "

@@ -15,11 +15,14 @@ Two algorithms, selected by the type of the configuration passed to :func:`train
     ``R + gamma * max_b Q_{k-1}(s', b)`` computed with the networks of the previous episode.
 
 ``nfq`` (:class:`NFQConfig`, the default)
-    One network with one output per note on the particle positions and the targets (goal-conditioned), data
-    multiplied by hindsight relabelling with the known reward formula, several fitted-Q iterations per episode
-    against a frozen copy of the previous iterate, clipped double-Q targets over a small ensemble, targets
-    normalised to unit scale, terminal (success, off plate) versus time-limit ends handled separately, all
-    trained batched in torch on the CPU.
+    Fitted Q iteration with gamma = 0 on a normalised Gaussian RBF network whose per-note output is the mean
+    move of a particle, fitted exactly by ridge regression. The reward is linear in the move, so this is the
+    closed form of a goal-conditioned Q-network relabelled with every goal: ``Q(s, a; g) = sum_p m_a(s_p) .
+    u(s_p, g_p)``. One fit serves every target and every particle; each episode only adds to the normal
+    equations (Woodbury updates of the per-note inverses), so training time is linear in the episodes.
+    ``network="mlp"`` keeps the measured alternative: one MLP with one output per note on positions and
+    targets, hindsight relabelling, fitted-Q iterations against a frozen copy, clipped double-Q targets over a
+    small ensemble, normalised targets, terminal versus time-limit ends, any gamma.
 
 The choices made where the paper is ambiguous, and the measurements behind the ``nfq`` design, are in
 ``docs/learning.md``. Everything is seeded: the same seed gives the same networks and the same numbers.
@@ -110,21 +113,27 @@ class NFQConfig:
 
     #: Discount factor of the Q-targets; 0 (the measured best, docs/learning.md): Q = expected one-step progress.
     gamma: float = 0.0
-    #: "rbf": normalised Gaussian radial-basis network (local units, output weights fitted exactly by ridge
-    #: regression; one particle); "mlp": tanh multi-layer ensemble trained by Adam (goal-conditioned, hindsight
-    #: relabelling, any number of particles); "auto": rbf for one particle, mlp otherwise.
+    #: "rbf" (= "auto"): normalised Gaussian radial-basis network whose per-note outputs are the mean move of a
+    #: particle, fitted exactly by ridge regression (gamma 0, any number of particles); "mlp": tanh multi-layer
+    #: ensemble trained by Adam (goal-conditioned, hindsight relabelling, double-Q, any gamma).
     network: str = "auto"
-    #: Spacing of the RBF centres, mm (a grid over the box spanned by start and target plus ``rbf_margin_mm``).
+    #: What the rbf network's greedy policy maximises: "progress" (the reward, summed over particles),
+    #: "squared_distance" (decrease of the summed squared distances to the targets) or "auto" (progress for
+    #: one particle, squared_distance for several; measured in docs/benchmarks.md).
+    objective: str = "auto"
+    #: Spacing of the RBF centres, mm (a grid over the box around every start and target plus ``rbf_margin_mm``).
     rbf_spacing_mm: float = 2.0
     #: Width (standard deviation) of the RBF units, mm.
     rbf_width_mm: float = 1.5
     #: Margin around the box spanned by start and target covered by RBF centres, mm.
     rbf_margin_mm: float = 8.0
-    #: Ridge penalty of the RBF output weights (pulls Q of rarely tried notes towards 0: pessimism).
-    rbf_ridge: float = 1.0
-    #: Fitted-Q iterations after each episode with the RBF network (each is one exact solve: cheap).
-    rbf_iterations: int = 30
-    #: Hidden layer widths of the shared network (one output per note).
+    #: Each RBF unit outputs a linear function of the offset from its centre instead of a constant (3 times the
+    #: weights): resolves fields that change within a unit's width.
+    rbf_local_linear: bool = False
+    #: Ridge penalty of the RBF output weights (pulls the move of rarely tried notes towards 0, so Q -> 0).
+    rbf_ridge: float = 0.02
+    #: mlp only: hidden layer widths of the shared network (one output per note); the fields down to
+    #: ``normalise_targets`` configure the mlp alone.
     hidden: tuple[int, ...] = (64, 64)
     #: Independent networks in the ensemble; targets use the minimum over them (clipped double-Q) when >= 2.
     ensemble: int = 2
@@ -158,16 +167,17 @@ class NFQConfig:
     normalise_targets: bool = True
     #: Bootstrap through time-limit ends (True, correct) or treat them as terminal like failures (False).
     bootstrap_truncated: bool = True
-    #: Kernel bandwidth (mm) of the visit counts n_a(s) = sum over stored plays of a of exp(-|s - s_i|^2 / 2h^2).
+    #: mlp: kernel bandwidth (mm) of the visit counts n_a(s) = sum over stored plays of a of exp(-|s - s_i|^2 / 2h^2).
     count_bandwidth_mm: float = 1.5
-    #: Exploration bonus while training: notes are ranked by Q / std + bonus / sqrt(1 + n_a(s)) (0 = off).
+    #: Exploration bonus while training (0 = off): rbf: Q + bonus * (relative posterior std of the move, 1 for
+    #: a note never played nearby), mm; mlp: Q / std + bonus / sqrt(1 + n_a(s)).
     explore_bonus: float = 0.0
-    #: Pessimism of the greedy policy: Q / std - penalty / sqrt(1 + n_a(s)), so rarely tried notes are avoided.
+    #: Pessimism of the greedy policy (0 = off), the same terms with a minus sign: rarely tried notes avoided.
     greedy_penalty: float = 0.0
     #: Probability of a random note in the first episode.
     epsilon_start: float = 1.0
     #: Probability of a random note from episode ``epsilon_decay_episodes`` on (linear in between).
-    epsilon_end: float = 0.1
+    epsilon_end: float = 0.3
     #: Episodes over which the exploration probability decays linearly.
     epsilon_decay_episodes: int = 6
 
@@ -600,65 +610,129 @@ class EnsembleMLP(torch.nn.Module):
 
 
 class RBFNetwork:
-    """Normalised Gaussian RBF network with one linear output per note; the output weights are fitted exactly.
+    """Normalised Gaussian RBF network; per note, a linear 2-vector output: the learnt mean move of a particle.
 
-    Hidden unit j responds ``exp(-|s - c_j|^2 / 2 w^2)``, normalised to sum 1 over the units (so Q far from the
-    centres is that of the nearest ones); note a's output is ``phi(s) . W[a]``, fitted by ridge regression on
-    that note's transitions. Local units keep one note's errors from leaking across the plate, and the exact
-    solve makes the fit deterministic and cheap (the normal equations are factorised once per episode).
+    Hidden unit j responds ``exp(-|s - c_j|^2 / 2 w^2)``, normalised to sum 1 over the units (so outputs far from
+    the centres are those of the nearest ones). Note a's output ``m_a(s) = phi(s) @ W[a]`` (mm) is fitted by ridge
+    regression on the moves ``s' - s`` observed after playing a; the ridge pulls rarely tried notes towards "does
+    not move" (Q = 0), neither attractive nor repulsive.
+
+    Why a vector output: the reward is the move projected on the unit vector to the goal (Eq. 7-8), linear in
+    the move, so with gamma = 0 the goal-conditioned Q for *any* goal is ``Q(s, a; g) = m_a(s) . u(s, g)``, and
+    hindsight relabelling of a transition with every goal is exactly the regression of both components of the
+    move. One regression then serves every target and every particle (each particle's move is a sample of the
+    same note's field at its own position), and the normal equations are sums over transitions: each episode
+    only adds to them, so a refit costs the same after 10 or 10,000 episodes.
     """
 
     def __init__(self, task: Task, n_notes: int, config: NFQConfig) -> None:
-        if task.n_particles != 1:
-            raise ValueError("the rbf network moves one particle; use network='mlp' for several")
         lo, hi = _manipulation_box(task, config.rbf_margin_mm)
-        axes = [np.arange(lo[0, k], hi[0, k] + 1e-9, config.rbf_spacing_mm) for k in range(2)]
+        lo, hi = lo.min(axis=0), hi.max(axis=0)                                # one box around every particle
+        axes = [np.arange(lo[k], hi[k] + 1e-9, config.rbf_spacing_mm) for k in range(2)]
         gx, gy = np.meshgrid(*axes)
-        self.centres = np.stack([gx.ravel(), gy.ravel()], axis=1)          # (F, 2) mm
+        self.centres = np.stack([gx.ravel(), gy.ravel()], axis=1)              # (F, 2) mm
         self.width = config.rbf_width_mm
         self.ridge = config.rbf_ridge
         self.n_notes = n_notes
-        self.weights = torch.zeros((n_notes, len(self.centres)), dtype=torch.float64)
-        self._factors: list[tuple[np.ndarray, torch.Tensor | None]] = []
+        self.objective = config.objective
+        self.local_linear = config.rbf_local_linear
+        if self.objective == "auto":
+            self.objective = "progress" if task.n_particles == 1 else "squared_distance"
+        if self.objective not in ("progress", "squared_distance"):
+            raise ValueError(f"objective must be 'progress', 'squared_distance' or 'auto', got {config.objective!r}")
+        f = len(self.centres) * (3 if self.local_linear else 1)
+        self.n_features = f
+        self.moment = np.zeros((n_notes, f, 2))                                # sum of phi (s' - s)^T per note
+        self.plays = np.zeros(n_notes, np.int64)
+        # (sum of phi phi^T + ridge I)^-1 per note, updated by the Woodbury identity: an episode costs
+        # O(F^2 n) instead of a fresh O(F^3) solve per note (F = 361 units for the two-particle task).
+        self.inverse = np.broadcast_to(np.eye(f) / self.ridge, (n_notes, f, f)).copy()
+        self.weights = torch.zeros((n_notes, f, 2), dtype=torch.float64)
+        self._flat = np.zeros((f, 2 * n_notes))                                # weights as (F, A 2) for matmul
 
-    def features(self, xy_mm: np.ndarray) -> torch.Tensor:
-        """Normalised unit responses, (n, 1, 2) mm -> (n, F)."""
+    def features(self, xy_mm: np.ndarray) -> np.ndarray:
+        """Normalised unit responses, positions (..., 2) mm -> (n, F) with n the number of positions."""
         sq = ((np.asarray(xy_mm, float).reshape(-1, 1, 2) - self.centres[None]) ** 2).sum(-1)
         logits = -0.5 * sq / self.width ** 2
         logits -= logits.max(axis=1, keepdims=True)
         phi = np.exp(logits)
-        return torch.as_tensor(phi / phi.sum(axis=1, keepdims=True))
+        phi /= phi.sum(axis=1, keepdims=True)
+        if not self.local_linear:
+            return phi
+        offset = (np.asarray(xy_mm, float).reshape(-1, 1, 2) - self.centres[None]) / self.width
+        return np.concatenate([phi, phi * offset[..., 0], phi * offset[..., 1]], axis=1)
 
-    def q(self, xy_mm: np.ndarray) -> torch.Tensor:
-        """Q of every note, (n, 1, 2) -> (n, A)."""
-        return self.features(xy_mm) @ self.weights.T
+    def moves(self, xy_mm: np.ndarray) -> np.ndarray:
+        """Learnt mean move of every note, positions (n, P, 2) mm -> (n, P, A, 2) mm."""
+        xy_mm = np.asarray(xy_mm, float)
+        m = self.features(xy_mm) @ self._flat                                 # (n P, A 2)
+        return m.reshape(*xy_mm.shape[:-1], self.n_notes, 2)
 
-    def prepare(self, xy_mm: np.ndarray, action: np.ndarray) -> None:
-        """Factorise each note's normal equations for the states ``xy_mm`` (n, 1, 2) and notes ``action``."""
-        phi = self.features(xy_mm)
-        eye = torch.eye(phi.shape[1], dtype=torch.float64)
-        self._phi = phi
-        self._factors = []
-        for a in range(self.n_notes):
-            rows = np.flatnonzero(action == a)
-            if rows.size == 0:
-                self._factors.append((rows, None))
-                continue
-            pa = phi[rows]
-            self._factors.append((rows, torch.linalg.cholesky(pa.T @ pa + self.ridge * eye)))
+    def q(self, xy_mm: np.ndarray, goal_mm: np.ndarray) -> np.ndarray:
+        """Q of every note, positions (n, P, 2) and goals (n, P, 2) -> (n, A).
 
-    def fit(self, targets: np.ndarray) -> None:
-        """Ridge fit of every note's output weights to ``targets`` (n,) on the prepared states."""
-        y = torch.as_tensor(targets, dtype=torch.float64)
-        for a, (rows, chol) in enumerate(self._factors):
-            if chol is None:
-                continue
-            rhs = self._phi[rows].T @ y[rows]
-            self.weights[a] = torch.cholesky_solve(rhs[:, None], chol)[:, 0]
+        ``objective="progress"``: the expected reward (the moves projected on the unit vectors to the goals,
+        summed over particles), mm. ``"squared_distance"``: the expected decrease of the summed squared
+        distances to the goals, ``sum_p 2 m . (g - s) - |m|^2`` (mm^2, noise ignored): far particles weigh
+        more and a particle at its goal is kept still, the rule of the greedy controller.
+        """
+        to_goal = np.asarray(goal_mm, float) - np.asarray(xy_mm, float)
+        move = self.moves(xy_mm)                                               # (n, P, A, 2)
+        if self.objective == "squared_distance":
+            return (2.0 * np.einsum("npak,npk->na", move, to_goal) - (move ** 2).sum(axis=(1, 3)))
+        dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
+        unit = np.divide(to_goal, dist, out=np.zeros_like(to_goal), where=dist > 0)
+        return np.einsum("npak,npk->na", move, unit)
+
+    def add(self, xy_mm: np.ndarray, action: np.ndarray, next_xy_mm: np.ndarray) -> None:
+        """Add transitions (n, P, 2) -> (n, P, 2) under notes ``action`` (n,) and refit the notes they played."""
+        xy_mm, next_xy_mm = np.asarray(xy_mm, float), np.asarray(next_xy_mm, float)
+        p = xy_mm.shape[1]
+        phi = self.features(xy_mm)                                             # (n P, F)
+        move = (next_xy_mm - xy_mm).reshape(-1, 2)
+        note = np.repeat(np.asarray(action, np.int64), p)
+        played = np.unique(note)
+        for a in played:
+            rows = note == a
+            pa = phi[rows]                                                     # (k, F)
+            inv = self.inverse[a]
+            ip = inv @ pa.T                                                    # (F, k)
+            inv -= ip @ np.linalg.solve(np.eye(len(pa)) + pa @ ip, ip.T)
+            inv += inv.T                                                       # keep it symmetric under rounding
+            inv *= 0.5
+            self.moment[a] += pa.T @ move[rows]
+            self.plays[a] += int(rows.sum())
+        self.set_weights(self.inverse[played] @ self.moment[played], played)
+
+    def set_weights(self, weights: np.ndarray | torch.Tensor, notes: np.ndarray | None = None) -> None:
+        """Set the output weights (k, F, 2) of ``notes`` (k,), or all of them (A, F, 2)."""
+        weights = torch.as_tensor(weights, dtype=torch.float64)
+        if notes is None:
+            self.weights = weights.clone()
+        else:
+            self.weights[torch.as_tensor(notes)] = weights
+        self._flat = self.weights.numpy().transpose(1, 0, 2).reshape(self.n_features, -1).copy()
+
+    def uncertainty(self, xy_mm: np.ndarray) -> np.ndarray:
+        """How little is known of every note's move at ``xy_mm`` (P, 2): array (P, A) in (0, 1].
+
+        The ridge posterior variance ``phi^T (G_a + ridge I)^-1 phi`` relative to its prior value
+        ``phi^T phi / ridge``: 1 where note a was never played nearby, about ``ridge / (ridge + n)`` after n plays
+        there. Only the units that respond at ``xy_mm`` are used (the others contribute nothing).
+        """
+        phi = self.features(xy_mm)                                             # (P, F)
+        out = np.empty((len(phi), self.n_notes))
+        for i, ph in enumerate(phi):
+            idx = np.flatnonzero(np.abs(ph) > 1e-4 * np.abs(ph).max())
+            v = ph[idx]
+            sub = self.inverse[:, idx[:, None], idx[None, :]]                  # (A, k, k)
+            out[i] = np.einsum("k,akl,l->a", v, sub, v) * self.ridge / (v @ v)
+        return np.clip(out, 1e-12, 1.0)
 
 
 class NFQLearner:
-    """Goal-conditioned, hindsight-relabelled, ensemble fitted-Q iteration with one output per note."""
+    """The ``nfq`` learner: the RBF move network (default) or the goal-conditioned, hindsight-relabelled
+    ensemble MLP with one output per note (``network="mlp"``)."""
 
     algo = "nfq"
 
@@ -671,13 +745,17 @@ class NFQLearner:
         if config.goal_conditioned and config.direction_inputs:
             n_in += 3 * p
         self.fourier = torch.randn((2 * p, config.fourier_features), dtype=torch.float64) * config.fourier_scale
-        kind = config.network if config.network != "auto" else ("rbf" if p == 1 else "mlp")
+        kind = "rbf" if config.network == "auto" else config.network
         if kind not in ("rbf", "mlp"):
             raise ValueError(f"network must be 'rbf', 'mlp' or 'auto', got {config.network!r}")
+        if kind == "rbf" and config.gamma != 0:
+            raise ValueError("the rbf network learns the one-step progress (gamma = 0); use network='mlp' for "
+                             "gamma > 0")
         self.rbf = RBFNetwork(task, n_notes, config) if kind == "rbf" else None
         self.net = EnsembleMLP(n_in, tuple(config.hidden), n_notes, max(config.ensemble, 1)).double()
-        self.optimizer = torch.optim.AdamW(self.net.parameters(), lr=config.learning_rate,
-                                           weight_decay=config.weight_decay)
+        # Building an optimizer imports torch's compiler stack (about 2 s): only the mlp needs one.
+        self.optimizer = (torch.optim.AdamW(self.net.parameters(), lr=config.learning_rate,
+                                            weight_decay=config.weight_decay) if self.rbf is None else None)
         self.scale = (0.0, 1.0)  # (mean, std) of the Q-targets: Q = mean + std * network output
         self.data = Transitions.empty(task.n_particles)     # as observed
         self.replay = Transitions.empty(task.n_particles)   # observed + relabelled
@@ -704,7 +782,7 @@ class NFQLearner:
 
     def _q_ensemble(self, xy_mm: np.ndarray, goal_mm: np.ndarray, net: Any = None) -> torch.Tensor:
         if self.rbf is not None:
-            return (net or self.rbf).q(xy_mm)[None]
+            return torch.as_tensor((net or self.rbf).q(xy_mm, goal_mm))[None]
         with torch.no_grad():
             out = (net or self.net)(self._inputs(xy_mm, goal_mm))
         return self.scale[0] + self.scale[1] * out
@@ -741,7 +819,10 @@ class NFQLearner:
             return int(self.rng.integers(self.n_notes))
         score = self.q_values(xy_mm[None])[0] / self.scale[1]
         weight = c.explore_bonus if explore else -c.greedy_penalty
-        if weight and self.episode > 0:
+        if weight and self.rbf is not None:
+            # Optimism (training) or pessimism (greedy) in proportion to the posterior spread of the move.
+            score = score + weight * np.sqrt(self.rbf.uncertainty(xy_mm).sum(0))
+        elif weight and self.episode > 0:
             score = score + weight / np.sqrt(1.0 + self.visit_counts(xy_mm))
         return int(np.argmax(score))
 
@@ -777,8 +858,11 @@ class NFQLearner:
     def add_episode(self, episode: Transitions) -> None:
         """Store one episode (and its relabelled copies), then run the fitted-Q iterations."""
         self.data = self.data.concat(episode)
-        self.replay = self.replay.concat(self.relabel(episode))
         self.episode += 1
+        if self.rbf is not None:        # the normal equations only grow: no replay, no refit of the past
+            self.rbf.add(episode.state_mm, episode.action, episode.next_state_mm)
+            return
+        self.replay = self.replay.concat(self.relabel(episode))
         self.fit()
 
     def targets(self, frozen: torch.nn.Module) -> np.ndarray:
@@ -796,14 +880,6 @@ class NFQLearner:
     def fit(self) -> None:
         """Fitted-Q iterations on the replay, each regressing on targets from a frozen copy of the network."""
         c, d = self.config, self.replay
-        if self.rbf is not None:
-            self.rbf.prepare(d.state_mm, d.action)
-            phi_next = self.rbf.features(d.next_state_mm)                    # fixed over the iterations
-            end = d.terminal if c.bootstrap_truncated else (d.terminal | d.truncated)
-            for _ in range(c.rbf_iterations if c.gamma > 0 else 1):          # gamma 0: targets do not depend on Q
-                value = (phi_next @ self.rbf.weights.T).max(1).values.numpy()
-                self.rbf.fit(d.reward + c.gamma * np.where(end, 0.0, value))
-            return
         x = self._inputs(d.state_mm, d.goal_mm)
         action = torch.as_tensor(d.action)
         n = len(d)
@@ -848,7 +924,7 @@ class NFQLearner:
         """Restore weights saved by :meth:`state_dict`."""
         state = dict(state)
         if self.rbf is not None:
-            self.rbf.weights = state["rbf_weights"].to(torch.float64).clone()
+            self.rbf.set_weights(state["rbf_weights"])
             return
         scale = state.pop("q_scale")
         self.net.load_state_dict(state)

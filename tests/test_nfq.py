@@ -232,3 +232,89 @@ def test_hindsight_relabelling_recomputes_rewards_and_success():
     own = np.all(out.goal_mm == out.next_state_mm, axis=(1, 2))
     assert own[3:].any() and np.all(out.terminal[own]) and not np.any(out.truncated[own])
     assert np.all(out.truncated[3:] <= np.tile(ep.truncated, 3))
+
+
+# ---------------------------------------------------------------- the rbf network (default nfq)
+def _field(xy):
+    """A smooth 2-note test field, (n, 2) mm -> (n, 2, 2) mm: note 0 swirls, note 1 pushes right and down."""
+    x, y = xy[:, 0] / 50.0, xy[:, 1] / 50.0
+    f0 = np.stack([np.sin(np.pi * y), -np.sin(np.pi * x)], axis=1) * 0.5
+    f1 = np.stack([0.3 + 0.2 * x, 0.1 * y], axis=1)
+    return np.stack([f0, f1], axis=1)
+
+
+def test_rbf_network_learns_each_notes_move_and_q_is_the_move_towards_the_goal():
+    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    net = nfq.RBFNetwork(task, 2, nfq.NFQConfig(rbf_ridge=1e-3))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([10, 20], [40, 30], (3000, 2))
+    action = rng.integers(2, size=3000)
+    move = _field(xy)[np.arange(3000), action] + 0.05 * rng.standard_normal((3000, 2))
+    # Added in three batches: the normal equations accumulate, as after three episodes.
+    for part in np.array_split(np.arange(3000), 3):
+        net.add(xy[part, None], action[part], (xy + move)[part, None])
+    probe = rng.uniform([15, 22], [35, 28], (200, 1, 2))
+    learnt = net.moves(probe)[:, 0]                                   # (200, 2 notes, 2)
+    assert np.abs(learnt - _field(probe[:, 0])).max() < 0.05
+    goal = rng.uniform(0, 50, (200, 1, 2))
+    unit = (goal - probe) / np.linalg.norm(goal - probe, axis=-1, keepdims=True)
+    assert np.allclose(net.q(probe, goal), np.einsum("nak,nk->na", learnt, unit[:, 0]))
+    assert list(net.plays) == list(np.bincount(action))
+
+
+def test_rbf_network_shares_one_field_between_particles_and_never_played_notes_do_not_move():
+    task = nfq.Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0),
+                    np.array([[15.0, 15.0], [15.0, 35.0]]))
+    net = nfq.RBFNetwork(task, 3, nfq.NFQConfig(rbf_ridge=1e-3))
+    rng = np.random.default_rng(1)
+    xy = np.stack([rng.uniform([10, 10], [40, 20], (1500, 2)), rng.uniform([10, 30], [40, 40], (1500, 2))], 1)
+    action = rng.integers(2, size=1500)                               # note 2 is never played
+    move = np.stack([_field(xy[:, k])[np.arange(1500), action] for k in range(2)], 1)
+    net.add(xy, action, xy + move)
+    assert net.plays[0] + net.plays[1] == 3000 and net.plays[2] == 0  # each particle's move is one sample
+    probe = np.array([[[20.0, 15.0], [30.0, 35.0]]])
+    learnt = net.moves(probe)[0]                                      # (P, A, 2)
+    assert np.abs(learnt[:, :2] - np.stack([_field(probe[0, k:k + 1])[0] for k in range(2)])).max() < 0.05
+    assert np.all(learnt[:, 2] == 0) and np.all(net.q(probe, task.target_mm[None])[:, 2] == 0)
+
+
+def test_rbf_network_rejects_gamma_above_zero():
+    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    with pytest.raises(ValueError, match="gamma"):
+        nfq.NFQLearner(task, 4, nfq.NFQConfig(gamma=0.9), seed=0)
+    nfq.NFQLearner(task, 4, nfq.NFQConfig(gamma=0.9, network="mlp"), seed=0)
+
+
+def test_rbf_network_woodbury_updates_match_a_direct_solve():
+    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    net = nfq.RBFNetwork(task, 3, nfq.NFQConfig())
+    rng = np.random.default_rng(2)
+    xy = rng.uniform([10, 20], [40, 30], (600, 1, 2))
+    action = rng.integers(3, size=600)
+    move = rng.normal(0.0, 0.3, (600, 1, 2))
+    for part in np.array_split(np.arange(600), 6):
+        net.add(xy[part], action[part], (xy + move)[part])
+    phi = net.features(xy)
+    for a in range(3):
+        pa = phi[action == a]
+        direct = np.linalg.solve(pa.T @ pa + net.ridge * np.eye(pa.shape[1]), pa.T @ move[action == a, 0])
+        assert np.allclose(net.weights[a].numpy(), direct, atol=1e-8)
+
+
+def test_rbf_squared_distance_objective_is_the_expected_decrease_of_squared_distances():
+    task = nfq.Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0),
+                    np.array([[15.0, 15.0], [15.0, 35.0]]))
+    net = nfq.RBFNetwork(task, 2, nfq.NFQConfig())                  # auto: squared_distance for two particles
+    assert net.objective == "squared_distance"
+    rng = np.random.default_rng(3)
+    xy = np.stack([rng.uniform([10, 10], [40, 20], (800, 2)), rng.uniform([10, 30], [40, 40], (800, 2))], 1)
+    action = rng.integers(2, size=800)
+    net.add(xy, action, xy + np.stack([_field(xy[:, k])[np.arange(800), action] for k in range(2)], 1))
+    probe = xy[:5]
+    goal = np.broadcast_to(task.target_mm, probe.shape)
+    after = probe[:, :, None] + net.moves(probe)                     # (n, P, A, 2)
+    expected = (((probe - goal) ** 2).sum(-1)[:, :, None] - ((after - goal[:, :, None]) ** 2).sum(-1)).sum(1)
+    assert np.allclose(net.q(probe, goal), expected)
+    # One particle: the reward itself (the move projected on the unit vector to the goal).
+    one = nfq.RBFNetwork(nfq.Task(task.target_mm[:1], 2.0, (50.0, 50.0), task.start_mm[:1]), 2, nfq.NFQConfig())
+    assert one.objective == "progress"
