@@ -69,11 +69,12 @@ $(DEMO)/fit_vs_truth.txt: $(DEMO)/plate.parquet $(DEMO)/reference.parquet
 	$(CHLADNI) compare $^ --inner-fraction 0.8 > $@.tmp && mv $@.tmp $@
 	@head -n 2 $@
 
-# The lab's one-particle task (upper left to upper right), learned on the plate model fitted from the video.
+# The lab's one-particle task (upper left to upper right), learned on the plate model fitted from the video,
+# for the paper's N_e = 200 episodes (the report shows the policy after 10, 50, 100, 150 and 200).
 TASK := --start "10,10" --target "40,10" --tolerance-mm 1.5
 
 $(DEMO)/run/policy.json: $(DEMO)/plate.parquet
-	$(CHLADNI) train --model $< $(TASK) --episodes 20 --seed $(SEED) --out $(DEMO)/run
+	$(CHLADNI) train --model $< $(TASK) --episodes 200 --seed $(SEED) --out $(DEMO)/run
 
 $(DEMO)/evaluation.json: $(DEMO)/run/policy.json $(DEMO)/plate.parquet
 	$(CHLADNI) evaluate $(DEMO)/run --model $(DEMO)/plate.parquet --seed $(SEED) --out $@

@@ -422,6 +422,8 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         chosen = np.asarray(controller.act(cur, rng), dtype=np.int64)
         new, off = simulator.step(cur, chosen)
         new = new.astype(float)
+        # A particle lost in a cell without data has a NaN position: it keeps its last one (reward 0 for it).
+        new = np.where(np.isfinite(new).all(axis=-1, keepdims=True), new, cur)
         rewards[t, ids] = progress_reward(cur, new, target)
         notes[t, ids] = chosen
         xy[ids] = new

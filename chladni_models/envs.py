@@ -131,7 +131,8 @@ class PlateEnv(gymnasium.Env):
     .. math:: r_t = \\sum_p (x_{p,t+1} - x_{p,t}) \\cdot \\frac{g_p - x_{p,t}}{\\lVert g_p - x_{p,t} \\rVert}
 
     in mm (positive when the particles move towards their targets). A particle exactly on its target
-    contributes 0. There is no bonus for success and no penalty for leaving the plate.
+    contributes 0. There is no bonus for success and no penalty for leaving the plate. A particle lost in a
+    cell the plate model has no data for (NaN fields) keeps its last position and contributes 0 to that step.
 
     Episode end
     -----------
@@ -269,7 +270,10 @@ class PlateEnv(gymnasium.Env):
             raise ValueError(f"action must be a note index 0-{self.action_space.n - 1}, got {action!r}")
         before = self._xy
         after, off = self.rig.play(int(action))
-        self._xy = np.asarray(after, dtype=float).reshape(-1, 2)
+        after = np.asarray(after, dtype=float).reshape(-1, 2)
+        # A particle lost in a cell the model has no data for has no position (NaN): keep its last known one,
+        # so observations stay in the space and the reward finite (it counts 0 for that particle).
+        self._xy = np.where(np.isfinite(after).all(axis=-1, keepdims=True), after, before)
         off = np.asarray(off, dtype=bool).reshape(-1)
         self._steps += 1
         reward = float(progress_reward(before, self._xy, self.target_mm))

@@ -127,6 +127,9 @@ class NFQConfig:
     rbf_width_mm: float = 1.5
     #: Margin around the box spanned by start and target covered by RBF centres, mm.
     rbf_margin_mm: float = 8.0
+    #: Weight of the learnt risk of losing a particle (rbf): Q -= penalty * risk * (distance, or squared
+    #: distance, still to go): a lost particle forfeits the rest of the task.
+    loss_penalty: float = 1.0
     #: Each RBF unit outputs a linear function of the offset from its centre instead of a constant (3 times the
     #: weights): resolves fields that change within a unit's width.
     rbf_local_linear: bool = False
@@ -174,6 +177,9 @@ class NFQConfig:
     explore_bonus: float = 0.0
     #: Pessimism of the greedy policy (0 = off), the same terms with a minus sign: rarely tried notes avoided.
     greedy_penalty: float = 0.0
+    #: rbf: an exploration play picks the note least known at the particle's position (largest posterior
+    #: spread) instead of a uniformly random one (from the second episode on).
+    explore_untried: bool = False
     #: Probability of a random note in the first episode.
     epsilon_start: float = 1.0
     #: Probability of a random note from episode ``epsilon_decay_episodes`` on (linear in between).
@@ -615,7 +621,8 @@ class RBFNetwork:
     Hidden unit j responds ``exp(-|s - c_j|^2 / 2 w^2)``, normalised to sum 1 over the units (so outputs far from
     the centres are those of the nearest ones). Note a's output ``m_a(s) = phi(s) @ W[a]`` (mm) is fitted by ridge
     regression on the moves ``s' - s`` observed after playing a; the ridge pulls rarely tried notes towards "does
-    not move" (Q = 0), neither attractive nor repulsive.
+    not move" (Q = 0), neither attractive nor repulsive. A third output per note regresses whether the play
+    lost a particle (the episode ended without success), and Q subtracts that risk times what was still to go.
 
     Why a vector output: the reward is the move projected on the unit vector to the goal (Eq. 7-8), linear in
     the move, so with gamma = 0 the goal-conditioned Q for *any* goal is ``Q(s, a; g) = m_a(s) . u(s, g)``, and
@@ -642,13 +649,15 @@ class RBFNetwork:
             raise ValueError(f"objective must be 'progress', 'squared_distance' or 'auto', got {config.objective!r}")
         f = len(self.centres) * (3 if self.local_linear else 1)
         self.n_features = f
-        self.moment = np.zeros((n_notes, f, 2))                                # sum of phi (s' - s)^T per note
+        # Per note, sum of phi [s' - s, lost]^T: the move and whether the episode ended with a particle lost.
+        self.moment = np.zeros((n_notes, f, 3))
         self.plays = np.zeros(n_notes, np.int64)
         # (sum of phi phi^T + ridge I)^-1 per note, updated by the Woodbury identity: an episode costs
         # O(F^2 n) instead of a fresh O(F^3) solve per note (F = 361 units for the two-particle task).
         self.inverse = np.broadcast_to(np.eye(f) / self.ridge, (n_notes, f, f)).copy()
-        self.weights = torch.zeros((n_notes, f, 2), dtype=torch.float64)
-        self._flat = np.zeros((f, 2 * n_notes))                                # weights as (F, A 2) for matmul
+        self.weights = torch.zeros((n_notes, f, 3), dtype=torch.float64)
+        self._flat = np.zeros((f, 3 * n_notes))                                # weights as (F, A 3) for matmul
+        self.loss_penalty = config.loss_penalty
 
     def features(self, xy_mm: np.ndarray) -> np.ndarray:
         """Normalised unit responses, positions (..., 2) mm -> (n, F) with n the number of positions."""
@@ -662,11 +671,19 @@ class RBFNetwork:
         offset = (np.asarray(xy_mm, float).reshape(-1, 1, 2) - self.centres[None]) / self.width
         return np.concatenate([phi, phi * offset[..., 0], phi * offset[..., 1]], axis=1)
 
+    def _outputs(self, xy_mm: np.ndarray) -> np.ndarray:
+        xy_mm = np.asarray(xy_mm, float)
+        out = self.features(xy_mm) @ self._flat                               # (n P, A 3)
+        return out.reshape(*xy_mm.shape[:-1], self.n_notes, 3)
+
     def moves(self, xy_mm: np.ndarray) -> np.ndarray:
         """Learnt mean move of every note, positions (n, P, 2) mm -> (n, P, A, 2) mm."""
-        xy_mm = np.asarray(xy_mm, float)
-        m = self.features(xy_mm) @ self._flat                                 # (n P, A 2)
-        return m.reshape(*xy_mm.shape[:-1], self.n_notes, 2)
+        return self._outputs(xy_mm)[..., :2]
+
+    def loss_risk(self, xy_mm: np.ndarray) -> np.ndarray:
+        """Learnt probability that a play loses a particle (off the plate, or where the rig cannot follow it),
+        positions (n, P, 2) -> (n, A), summed over particles and clipped to [0, 1]."""
+        return np.clip(self._outputs(xy_mm)[..., 2].sum(axis=1), 0.0, 1.0)
 
     def q(self, xy_mm: np.ndarray, goal_mm: np.ndarray) -> np.ndarray:
         """Q of every note, positions (n, P, 2) and goals (n, P, 2) -> (n, A).
@@ -677,19 +694,31 @@ class RBFNetwork:
         more and a particle at its goal is kept still, the rule of the greedy controller.
         """
         to_goal = np.asarray(goal_mm, float) - np.asarray(xy_mm, float)
-        move = self.moves(xy_mm)                                               # (n, P, A, 2)
-        if self.objective == "squared_distance":
-            return (2.0 * np.einsum("npak,npk->na", move, to_goal) - (move ** 2).sum(axis=(1, 3)))
+        out = self._outputs(xy_mm)
+        move = out[..., :2]                                                    # (n, P, A, 2)
+        risk = np.clip(out[..., 2].sum(axis=1), 0.0, 1.0)                      # (n, A)
         dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
-        unit = np.divide(to_goal, dist, out=np.zeros_like(to_goal), where=dist > 0)
-        return np.einsum("npak,npk->na", move, unit)
+        if self.objective == "squared_distance":
+            gain = 2.0 * np.einsum("npak,npk->na", move, to_goal) - (move ** 2).sum(axis=(1, 3))
+            at_stake = (dist[..., 0] ** 2).sum(axis=1)
+        else:
+            unit = np.divide(to_goal, dist, out=np.zeros_like(to_goal), where=dist > 0)
+            gain = np.einsum("npak,npk->na", move, unit)
+            at_stake = dist[..., 0].sum(axis=1)
+        # A lost particle forfeits what was still to gain: the distance (squared) still to go.
+        return gain - self.loss_penalty * risk * at_stake[:, None]
 
-    def add(self, xy_mm: np.ndarray, action: np.ndarray, next_xy_mm: np.ndarray) -> None:
-        """Add transitions (n, P, 2) -> (n, P, 2) under notes ``action`` (n,) and refit the notes they played."""
+    def add(self, xy_mm: np.ndarray, action: np.ndarray, next_xy_mm: np.ndarray,
+            lost: np.ndarray | None = None) -> None:
+        """Add transitions (n, P, 2) -> (n, P, 2) under notes ``action`` (n,), ``lost`` (n,) True where the play
+        lost a particle (the episode ended without success), and refit the notes they played."""
         xy_mm, next_xy_mm = np.asarray(xy_mm, float), np.asarray(next_xy_mm, float)
-        p = xy_mm.shape[1]
+        n, p = xy_mm.shape[:2]
         phi = self.features(xy_mm)                                             # (n P, F)
-        move = (next_xy_mm - xy_mm).reshape(-1, 2)
+        lost = np.zeros(n, bool) if lost is None else np.asarray(lost, bool)
+        # Which particle was lost is not observed: each particle of that play shares the loss (1 / P each).
+        move = np.concatenate([(next_xy_mm - xy_mm).reshape(-1, 2),
+                               np.repeat(lost / p, p)[:, None]], axis=1)
         note = np.repeat(np.asarray(action, np.int64), p)
         played = np.unique(note)
         for a in played:
@@ -705,7 +734,7 @@ class RBFNetwork:
         self.set_weights(self.inverse[played] @ self.moment[played], played)
 
     def set_weights(self, weights: np.ndarray | torch.Tensor, notes: np.ndarray | None = None) -> None:
-        """Set the output weights (k, F, 2) of ``notes`` (k,), or all of them (A, F, 2)."""
+        """Set the output weights (k, F, 3) of ``notes`` (k,), or all of them (A, F, 3): move x, move y, risk."""
         weights = torch.as_tensor(weights, dtype=torch.float64)
         if notes is None:
             self.weights = weights.clone()
@@ -816,6 +845,10 @@ class NFQLearner:
         training epsilon-greedy on Q plus a count-based exploration bonus."""
         c = self.config
         if explore and self.rng.random() < self.exploration():
+            if c.explore_untried and self.rbf is not None and self.episode > 0:
+                # The note least known here (ties broken at random), rather than any note.
+                spread = self.rbf.uncertainty(xy_mm).sum(0)
+                return int(np.argmax(spread + 1e-6 * self.rng.random(self.n_notes)))
             return int(self.rng.integers(self.n_notes))
         score = self.q_values(xy_mm[None])[0] / self.scale[1]
         weight = c.explore_bonus if explore else -c.greedy_penalty
@@ -860,7 +893,8 @@ class NFQLearner:
         self.data = self.data.concat(episode)
         self.episode += 1
         if self.rbf is not None:        # the normal equations only grow: no replay, no refit of the past
-            self.rbf.add(episode.state_mm, episode.action, episode.next_state_mm)
+            lost = episode.terminal & ~reached(episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
+            self.rbf.add(episode.state_mm, episode.action, episode.next_state_mm, lost)
             return
         self.replay = self.replay.concat(self.relabel(episode))
         self.fit()
@@ -966,7 +1000,7 @@ def rollout(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_steps
         obs, reward, terminated, truncated, _info = env.step(action)
         nxt = _as_xy(obs, p)
         if not np.all(np.isfinite(nxt)):       # a particle that left the plate may be reported as NaN
-            nxt = np.where(np.isfinite(nxt), nxt, xy)
+            nxt = np.where(np.isfinite(nxt).all(axis=-1, keepdims=True), nxt, xy)
         success = bool(terminated) and bool(reached(nxt, goal, task.tolerance_mm))
         truncated = bool(truncated) or (t + 1 == max_steps and not terminated)
         rows.append((xy, action, float(reward), nxt, bool(terminated), truncated))

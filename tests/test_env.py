@@ -122,6 +122,22 @@ def test_leaving_the_plate_terminates_as_failure():
     assert info["positions_mm"][0, 0] > 50 and env.observation_space.contains(obs)
 
 
+def test_a_cell_without_data_loses_the_particle_with_a_finite_observation_and_reward():
+    model = drift_model(1.0)
+    model.fields["dx_mm"][:, 5, 7] = np.nan                       # node (35, 25) mm unsupported
+    env = PlateEnv(model=model, start=[(25.5, 25)], target=[(45, 25)])
+    obs, _ = env.reset(seed=0)
+    rewards = []
+    for _ in range(9):
+        obs, reward, term, _, info = env.step(0)
+        rewards.append(reward)
+        if term:
+            break
+    assert info["failure"] and not info["success"]
+    assert np.all(np.isfinite(rewards)) and env.observation_space.contains(obs)
+    assert rewards[-1] == 0.0 and obs[0, 0] < 35               # last known position, no progress counted
+
+
 def test_truncated_at_max_steps():
     env = PlateEnv(model=drift_model(1.0), start=[(10, 25)], target=[(40, 25)], max_steps=7)
     env.reset(seed=0)

@@ -298,7 +298,7 @@ def test_rbf_network_woodbury_updates_match_a_direct_solve():
     for a in range(3):
         pa = phi[action == a]
         direct = np.linalg.solve(pa.T @ pa + net.ridge * np.eye(pa.shape[1]), pa.T @ move[action == a, 0])
-        assert np.allclose(net.weights[a].numpy(), direct, atol=1e-8)
+        assert np.allclose(net.weights[a].numpy()[:, :2], direct, atol=1e-8)
 
 
 def test_rbf_squared_distance_objective_is_the_expected_decrease_of_squared_distances():
@@ -318,3 +318,20 @@ def test_rbf_squared_distance_objective_is_the_expected_decrease_of_squared_dist
     # One particle: the reward itself (the move projected on the unit vector to the goal).
     one = nfq.RBFNetwork(nfq.Task(task.target_mm[:1], 2.0, (50.0, 50.0), task.start_mm[:1]), 2, nfq.NFQConfig())
     assert one.objective == "progress"
+
+
+def test_rbf_learns_which_notes_lose_the_particle_and_avoids_them():
+    """Note 0 moves right fast but loses the particle right of x = 25 mm; note 1 moves right slowly, safely."""
+    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    net = nfq.RBFNetwork(task, 2, nfq.NFQConfig())
+    rng = np.random.default_rng(4)
+    xy = rng.uniform([10, 20], [40, 30], (2000, 1, 2))
+    action = rng.integers(2, size=2000)
+    lost = (action == 0) & (xy[:, 0, 0] > 25)
+    move = np.where(action[:, None, None] == 0, [[1.0, 0.0]], [[0.3, 0.0]])
+    net.add(xy, action, np.where(lost[:, None, None], xy, xy + move), lost)
+    left, right = np.array([[[15.0, 25.0]]]), np.array([[[30.0, 25.0]]])
+    goal = task.target_mm[None]
+    assert net.loss_risk(right)[0, 0] > 0.8 and net.loss_risk(left)[0, 0] < 0.1
+    assert net.loss_risk(right)[0, 1] < 0.1
+    assert net.q(left, goal)[0].argmax() == 0 and net.q(right, goal)[0].argmax() == 1
