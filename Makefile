@@ -80,7 +80,7 @@ $(DEMO)/evaluation.json: $(DEMO)/run/policy.json $(DEMO)/plate.parquet
 	$(CHLADNI) evaluate $(DEMO)/run --model $(DEMO)/plate.parquet --seed $(SEED) --out $@
 
 $(DEMO)/report/index.html: $(DEMO)/evaluation.json $(DEMO)/reference.parquet
-	$(CHLADNI) report $(DEMO)/run --model $(DEMO)/plate.parquet --truth $(DEMO)/reference.parquet --out $(DEMO)/report
+	$(CHLADNI) report $(DEMO)/run --model $(DEMO)/plate.parquet --truth $(DEMO)/reference.parquet --rollouts 100 --seed $(SEED) --out $(DEMO)/report
 
 # Stages in demo order as COMMAND:TARGET; the demo stops (and says so) at the first stage not yet built.
 DEMO_STAGES := synth-plate:$(DEMO)/reference_fields.png synth-recording:$(RECORDING)/plays.csv \
