@@ -616,7 +616,7 @@ class EnsembleMLP(torch.nn.Module):
 
 
 class RBFNetwork:
-    """Normalised Gaussian RBF network; per note, a linear 2-vector output: the learnt mean move of a particle.
+    """Normalised Gaussian RBF network; per note, linear outputs: the mean move of a particle and a loss risk.
 
     Hidden unit j responds ``exp(-|s - c_j|^2 / 2 w^2)``, normalised to sum 1 over the units (so outputs far from
     the centres are those of the nearest ones). Note a's output ``m_a(s) = phi(s) @ W[a]`` (mm) is fitted by ridge
