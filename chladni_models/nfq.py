@@ -683,7 +683,12 @@ class RBFNetwork:
     def loss_risk(self, xy_mm: np.ndarray) -> np.ndarray:
         """Learnt probability that a play loses a particle (off the plate, or where the rig cannot follow it),
         positions (n, P, 2) -> (n, A), summed over particles and clipped to [0, 1]."""
-        return np.clip(self._outputs(xy_mm)[..., 2].sum(axis=1), 0.0, 1.0)
+        return self._risk(self._outputs(xy_mm))
+
+    @staticmethod
+    def _risk(outputs: np.ndarray) -> np.ndarray:
+        """Loss risk (n, A) from the outputs (n, P, A, 3): the risk column summed over particles, in [0, 1]."""
+        return np.clip(outputs[..., 2].sum(axis=1), 0.0, 1.0)
 
     def q(self, xy_mm: np.ndarray, goal_mm: np.ndarray) -> np.ndarray:
         """Q of every note, positions (n, P, 2) and goals (n, P, 2) -> (n, A).
@@ -696,7 +701,7 @@ class RBFNetwork:
         to_goal = np.asarray(goal_mm, float) - np.asarray(xy_mm, float)
         out = self._outputs(xy_mm)
         move = out[..., :2]                                                    # (n, P, A, 2)
-        risk = np.clip(out[..., 2].sum(axis=1), 0.0, 1.0)                      # (n, A)
+        risk = self._risk(out)                                                 # (n, A)
         dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
         if self.objective == "squared_distance":
             gain = 2.0 * np.einsum("npak,npk->na", move, to_goal) - (move ** 2).sum(axis=(1, 3))

@@ -243,8 +243,24 @@ def _field(xy):
     return np.stack([f0, f1], axis=1)
 
 
+def _one_particle_task():
+    return nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+
+
+def _two_particle_task():
+    return nfq.Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0), np.array([[15.0, 15.0], [15.0, 35.0]]))
+
+
+def _two_particle_plays(rng, n):
+    """n plays of notes 0-1 with particles in the upper and lower band, moved by :func:`_field`: xy, notes, next."""
+    xy = np.stack([rng.uniform([10, 10], [40, 20], (n, 2)), rng.uniform([10, 30], [40, 40], (n, 2))], 1)
+    action = rng.integers(2, size=n)
+    move = np.stack([_field(xy[:, k])[np.arange(n), action] for k in range(2)], 1)
+    return xy, action, xy + move
+
+
 def test_rbf_network_learns_each_notes_move_and_q_is_the_move_towards_the_goal():
-    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    task = _one_particle_task()
     net = nfq.RBFNetwork(task, 2, nfq.NFQConfig(rbf_ridge=1e-3))
     rng = np.random.default_rng(0)
     xy = rng.uniform([10, 20], [40, 30], (3000, 2))
@@ -263,14 +279,11 @@ def test_rbf_network_learns_each_notes_move_and_q_is_the_move_towards_the_goal()
 
 
 def test_rbf_network_shares_one_field_between_particles_and_never_played_notes_do_not_move():
-    task = nfq.Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0),
-                    np.array([[15.0, 15.0], [15.0, 35.0]]))
+    task = _two_particle_task()
     net = nfq.RBFNetwork(task, 3, nfq.NFQConfig(rbf_ridge=1e-3))
     rng = np.random.default_rng(1)
-    xy = np.stack([rng.uniform([10, 10], [40, 20], (1500, 2)), rng.uniform([10, 30], [40, 40], (1500, 2))], 1)
-    action = rng.integers(2, size=1500)                               # note 2 is never played
-    move = np.stack([_field(xy[:, k])[np.arange(1500), action] for k in range(2)], 1)
-    net.add(xy, action, xy + move)
+    xy, action, after = _two_particle_plays(rng, 1500)               # note 2 is never played
+    net.add(xy, action, after)
     assert net.plays[0] + net.plays[1] == 3000 and net.plays[2] == 0  # each particle's move is one sample
     probe = np.array([[[20.0, 15.0], [30.0, 35.0]]])
     learnt = net.moves(probe)[0]                                      # (P, A, 2)
@@ -279,14 +292,14 @@ def test_rbf_network_shares_one_field_between_particles_and_never_played_notes_d
 
 
 def test_rbf_network_rejects_gamma_above_zero():
-    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    task = _one_particle_task()
     with pytest.raises(ValueError, match="gamma"):
         nfq.NFQLearner(task, 4, nfq.NFQConfig(gamma=0.9), seed=0)
     nfq.NFQLearner(task, 4, nfq.NFQConfig(gamma=0.9, network="mlp"), seed=0)
 
 
 def test_rbf_network_woodbury_updates_match_a_direct_solve():
-    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    task = _one_particle_task()
     net = nfq.RBFNetwork(task, 3, nfq.NFQConfig())
     rng = np.random.default_rng(2)
     xy = rng.uniform([10, 20], [40, 30], (600, 1, 2))
@@ -302,14 +315,12 @@ def test_rbf_network_woodbury_updates_match_a_direct_solve():
 
 
 def test_rbf_squared_distance_objective_is_the_expected_decrease_of_squared_distances():
-    task = nfq.Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0),
-                    np.array([[15.0, 15.0], [15.0, 35.0]]))
+    task = _two_particle_task()
     net = nfq.RBFNetwork(task, 2, nfq.NFQConfig())                  # auto: squared_distance for two particles
     assert net.objective == "squared_distance"
     rng = np.random.default_rng(3)
-    xy = np.stack([rng.uniform([10, 10], [40, 20], (800, 2)), rng.uniform([10, 30], [40, 40], (800, 2))], 1)
-    action = rng.integers(2, size=800)
-    net.add(xy, action, xy + np.stack([_field(xy[:, k])[np.arange(800), action] for k in range(2)], 1))
+    xy, action, after = _two_particle_plays(rng, 800)
+    net.add(xy, action, after)
     probe = xy[:5]
     goal = np.broadcast_to(task.target_mm, probe.shape)
     after = probe[:, :, None] + net.moves(probe)                     # (n, P, A, 2)
@@ -322,7 +333,7 @@ def test_rbf_squared_distance_objective_is_the_expected_decrease_of_squared_dist
 
 def test_rbf_learns_which_notes_lose_the_particle_and_avoids_them():
     """Note 0 moves right fast but loses the particle right of x = 25 mm; note 1 moves right slowly, safely."""
-    task = nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    task = _one_particle_task()
     net = nfq.RBFNetwork(task, 2, nfq.NFQConfig())
     rng = np.random.default_rng(4)
     xy = rng.uniform([10, 20], [40, 30], (2000, 1, 2))
