@@ -24,7 +24,7 @@ import scipy.sparse as sp
 from scipy.special import ndtr
 
 from .plate_model import PlateModel
-from .simulator import Simulator, distance_to_target, load_model, progress_reward
+from .simulator import Simulator, distance_to_target, keep_last_known, load_model, progress_reward
 
 __all__ = ["CONTROLLERS", "Controller", "DPController", "GreedyController", "RandomController", "RolloutResult",
            "make_controller", "rollout"]
@@ -421,9 +421,7 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         cur = xy[ids]
         chosen = np.asarray(controller.act(cur, rng), dtype=np.int64)
         new, off = simulator.step(cur, chosen)
-        new = new.astype(float)
-        # A particle lost in a cell without data has a NaN position: it keeps its last one (reward 0 for it).
-        new = np.where(np.isfinite(new).all(axis=-1, keepdims=True), new, cur)
+        new = keep_last_known(cur, new)            # the environment's rule for particles lost without data
         rewards[t, ids] = progress_reward(cur, new, target)
         notes[t, ids] = chosen
         xy[ids] = new

@@ -27,7 +27,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .plate_model import PlateModel
-from .simulator import Simulator, distance_to_target, progress_reward
+from .simulator import Simulator, distance_to_target, keep_last_known, progress_reward
 
 __all__ = ["ENV_ID", "START_MODES", "PlateEnv", "Rig", "SimulatedRig"]
 
@@ -271,9 +271,7 @@ class PlateEnv(gymnasium.Env):
         before = self._xy
         after, off = self.rig.play(int(action))
         after = np.asarray(after, dtype=float).reshape(-1, 2)
-        # A particle lost in a cell the model has no data for has no position (NaN): keep its last known one,
-        # so observations stay in the space and the reward finite (it counts 0 for that particle).
-        self._xy = np.where(np.isfinite(after).all(axis=-1, keepdims=True), after, before)
+        self._xy = keep_last_known(before, after)          # observations stay in the space, the reward finite
         off = np.asarray(off, dtype=bool).reshape(-1)
         self._steps += 1
         reward = float(progress_reward(before, self._xy, self.target_mm))

@@ -24,7 +24,7 @@ import numpy as np
 from .notes import as_note_indices
 from .plate_model import PlateModel
 
-__all__ = ["NOISE_MODES", "Simulator", "distance_to_target", "load_model", "progress_reward"]
+__all__ = ["NOISE_MODES", "Simulator", "distance_to_target", "keep_last_known", "load_model", "progress_reward"]
 
 logger = logging.getLogger(__name__)
 
@@ -430,6 +430,27 @@ def progress_reward(xy_before_mm: np.ndarray, xy_after_mm: np.ndarray, target_mm
     along = np.einsum("...i,...i->...", disp, to_target)
     per_particle = np.divide(along, dist, out=np.zeros_like(along), where=dist > 0)
     return per_particle.sum(axis=-1)
+
+
+def keep_last_known(before_mm: np.ndarray, after_mm: np.ndarray) -> np.ndarray:
+    """Positions after a play, with a particle that has none (NaN) kept where it was before the play.
+
+    A particle sent into a cell of the plate model without data (NaN fields, e.g. a hole in a fitted plate)
+    has no next position: the environment and the controllers' rollouts keep its last known one, so the
+    reward stays finite (it contributes 0 for that particle) and observations stay on the plate.
+
+    Parameters
+    ----------
+    before_mm, after_mm : array (..., P, 2)
+        Positions before and after the play, mm.
+
+    Returns
+    -------
+    array (..., P, 2)
+        ``after_mm`` with the rows of particles without a finite position replaced by ``before_mm``.
+    """
+    after = np.asarray(after_mm, dtype=float)
+    return np.where(np.isfinite(after).all(axis=-1, keepdims=True), after, np.asarray(before_mm, dtype=float))
 
 
 def distance_to_target(xy_mm: np.ndarray, target_mm: np.ndarray) -> np.ndarray:

@@ -103,6 +103,28 @@ def test_random_controller_plays_valid_reproducible_notes():
     assert a.min() >= 0 and a.max() <= 51 and len(np.unique(a)) > 30
 
 
+class ConstantController:
+    """Always plays the same note."""
+
+    def __init__(self, note: int) -> None:
+        self.note = note
+
+    def act(self, xy_mm, rng=None):
+        return np.full(len(xy_mm), self.note)
+
+
+def test_rollout_keeps_a_particle_lost_in_a_cell_without_data_where_it_was():
+    model = line_model()
+    model.fields["dx_mm"][0, 5, 7] = np.nan                     # node (35, 25) mm has no data for note 0
+    start = np.array([[[25.5, 25.0]], [[10.0, 10.0]]])
+    res = rollout(Simulator(model, seed=0), ConstantController(0), start, [(45.0, 25.0)], 1.5, max_steps=40)
+    assert res.lost[0] and not res.success[0]
+    assert np.all(np.isfinite(res.rewards)) and np.all(np.isfinite(res.positions_mm))
+    last = res.positions_mm[res.steps[0], 0, 0]
+    assert last[0] < 35.0 and res.rewards[res.steps[0] - 1, 0] == 0.0    # last known position, no progress
+    assert res.steps[1] == 40 and not res.lost[1]              # the other plate, far from the hole, runs on
+
+
 def test_make_controller_by_name(plates):
     assert isinstance(make_controller("random", plates[0], [TARGET]), RandomController)
     assert isinstance(make_controller("greedy", plates[0], [TARGET]), GreedyController)
