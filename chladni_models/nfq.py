@@ -20,6 +20,8 @@ Two algorithms, selected by the type of the configuration passed to :func:`train
     closed form of a goal-conditioned Q-network relabelled with every goal: ``Q(s, a; g) = sum_p m_a(s_p) .
     u(s_p, g_p)``. One fit serves every target and every particle; each episode only adds to the normal
     equations (Woodbury updates of the per-note inverses), so training time is linear in the episodes.
+    Training plays steer in stretches towards the target or towards goals drawn in the manipulation box
+    (goal-directed exploration), so the data covers the box and not only the greedy path.
     ``network="mlp"`` keeps the measured alternative: one MLP with one output per note on positions and
     targets, hindsight relabelling, fitted-Q iterations against a frozen copy, clipped double-Q targets over a
     small ensemble, normalised targets, terminal versus time-limit ends, any gamma.
@@ -180,6 +182,13 @@ class NFQConfig:
     #: rbf: an exploration play picks the note least known at the particle's position (largest posterior
     #: spread) instead of a uniformly random one (from the second episode on).
     explore_untried: bool = False
+    #: Goal-directed exploration (rbf): probability that a stretch of ``explore_goal_steps`` training plays
+    #: steers towards a goal drawn uniformly in the manipulation box (starts, targets, ``goal_margin_mm``)
+    #: instead of the task's target. The learnt moves serve every goal, so these plays teach the task too,
+    #: and they cover the box (around the start as well) instead of only the way the greedy policy goes.
+    explore_goal_fraction: float = 0.5
+    #: Plays per stretch of goal-directed exploration (a stretch also ends when its goal is reached).
+    explore_goal_steps: int = 25
     #: Probability of a random note in the first episode.
     epsilon_start: float = 1.0
     #: Probability of a random note from episode ``epsilon_decay_episodes`` on (linear in between).
@@ -795,6 +804,8 @@ class NFQLearner:
         self.replay = Transitions.empty(task.n_particles)   # observed + relabelled
         self.episode = 0
         self.generator = torch.Generator().manual_seed(seed)
+        self._explore_goal: np.ndarray | None = None     # goal of the current exploration stretch (None: target)
+        self._stretch_left = 0
 
     # -- acting
     def _inputs(self, xy_mm: np.ndarray, goal_mm: np.ndarray) -> torch.Tensor:
@@ -855,7 +866,8 @@ class NFQLearner:
                 spread = self.rbf.uncertainty(xy_mm).sum(0)
                 return int(np.argmax(spread + 1e-6 * self.rng.random(self.n_notes)))
             return int(self.rng.integers(self.n_notes))
-        score = self.q_values(xy_mm[None])[0] / self.scale[1]
+        goal = self._behaviour_goal(xy_mm) if explore else None
+        score = self.q_values(xy_mm[None], None if goal is None else goal[None])[0] / self.scale[1]
         weight = c.explore_bonus if explore else -c.greedy_penalty
         if weight and self.rbf is not None:
             # Optimism (training) or pessimism (greedy) in proportion to the posterior spread of the move.
@@ -863,6 +875,22 @@ class NFQLearner:
         elif weight and self.episode > 0:
             score = score + weight / np.sqrt(1.0 + self.visit_counts(xy_mm))
         return int(np.argmax(score))
+
+    def _behaviour_goal(self, xy_mm: np.ndarray) -> np.ndarray | None:
+        """Goal steered towards by a training play: the task's target (None) or the current exploration goal."""
+        c = self.config
+        if c.explore_goal_fraction <= 0 or self.rbf is None or self.episode == 0:
+            return None
+        if self._explore_goal is not None and reached(xy_mm, self._explore_goal, self.task.tolerance_mm):
+            self._stretch_left = 0
+        if self._stretch_left <= 0:
+            self._stretch_left = c.explore_goal_steps
+            self._explore_goal = None
+            if self.rng.random() < c.explore_goal_fraction:
+                lo, hi = _manipulation_box(self.task, c.goal_margin_mm)
+                self._explore_goal = lo + self.rng.random(lo.shape) * (hi - lo)
+        self._stretch_left -= 1
+        return self._explore_goal
 
     # -- hindsight relabelling
     def relabel(self, episode: Transitions) -> Transitions:
@@ -897,6 +925,7 @@ class NFQLearner:
         """Store one episode (and its relabelled copies), then run the fitted-Q iterations."""
         self.data = self.data.concat(episode)
         self.episode += 1
+        self._stretch_left = 0                             # the next episode starts a new stretch
         if self.rbf is not None:        # the normal equations only grow: no replay, no refit of the past
             lost = episode.terminal & ~reached(episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
             self.rbf.add(episode.state_mm, episode.action, episode.next_state_mm, lost)

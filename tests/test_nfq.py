@@ -346,3 +346,34 @@ def test_rbf_learns_which_notes_lose_the_particle_and_avoids_them():
     assert net.loss_risk(right)[0, 0] > 0.8 and net.loss_risk(left)[0, 0] < 0.1
     assert net.loss_risk(right)[0, 1] < 0.1
     assert net.q(left, goal)[0].argmax() == 0 and net.q(right, goal)[0].argmax() == 1
+
+
+def _learner_that_knows_the_drift_notes(config):
+    """An nfq learner on the one-particle task after one episode of plays of 4 notes: right, left, down, up 1 mm."""
+    task = _one_particle_task()
+    learner = nfq.NFQLearner(task, 4, config, seed=0)
+    rng = np.random.default_rng(3)
+    n = 2000
+    xy = rng.uniform([8, 18], [42, 32], (n, 1, 2))
+    action = rng.integers(4, size=n)
+    after = xy + DriftEnv.MOVES[action][:, None]
+    goal = np.broadcast_to(task.target_mm, xy.shape).copy()
+    learner.add_episode(nfq.Transitions(xy, action, nfq.progress_reward(xy, after, goal), after,
+                                        np.zeros(n, bool), np.zeros(n, bool), goal))
+    return learner
+
+
+def test_goal_directed_exploration_steers_towards_goals_in_the_manipulation_box():
+    quiet = {"epsilon_start": 0.0, "epsilon_end": 0.0, "rbf_ridge": 1e-3}
+    explorer = _learner_that_knows_the_drift_notes(nfq.NFQConfig(explore_goal_fraction=1.0, explore_goal_steps=3,
+                                                                 **quiet))
+    here = np.array([[25.0, 25.0]])                                  # target (35, 25): note 0 (right) is best
+    notes = np.array([explorer.act(here, explore=True) for _ in range(300)])
+    # Goals drawn in the box around start (15, 25) and target plus 5 mm (x 10-40, y 20-30): every direction is
+    # wanted at times, left as often as right (the box is centred here), up and down less often.
+    counts = np.bincount(notes, minlength=4)
+    assert np.all(counts > 0) and abs(counts[0] - counts[1]) < 0.25 * 300
+    assert np.count_nonzero(np.diff(notes)) <= 300 // 3               # one goal per stretch of 3 plays
+    assert explorer.act(here, explore=False) == 0                    # the greedy policy serves the task's target
+    plain = _learner_that_knows_the_drift_notes(nfq.NFQConfig(explore_goal_fraction=0.0, **quiet))
+    assert {plain.act(here, explore=True) for _ in range(50)} == {0}
