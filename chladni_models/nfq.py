@@ -661,6 +661,7 @@ class RBFNetwork:
         # Per note, sum of phi [s' - s, lost]^T: the move and whether the episode ended with a particle lost.
         self.moment = np.zeros((n_notes, f, 3))
         self.plays = np.zeros(n_notes, np.int64)
+        self._updates = np.zeros(n_notes, np.int64)                            # Woodbury updates per note
         # (sum of phi phi^T + ridge I)^-1 per note, updated by the Woodbury identity: an episode costs
         # O(F^2 n) instead of a fresh O(F^3) solve per note (F = 361 units for the two-particle task).
         self.inverse = np.broadcast_to(np.eye(f) / self.ridge, (n_notes, f, f)).copy()
@@ -741,8 +742,10 @@ class RBFNetwork:
             inv = self.inverse[a]
             ip = inv @ pa.T                                                    # (F, k)
             inv -= ip @ np.linalg.solve(np.eye(len(pa)) + pa @ ip, ip.T)
-            inv += inv.T                                                       # keep it symmetric under rounding
-            inv *= 0.5
+            self._updates[a] += 1
+            if self._updates[a] % 16 == 0:       # rounding breaks the symmetry slowly: restore it now and then
+                inv += inv.T
+                inv *= 0.5
             self.moment[a] += pa.T @ move[rows]
             self.plays[a] += int(rows.sum())
         self.set_weights(self.inverse[played] @ self.moment[played], played)
