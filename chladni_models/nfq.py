@@ -154,7 +154,8 @@ class NFQConfig:
     hindsight_future: int = 4
     #: Extra relabelled copies with goals drawn uniformly in the manipulation box.
     hindsight_random: int = 2
-    #: Margin in mm around the box spanned by starts and targets where random relabelled goals are drawn.
+    #: Margin in mm around the box spanned by starts and targets where random goals are drawn (the mlp's
+    #: relabelled goals, the rbf's goal-directed exploration).
     goal_margin_mm: float = 5.0
     #: Fitted-Q iterations after each episode (each recomputes the targets from the previous iterate).
     iterations: int = 8
