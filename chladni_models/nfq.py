@@ -138,7 +138,7 @@ class NFQConfig:
     #: Ridge penalty of the RBF output weights (pulls the move of rarely tried notes towards 0, so Q -> 0).
     rbf_ridge: float = 0.02
     #: mlp only: hidden layer widths of the shared network (one output per note); the fields down to
-    #: ``normalise_targets`` configure the mlp alone.
+    #: ``normalise_targets`` configure the mlp alone (but ``goal_margin_mm``, shared with the rbf).
     hidden: tuple[int, ...] = (64, 64)
     #: Independent networks in the ensemble; targets use the minimum over them (clipped double-Q) when >= 2.
     ensemble: int = 2
