@@ -861,8 +861,9 @@ class NFQLearner:
         return np.bincount(d.action, weights=w, minlength=self.n_notes)
 
     def act(self, xy_mm: np.ndarray, explore: bool) -> int:
-        """The note to play at ``xy_mm`` (P, 2): greedy (pessimistic about rarely tried notes), or while
-        training epsilon-greedy on Q plus a count-based exploration bonus."""
+        """The note to play at ``xy_mm`` (P, 2): greedy for the task's target (optionally pessimistic about rarely
+        tried notes), or while training epsilon-greedy on Q for the current stretch's goal (the target or an
+        exploration goal, see ``explore_goal_fraction``), plus the optional exploration bonus."""
         c = self.config
         if explore and self.rng.random() < self.exploration():
             if c.explore_untried and self.rbf is not None and self.episode > 0:
