@@ -251,6 +251,11 @@ def _two_particle_task():
     return nfq.Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0), np.array([[15.0, 15.0], [15.0, 35.0]]))
 
 
+def _one_particle_plays(rng, n, n_notes):
+    """n plays of notes 0..n_notes-1 at positions uniform in the band x 10-40, y 20-30 mm: xy (n, 1, 2), notes."""
+    return rng.uniform([10, 20], [40, 30], (n, 1, 2)), rng.integers(n_notes, size=n)
+
+
 def _two_particle_plays(rng, n):
     """n plays of notes 0-1 with particles in the upper and lower band, moved by :func:`_field`: xy, notes, next."""
     xy = np.stack([rng.uniform([10, 10], [40, 20], (n, 2)), rng.uniform([10, 30], [40, 40], (n, 2))], 1)
@@ -263,12 +268,11 @@ def test_rbf_network_learns_each_notes_move_and_q_is_the_move_towards_the_goal()
     task = _one_particle_task()
     net = nfq.RBFNetwork(task, 2, nfq.NFQConfig(rbf_ridge=1e-3))
     rng = np.random.default_rng(0)
-    xy = rng.uniform([10, 20], [40, 30], (3000, 2))
-    action = rng.integers(2, size=3000)
-    move = _field(xy)[np.arange(3000), action] + 0.05 * rng.standard_normal((3000, 2))
+    xy, action = _one_particle_plays(rng, 3000, 2)
+    move = _field(xy[:, 0])[np.arange(3000), action][:, None] + 0.05 * rng.standard_normal((3000, 1, 2))
     # Added in three batches: the normal equations accumulate, as after three episodes.
     for part in np.array_split(np.arange(3000), 3):
-        net.add(xy[part, None], action[part], (xy + move)[part, None])
+        net.add(xy[part], action[part], (xy + move)[part])
     probe = rng.uniform([15, 22], [35, 28], (200, 1, 2))
     learnt = net.moves(probe)[:, 0]                                   # (200, 2 notes, 2)
     assert np.abs(learnt - _field(probe[:, 0])).max() < 0.05
@@ -302,8 +306,7 @@ def test_rbf_network_woodbury_updates_match_a_direct_solve():
     task = _one_particle_task()
     net = nfq.RBFNetwork(task, 3, nfq.NFQConfig())
     rng = np.random.default_rng(2)
-    xy = rng.uniform([10, 20], [40, 30], (600, 1, 2))
-    action = rng.integers(3, size=600)
+    xy, action = _one_particle_plays(rng, 600, 3)
     move = rng.normal(0.0, 0.3, (600, 1, 2))
     for part in np.array_split(np.arange(600), 6):
         net.add(xy[part], action[part], (xy + move)[part])
@@ -335,9 +338,7 @@ def test_rbf_learns_which_notes_lose_the_particle_and_avoids_them():
     """Note 0 moves right fast but loses the particle right of x = 25 mm; note 1 moves right slowly, safely."""
     task = _one_particle_task()
     net = nfq.RBFNetwork(task, 2, nfq.NFQConfig())
-    rng = np.random.default_rng(4)
-    xy = rng.uniform([10, 20], [40, 30], (2000, 1, 2))
-    action = rng.integers(2, size=2000)
+    xy, action = _one_particle_plays(np.random.default_rng(4), 2000, 2)
     lost = (action == 0) & (xy[:, 0, 0] > 25)
     move = np.where(action[:, None, None] == 0, [[1.0, 0.0]], [[0.3, 0.0]])
     net.add(xy, action, np.where(lost[:, None, None], xy, xy + move), lost)
@@ -352,10 +353,8 @@ def _learner_that_knows_the_drift_notes(config):
     """An nfq learner on the one-particle task after one episode of plays of 4 notes: right, left, down, up 1 mm."""
     task = _one_particle_task()
     learner = nfq.NFQLearner(task, 4, config, seed=0)
-    rng = np.random.default_rng(3)
     n = 2000
-    xy = rng.uniform([8, 18], [42, 32], (n, 1, 2))
-    action = rng.integers(4, size=n)
+    xy, action = _one_particle_plays(np.random.default_rng(3), n, 4)
     after = xy + DriftEnv.MOVES[action][:, None]
     goal = np.broadcast_to(task.target_mm, xy.shape).copy()
     learner.add_episode(nfq.Transitions(xy, action, nfq.progress_reward(xy, after, goal), after,
