@@ -31,7 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from chladni_models.compare import compare_models  # noqa: E402
-from chladni_models.fitting import PlateFitter, loess_predict, skmisc_points  # noqa: E402
+from chladni_models.fitting import PlateFitter  # noqa: E402
+from chladni_models.loess import loess_predict, skmisc_points  # noqa: E402
 from chladni_models.plate_model import PlateModel  # noqa: E402
 from chladni_models.reference_plate import reference_plate  # noqa: E402
 from chladni_models.synthetic_samples import draw_samples  # noqa: E402

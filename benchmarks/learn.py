@@ -7,6 +7,7 @@ greedy and DP controllers (which know the model) on the same plate, and the trai
 
     .venv/bin/python benchmarks/learn.py                       # nfq, 20 episodes, reference plates 0-4 + real
     .venv/bin/python benchmarks/learn.py --algo nfq-paper --episodes 200 --seeds 0,1,2
+    .venv/bin/python benchmarks/learn.py --algo nfq-mlp --set gamma=0.9 --quick   # the MLP alternative
     .venv/bin/python benchmarks/learn.py --quick               # one reference plate, 2 seeds
     .venv/bin/python benchmarks/learn.py --task two --episodes 500 --checkpoints 100 --plates real,ref0 --seeds 0,1,2
     .venv/bin/python benchmarks/learn.py --task three --episodes 5000 --checkpoints 500 --plates real,ref0 --seeds 0,1,2
@@ -70,28 +71,29 @@ def _train_one(job: tuple) -> dict:
     import torch
 
     import chladni_models.envs  # noqa: F401
-    from chladni_models import nfq
+    from chladni_models import learning
+    from chladni_models.task import EVAL_MAX_PLAYS, TRAIN_MAX_PLAYS, Task
 
     torch.set_num_threads(1)
     kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
-    env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=110, start_mode="box", **kw)
-    ev = gymnasium.make("chladni/PlateManipulation-v0", max_steps=300, start_mode="fixed", **kw)
-    task = nfq.Task.from_env(env, TARGET, TOL, start_mm=START)
-    cfg = nfq.config_from_dict(algo, overrides)
+    env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=TRAIN_MAX_PLAYS, start_mode="box", **kw)
+    ev = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=EVAL_MAX_PLAYS, start_mode="fixed", **kw)
+    task = Task.from_env(env, TARGET, TOL, start_mm=START)
+    cfg = learning.config_from_dict(algo, overrides)
     t0 = time.perf_counter()
-    res = nfq.train(env, task, cfg, episodes, seed, max_steps=110, eval_env=ev, eval_every=checkpoints,
-                    eval_rollouts=10, eval_max_steps=300)
+    res = learning.train(env, task, cfg, episodes, seed, eval_env=ev, eval_every=checkpoints, eval_rollouts=10)
     train_s = time.perf_counter() - t0
-    final = nfq.evaluate(ev, lambda xy: res.learner.act(xy, explore=False), task, rollouts, 300,
-                         seed=10_000 + seed).summary()
+    final = learning.evaluate(ev, lambda xy: res.learner.act(xy, explore=False), task, rollouts, EVAL_MAX_PLAYS,
+                              seed=10_000 + seed).summary().as_dict()
     return {"plate": name, "algo": algo, "seed": seed, "episodes": episodes, "train_s": train_s,
             "transitions": len(res.learner.data), "final": final,
-            "curve": {k: v["success_rate"] for k, v in res.checkpoints.items()}}
+            "curve": {k: v.success_rate for k, v in res.checkpoints.items()}}
 
 
 def _controllers(plate: Path, rollouts: int, task_name: str = "one") -> dict:
     from chladni_models.controllers import make_controller, rollout
     from chladni_models.simulator import Simulator
+    from chladni_models.task import EVAL_MAX_PLAYS
 
     START, TARGET, TOL = TASKS[task_name]
     out = {}
@@ -101,7 +103,8 @@ def _controllers(plate: Path, rollouts: int, task_name: str = "one") -> dict:
             out[name] = {"success_rate": float("nan"), "median_steps": float("nan")}   # DP: one particle only
             continue
         ctrl = make_controller(name, plate, TARGET, tolerance_mm=TOL)
-        res = rollout(Simulator(plate, seed=k), ctrl, start, TARGET, TOL, 300, rng=np.random.default_rng(k))
+        res = rollout(Simulator(plate, seed=k), ctrl, start, TARGET, TOL, EVAL_MAX_PLAYS,
+                      rng=np.random.default_rng(k))
         ok = res.steps[res.success]
         out[name] = {"success_rate": float(res.success.mean()),
                      "median_steps": float(np.median(ok)) if ok.size else float("nan")}
@@ -115,16 +118,17 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
     from scipy.optimize import least_squares
 
     import chladni_models.envs  # noqa: F401
-    from chladni_models import nfq
+    from chladni_models import learning
+    from chladni_models.task import TRAIN_MAX_PLAYS, Task
 
     torch.set_num_threads(1)
     START, TARGET, TOL = TASKS["one"]
     kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
-    env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=110, start_mode="box", **kw)
-    task = nfq.Task.from_env(env, TARGET, TOL, start_mm=START)
+    env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=TRAIN_MAX_PLAYS, start_mode="box", **kw)
+    task = Task.from_env(env, TARGET, TOL, start_mm=START)
     for algo in algos:
         t0 = time.perf_counter()
-        res = nfq.train(env, task, nfq.config_from_dict(algo), episodes, 0, max_steps=110)
+        res = learning.train(env, task, learning.config_from_dict(algo), episodes, 0)
         print(f"{algo}: {episodes} episodes ({len(res.learner.data)} transitions) in "
               f"{time.perf_counter() - t0:.1f} s, no evaluation rollouts")
         if algo != "nfq-paper":
@@ -134,8 +138,9 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
         learner.fit()
         ours = time.perf_counter() - t0
         d = learner.data
-        targets = nfq.q_targets_paper(d.reward, learner.q_values(d.next_state_mm), d.terminal, 0.9)
-        x_all = nfq._scale(d.state_mm, task)
+        targets = learning.q_targets_paper(d.reward, learner.q_values(d.next_state_mm), d.terminal,
+                                           learner.config.gamma)
+        x_all = learning.scale_inputs(d.state_mm, task)
         n_par = learner.nets.n_params
         _, h, dim = learner.nets.shape
         start_params = learner.nets.params.numpy()
@@ -157,8 +162,11 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
 
 
 def main() -> int:
+    from chladni_models.learning import ALGORITHMS, DEFAULT_ALGORITHM
+    from chladni_models.task import EVAL_MAX_PLAYS
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algo", default="nfq", choices=("nfq", "nfq-paper"))
+    parser.add_argument("--algo", default=DEFAULT_ALGORITHM, choices=list(ALGORITHMS))
     parser.add_argument("--task", default="one", choices=sorted(TASKS), help="one, two or three particles")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--plates", default="ref0,ref1,ref2,ref3,ref4,real")
@@ -191,7 +199,7 @@ def main() -> int:
         refs = dict(zip(plates, pool.map(_controllers, [paths[p] for p in plates], [args.rollouts] * len(plates),
                                          [args.task] * len(plates)), strict=True))
     print(f"{args.algo}, task {args.task} {TASKS[args.task]}, {args.episodes} episodes, overrides "
-          f"{overrides or 'none'}; greedy evaluation over {args.rollouts} rollouts of at most 300 plays "
+          f"{overrides or 'none'}; greedy evaluation over {args.rollouts} rollouts of at most {EVAL_MAX_PLAYS} plays "
           f"(success rate, median plays)")
     print("| plate | " + " | ".join(f"seed {s}" for s in seeds)
           + " | min success | median plays / DP | greedy | DP | train s (mean) |")

@@ -68,7 +68,8 @@ def main() -> None:
     from chladni_models.reference_plate import reference_plate
     from chladni_models.samples import displacement_errors, samples_from_recording
     from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
-    from chladni_models.tracking import _Detector, _plate_mask, calibrate, detection_parameters, link_video, track
+    from chladni_models.tracking import calibrate, detection_parameters, link_video, track
+    from chladni_models.tracking.detection import _Detector, _plate_mask
 
     trackpy.quiet()
     cv2.setNumThreads(1)

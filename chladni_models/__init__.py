@@ -5,9 +5,8 @@ The most used names are importable from here; :mod:`chladni_models.api` groups e
 Importing the package registers the Gymnasium environment ``"chladni/PlateManipulation-v0"``.
 """
 
-__version__ = "0.1.0"
-
 from . import envs  # registers the Gymnasium environment
+from ._version import __version__
 from .errors import InputError
 from .plate_model import PlateModel
 from .simulator import Simulator

@@ -1,15 +1,31 @@
-"""Public API, grouped by pipeline stage (import from here in other lab tools)."""
+"""Public API, grouped by pipeline stage: every public name of the library (import from here in other lab tools).
 
-# ruff: noqa: F401
+Each name is the one its module lists in ``__all__`` (``tests/test_api.py`` checks that this module exports
+exactly their union); the modules' docstrings say what each stage does.
+"""
+
 # isort: skip_file
 # (the grouping by stage is the point of this module, so imports are not sorted alphabetically)
 
-# --- Plate model, its format, provenance and errors
+
+# --- Errors, file IO and provenance, table contracts, notes
 from .errors import InputError
-from .fileio import atomic_path, provenance, read_parquet_table, sha256_file, write_parquet_table
-from .notes import chromatic_notes, frequency_to_name, note_name, notes_table, resolve_notes
+from .fileio import (
+    METADATA_KEY, atomic_path, json_safe, provenance, read_parquet_table, sha256_file, source_record,
+    write_parquet_table,
+)
+from .tables import (
+    KINDS, LEARNING_LOG, NOTES, PLATE_FIELDS, PLATE_MODEL, PLAYS, SAMPLES, TRACKS, TRAJECTORIES, TRAJECTORY_COLUMNS,
+    TRUTH_TRACKS, TableKind, normalise_notes, notes_records, read_table, table_metadata,
+)
+from .notes import (
+    DEFAULT_DURATION_MS, DEFAULT_N_NOTES, NOTE_COLUMNS, as_note_indices, chromatic_notes, frequency_to_name,
+    note_name, notes_table, resolve_notes,
+)
+
+# --- Plate models: the format, comparison, plots, realism statistics
 from .plate_model import COLUMNS, FIELDS, FORMAT_VERSION, PlateModel
-from .compare import compare_models
+from .compare import compare_models, weighted_median
 from .plotting import plot_fields
 from .realism import REAL_PLATE_RANGES, plate_statistics
 
@@ -20,16 +36,210 @@ from .matlab import read_mat_maps, read_mode_info
 from .reference_plate import ReferencePlateParameters, draw_parameters, reference_plate
 
 # --- Recordings, synthetic recordings, tracking and samples
-from .recording import Recording, homography, mm_to_px, open_recording, px_to_mm, read_plays
+from .recording import (
+    DEFAULT_PARTICLE_DIAMETER_MM, IMAGE_SUFFIXES, PAIR_PATTERN, PLAYS_COLUMNS, RECORDING_FORMAT_VERSION,
+    VIDEO_SUFFIXES, FrameSource, Recording, corner_list, homography, mm_to_px, open_recording, pair_filename,
+    px_to_mm, read_plays,
+)
 from .synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
-from .tracking import TRACK_COLUMNS, DetectionParameters, track, track_recording
-from .samples import SAMPLE_COLUMNS, displacement_errors, extract_samples, samples_from_recording
+from .tracking import (
+    TRACK_COLUMNS, DetectionParameters, detect_frame, detect_frames, detection_parameters, link_pairs, link_video,
+    track, track_recording,
+)
+from .samples import SAMPLE_COLUMNS, displacement_errors, extract_samples, pool_samples, samples_from_recording
+from .synthetic_samples import SAMPLES_TABLE_COLUMNS, draw_samples, samples_metadata
 
-# --- Plate-model fitting
-from .fitting import NotFittedError, PlateFitter
-from .synthetic_samples import draw_samples, samples_metadata
+# --- Plate-model fitting: the LOESS engine and the fitter
+from .loess import (
+    AUTO_SPANS, ROBUST_CUTOFF, FitSettings, NoteFit, engine_version, fit_note, loess_fit, loess_predict,
+    skmisc_points,
+)
+from .fitting import InvalidParameterError, NotFittedError, PlateFitter
 
-# --- Simulation, environment and model-based reference controllers
-from .simulator import Simulator, distance_to_target, progress_reward
+# --- Episode rules, simulation, the Gymnasium environment and the reference controllers
+from .task import (
+    EVAL_MAX_PLAYS, START_MODES, TOLERANCE_MM, TRAIN_MAX_PLAYS, EpisodeSummary, Task, as_positions,
+    distance_to_target, draw_starts, episode_end, keep_last_known, progress_reward, reached, summarise,
+)
+from .simulator import NOISE_MODES, Simulator, load_model
 from .envs import ENV_ID, PlateEnv, Rig, SimulatedRig
-from .controllers import CONTROLLERS, DPController, GreedyController, RandomController, make_controller, rollout
+from .controllers import (
+    CONTROLLERS, Controller, DPController, GreedyController, RandomController, RolloutResult, make_controller,
+    rollout,
+)
+
+# --- Learning, run folders, evaluation and the report
+from .learning import (
+    ALGORITHMS, DEFAULT_ALGORITHM, Algorithm, EnsembleMLP, EpisodeRecord, EvaluationResult, Learner,
+    LinearEpsilonConfig, MLPConfig, MLPLearner, PaperConfig, PaperLearner, PaperNetworks, RBFConfig, RBFLearner,
+    RBFNetwork, TrainingResult, Transitions, algorithm_of, config_from_dict, config_to_dict, evaluate,
+    levenberg_marquardt, make_learner, probe_states, q_targets_paper, run_episode, scale_inputs, train,
+)
+from .policy import POLICY_VERSION, POLICY_FILE, WEIGHTS_FILE, load_policy, save_policy
+from .evaluation import BASELINES, RunEvaluation, evaluate_run
+from .report import write_report
+
+__all__ = [
+    "ALGORITHMS",
+    "AUTO_SPANS",
+    "BASELINES",
+    "COLUMNS",
+    "CONTROLLERS",
+    "DEFAULT_ALGORITHM",
+    "DEFAULT_DURATION_MS",
+    "DEFAULT_N_NOTES",
+    "DEFAULT_PARTICLE_DIAMETER_MM",
+    "ENV_ID",
+    "EVAL_MAX_PLAYS",
+    "FIELDS",
+    "FORMAT_VERSION",
+    "IMAGE_SUFFIXES",
+    "KINDS",
+    "LEARNING_LOG",
+    "METADATA_KEY",
+    "NOISE_MODES",
+    "NOTES",
+    "NOTE_COLUMNS",
+    "PAIR_PATTERN",
+    "PLATE_FIELDS",
+    "PLATE_MODEL",
+    "PLAYS",
+    "PLAYS_COLUMNS",
+    "POLICY_FILE",
+    "POLICY_VERSION",
+    "REAL_PLATE_RANGES",
+    "RECORDING_FORMAT_VERSION",
+    "ROBUST_CUTOFF",
+    "SAMPLES",
+    "SAMPLES_TABLE_COLUMNS",
+    "SAMPLE_COLUMNS",
+    "START_MODES",
+    "TOLERANCE_MM",
+    "TRACKS",
+    "TRACK_COLUMNS",
+    "TRAIN_MAX_PLAYS",
+    "TRAJECTORIES",
+    "TRAJECTORY_COLUMNS",
+    "TRUTH_FILE",
+    "TRUTH_TRACKS",
+    "VIDEO_SUFFIXES",
+    "WEIGHTS_FILE",
+    "Algorithm",
+    "Controller",
+    "DPController",
+    "DetectionParameters",
+    "EnsembleMLP",
+    "EpisodeRecord",
+    "EpisodeSummary",
+    "EvaluationResult",
+    "FitSettings",
+    "FrameSource",
+    "GreedyController",
+    "InputError",
+    "InvalidParameterError",
+    "Learner",
+    "LinearEpsilonConfig",
+    "MLPConfig",
+    "MLPLearner",
+    "NotFittedError",
+    "NoteFit",
+    "PaperConfig",
+    "PaperLearner",
+    "PaperNetworks",
+    "PlateEnv",
+    "PlateFitter",
+    "PlateModel",
+    "RBFConfig",
+    "RBFLearner",
+    "RBFNetwork",
+    "RandomController",
+    "Recording",
+    "ReferencePlateParameters",
+    "Rig",
+    "RolloutResult",
+    "RunEvaluation",
+    "SimulatedRig",
+    "Simulator",
+    "SynthRecordingParameters",
+    "TableKind",
+    "Task",
+    "TrainingResult",
+    "Transitions",
+    "algorithm_of",
+    "as_note_indices",
+    "as_positions",
+    "atomic_path",
+    "chromatic_notes",
+    "compare_models",
+    "config_from_dict",
+    "config_to_dict",
+    "corner_list",
+    "detect_frame",
+    "detect_frames",
+    "detection_parameters",
+    "displacement_errors",
+    "distance_to_target",
+    "draw_parameters",
+    "draw_samples",
+    "draw_starts",
+    "engine_version",
+    "episode_end",
+    "evaluate",
+    "evaluate_run",
+    "extract_samples",
+    "fit_note",
+    "frequency_to_name",
+    "homography",
+    "json_safe",
+    "keep_last_known",
+    "levenberg_marquardt",
+    "link_pairs",
+    "link_video",
+    "load_model",
+    "load_policy",
+    "loess_fit",
+    "loess_predict",
+    "make_controller",
+    "make_learner",
+    "mm_to_px",
+    "normalise_notes",
+    "note_name",
+    "notes_records",
+    "notes_table",
+    "open_recording",
+    "pair_filename",
+    "plate_statistics",
+    "plot_fields",
+    "pool_samples",
+    "probe_states",
+    "progress_reward",
+    "provenance",
+    "px_to_mm",
+    "q_targets_paper",
+    "reached",
+    "read_mat_maps",
+    "read_mode_info",
+    "read_parquet_table",
+    "read_plays",
+    "read_table",
+    "reference_plate",
+    "resolve_notes",
+    "rollout",
+    "run_episode",
+    "samples_from_recording",
+    "samples_metadata",
+    "save_policy",
+    "scale_inputs",
+    "sha256_file",
+    "skmisc_points",
+    "source_record",
+    "summarise",
+    "synth_recording",
+    "table_metadata",
+    "track",
+    "track_recording",
+    "train",
+    "weighted_median",
+    "write_parquet_table",
+    "write_report",
+]

@@ -20,11 +20,25 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+import pandas as pd
 import scipy.sparse as sp
 from scipy.special import ndtr
 
 from .plate_model import PlateModel
-from .simulator import Simulator, distance_to_target, keep_last_known, load_model, progress_reward
+from .simulator import Simulator, load_model
+from .tables import TRAJECTORY_COLUMNS
+from .task import (
+    EVAL_MAX_PLAYS,
+    RETURN_PLAYS,
+    TOLERANCE_MM,
+    EpisodeSummary,
+    distance_to_target,
+    episode_end,
+    keep_last_known,
+    progress_reward,
+    reached,
+    summarise,
+)
 
 __all__ = ["CONTROLLERS", "Controller", "DPController", "GreedyController", "RandomController", "RolloutResult",
            "make_controller", "rollout"]
@@ -197,9 +211,9 @@ class DPController:
         Bellman updates made; ``residual`` the last change; ``solve_seconds`` the wall time of the solve.
     """
 
-    def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any, tolerance_mm: float = 1.5,
-                 grid: int = 201, loss_cost: float = 1000.0, tol: float = 1e-3, max_iterations: int = 500,
-                 sweeps: int = 30, progress: bool = False) -> None:
+    def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any,
+                 tolerance_mm: float = TOLERANCE_MM, grid: int = 201, loss_cost: float = 1000.0, tol: float = 1e-3,
+                 max_iterations: int = 500, sweeps: int = 30, progress: bool = False) -> None:
         from tqdm import tqdm
 
         t0 = time.perf_counter()
@@ -329,7 +343,7 @@ class DPController:
 
 
 def make_controller(name: str, model: PlateModel | str | os.PathLike[str], target_mm: Any,
-                    tolerance_mm: float = 1.5, **options: Any) -> Any:
+                    tolerance_mm: float = TOLERANCE_MM, **options: Any) -> Any:
     """Build a reference controller by name (``"random"``, ``"greedy"`` or ``"dp"``)."""
     model = load_model(model)
     if name == "random":
@@ -356,13 +370,15 @@ class RolloutResult:
     notes : int array (T, B)
         Note played at each step, -1 after the episode ended.
     rewards : array (T, B)
-        Reward of each step (:func:`chladni_models.simulator.progress_reward`), 0 after the end.
+        Reward of each step (:func:`chladni_models.task.progress_reward`), 0 after the end.
     success : bool array (B,)
         Every particle reached tolerance of its target.
     lost : bool array (B,)
         A particle left the plate.
     steps : int array (B,)
         Plays made (for a success: plays to the target).
+    max_steps : int
+        The play limit T.
     """
 
     positions_mm: np.ndarray
@@ -371,14 +387,49 @@ class RolloutResult:
     success: np.ndarray
     lost: np.ndarray
     steps: np.ndarray
+    max_steps: int
+
+    def summary(self) -> EpisodeSummary:
+        """The summary of these rollouts (:func:`chladni_models.task.summarise`)."""
+        return summarise(self.success, self.lost, self.steps, self.rewards[:RETURN_PLAYS].sum(0), self.max_steps)
+
+    def to_frame(self) -> pd.DataFrame:
+        """The trajectories as a long table (:data:`chladni_models.tables.TRAJECTORY_COLUMNS`), one row per
+        rollout, step and particle.
+
+        Row ``step`` holds the positions before play ``step + 1``, the note of that play and its reward; the last
+        row of a rollout (its final positions) has ``note = -1`` and ``reward = NaN``.
+        """
+        t_max, _, p, _ = self.positions_mm.shape
+        steps = self.steps
+        valid = np.arange(t_max)[:, None] <= steps[None, :]  # (T+1, B)
+        tt, bb = np.nonzero(valid)
+        order = np.lexsort((tt, bb))
+        tt, bb = tt[order], bb[order]
+        xy = self.positions_mm[tt, bb]  # (R, P, 2)
+        played = tt < steps[bb]
+        note = np.where(played, self.notes[np.minimum(tt, t_max - 2), bb], -1)
+        reward = np.where(played, self.rewards[np.minimum(tt, t_max - 2), bb], np.nan)
+        return pd.DataFrame({
+            "rollout": np.repeat(bb, p).astype(np.int64),
+            "step": np.repeat(tt, p).astype(np.int64),
+            "particle": np.tile(np.arange(p), tt.size).astype(np.int64),
+            "x_mm": xy[..., 0].ravel(),
+            "y_mm": xy[..., 1].ravel(),
+            "note": np.repeat(note, p).astype(np.int64),
+            "reward": np.repeat(reward, p),
+            "success": np.repeat(self.success[bb], p),
+            "lost": np.repeat(self.lost[bb], p),
+        }, columns=list(TRAJECTORY_COLUMNS))
 
 
-def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any, tolerance_mm: float = 1.5,
-            max_steps: int = 300, rng: np.random.Generator | None = None, progress: bool = False) -> RolloutResult:
+def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any,
+            tolerance_mm: float = TOLERANCE_MM, max_steps: int = EVAL_MAX_PLAYS, rng: np.random.Generator | None = None,
+            progress: bool = False) -> RolloutResult:
     """Run ``controller`` on a batch of simulated plates until success, loss or ``max_steps``.
 
-    The episode rules are those of :class:`chladni_models.envs.PlateEnv`: it ends when every particle is within
-    ``tolerance_mm`` of its target or any particle leaves the plate.
+    The episode rules are those of :mod:`chladni_models.task` (as in :class:`chladni_models.envs.PlateEnv`): an
+    episode ends when every particle is within ``tolerance_mm`` of its target or any particle leaves the plate.
 
     Parameters
     ----------
@@ -409,7 +460,7 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
     positions[0] = xy
     notes = np.full((max_steps, b), -1, dtype=np.int64)
     rewards = np.zeros((max_steps, b))
-    success = np.all(distance_to_target(xy, target) <= tolerance_mm, axis=-1)
+    success = reached(xy, target, tolerance_mm)
     lost = np.zeros(b, dtype=bool)
     steps = np.zeros(b, dtype=np.int64)
     active = ~success
@@ -421,15 +472,14 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         cur = xy[ids]
         chosen = np.asarray(controller.act(cur, rng), dtype=np.int64)
         new, off = simulator.step(cur, chosen)
-        new = keep_last_known(cur, new)            # the environment's rule for particles lost without data
+        new = keep_last_known(cur, new)
         rewards[t, ids] = progress_reward(cur, new, target)
         notes[t, ids] = chosen
         xy[ids] = new
         steps[ids] += 1
-        gone = off.any(-1)
-        arrived = np.all(distance_to_target(new, target) <= tolerance_mm, axis=-1) & ~gone
+        arrived, gone = episode_end(new, off, target, tolerance_mm)
         lost[ids[gone]] = True
         success[ids[arrived]] = True
         active[ids[gone | arrived]] = False
         positions[t + 1] = xy
-    return RolloutResult(positions, notes, rewards, success, lost, steps)
+    return RolloutResult(positions, notes, rewards, success, lost, steps, int(max_steps))

@@ -6,9 +6,13 @@ Importing this module registers the environment as ``"chladni/PlateManipulation-
     import chladni_models.envs  # noqa: F401  (registers the id)
 
     env = gymnasium.make("chladni/PlateManipulation-v0", model="plate.parquet", start=[(10, 10)],
-                         target=[(40, 10)], tolerance_mm=1.5, max_steps=110, start_mode="fixed")
+                         target=[(40, 10)], tolerance_mm=1.5, start_mode="fixed", max_episode_steps=300)
 
-(``gymnasium.make("chladni_models.envs:chladni/PlateManipulation-v0", ...)`` imports it on the fly.)
+(``gymnasium.make("chladni_models.envs:chladni/PlateManipulation-v0", ...)`` imports it on the fly.) As for
+Gymnasium's own environments, the play limit belongs to the registration: ``max_episode_steps`` (default
+:data:`chladni_models.task.TRAIN_MAX_PLAYS`, the paper's 110 plays) wraps the environment in ``TimeLimit``;
+a :class:`PlateEnv` built directly has no limit. The episode rules (reward, arrival, loss, start draws) are
+those of :mod:`chladni_models.task`.
 
 The environment sees the plate only through a :class:`Rig`: positions in, note out. :class:`SimulatedRig`
 implements it with a :class:`chladni_models.simulator.Simulator`; a driver of the real plate (play a note,
@@ -27,16 +31,26 @@ import numpy as np
 from gymnasium import spaces
 
 from .plate_model import PlateModel
-from .simulator import Simulator, distance_to_target, keep_last_known, progress_reward
+from .simulator import Simulator
+from .task import (
+    START_MODES,
+    TOLERANCE_MM,
+    TRAIN_MAX_PLAYS,
+    Task,
+    as_positions,
+    distance_to_target,
+    draw_starts,
+    episode_end,
+    keep_last_known,
+    progress_reward,
+)
 
-__all__ = ["ENV_ID", "START_MODES", "PlateEnv", "Rig", "SimulatedRig"]
+__all__ = ["ENV_ID", "PlateEnv", "Rig", "SimulatedRig"]
 
 logger = logging.getLogger(__name__)
 
 #: Id under which :class:`PlateEnv` is registered with Gymnasium.
 ENV_ID = "chladni/PlateManipulation-v0"
-#: How :meth:`PlateEnv.reset` chooses each episode's start positions.
-START_MODES = ("fixed", "box", "uniform")
 
 
 @runtime_checkable
@@ -96,17 +110,6 @@ class SimulatedRig:
         return self._xy.copy(), off
 
 
-def _points(value: Any, name: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.ndim == 1 and arr.size == 2:
-        arr = arr[None]
-    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] < 1:
-        raise ValueError(f"{name} must be a list of (x, y) positions in mm, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite")
-    return arr
-
-
 class PlateEnv(gymnasium.Env):
     """Move ``P`` particles on a Chladni plate to their targets by playing one note per step.
 
@@ -138,8 +141,9 @@ class PlateEnv(gymnasium.Env):
     -----------
     ``terminated`` when, after a step, every particle is within ``tolerance_mm`` of its target
     (``info["success"]`` True) or any particle has left the plate (``info["failure"]`` True,
-    ``info["off_plate"]`` says which). ``truncated`` when ``max_steps`` steps have been played without
-    termination. ``info`` also holds ``distance_mm`` (P,), ``positions_mm`` (P, 2) and ``steps``.
+    ``info["off_plate"]`` says which). ``truncated`` (by Gymnasium's ``TimeLimit``) after ``max_episode_steps``
+    plays, given to ``gymnasium.make`` (default 110). ``info`` also holds ``distance_mm`` (P,),
+    ``positions_mm`` (P, 2) and ``steps``.
 
     Arguments
     ---------
@@ -151,8 +155,6 @@ class PlateEnv(gymnasium.Env):
         Target of each particle, mm (sets the number of particles ``P``).
     tolerance_mm : float
         Distance to its target within which a particle counts as arrived, mm (default 1.5).
-    max_steps : int
-        Steps before truncation (default 110).
     start_mode : {"fixed", "box", "uniform"}
         ``"fixed"``: every episode starts at ``start``. ``"box"``: each particle's start is drawn uniformly
         in the axis-aligned box spanned by its ``start`` and its target (the paper's training protocol).
@@ -173,8 +175,8 @@ class PlateEnv(gymnasium.Env):
 
     def __init__(self, model: PlateModel | str | os.PathLike[str] | None = None,
                  start: Sequence[Sequence[float]] | None = None,
-                 target: Sequence[Sequence[float]] | None = None, tolerance_mm: float = 1.5,
-                 max_steps: int = 110, start_mode: str = "fixed", rig: Rig | None = None,
+                 target: Sequence[Sequence[float]] | None = None, tolerance_mm: float = TOLERANCE_MM,
+                 start_mode: str = "fixed", rig: Rig | None = None,
                  noise: str = "gaussian", render_mode: str | None = None) -> None:
         super().__init__()
         if render_mode is not None:
@@ -192,27 +194,16 @@ class PlateEnv(gymnasium.Env):
         if start_mode not in START_MODES:
             raise ValueError(f"start_mode must be one of {', '.join(START_MODES)}, got {start_mode!r}")
         self.rig = rig
-        self.target_mm = _points(target, "target")
-        n = self.target_mm.shape[0]
-        if start is None:
-            if start_mode != "uniform":
-                raise ValueError(f"start_mode={start_mode!r} needs start=[(x, y), ...]")
-            self.start_mm = None
-        else:
-            self.start_mm = _points(start, "start")
-            if self.start_mm.shape != self.target_mm.shape:
-                raise ValueError(f"start has {self.start_mm.shape[0]} positions for {n} targets")
         self.plate_size_mm = tuple(float(v) for v in rig.plate_size_mm)
+        if start is None and start_mode != "uniform":
+            raise ValueError(f"start_mode={start_mode!r} needs start=[(x, y), ...]")
+        self.task = Task(as_positions(target, "target"), float(tolerance_mm), self.plate_size_mm,
+                         None if start is None else as_positions(start, "start")).check()
+        self.target_mm = self.task.target_mm
+        self.start_mm = self.task.start_mm
+        n = self.task.n_particles
         width, height = self.plate_size_mm
-        for name, arr in (("target", self.target_mm), ("start", self.start_mm)):
-            if arr is not None and not np.all((arr >= 0) & (arr <= (width, height))):
-                raise ValueError(f"{name} positions must lie on the {width:g}x{height:g} mm plate")
-        if not (np.isfinite(tolerance_mm) and tolerance_mm > 0):
-            raise ValueError(f"tolerance_mm must be positive, got {tolerance_mm}")
-        if int(max_steps) < 1:
-            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
-        self.tolerance_mm = float(tolerance_mm)
-        self.max_steps = int(max_steps)
+        self.tolerance_mm = self.task.tolerance_mm
         self.start_mode = start_mode
         self.n_particles = n
         high = np.broadcast_to(np.array([width, height], dtype=np.float32), (n, 2)).copy()
@@ -222,28 +213,15 @@ class PlateEnv(gymnasium.Env):
         self._steps = 0
 
     # ------------------------------------------------------------------ gymnasium API
-    def _draw_start(self) -> np.ndarray:
-        width, height = self.plate_size_mm
-        for _ in range(1000):
-            if self.start_mode == "box":
-                lo = np.minimum(self.start_mm, self.target_mm)
-                hi = np.maximum(self.start_mm, self.target_mm)
-                xy = self.np_random.uniform(lo, hi)
-            else:
-                xy = self.np_random.uniform((0.0, 0.0), (width, height), size=(self.n_particles, 2))
-            if not np.all(distance_to_target(xy, self.target_mm) <= self.tolerance_mm):
-                return xy
-        return xy
-
     def _observation(self) -> np.ndarray:
         assert self._xy is not None
         return np.clip(self._xy, 0.0, self.plate_size_mm).astype(np.float32)
 
     def _info(self, off: np.ndarray) -> dict[str, Any]:
         assert self._xy is not None
-        dist = distance_to_target(self._xy, self.target_mm)
-        return {"success": bool(np.all(dist <= self.tolerance_mm)) and not bool(off.any()),
-                "failure": bool(off.any()), "off_plate": off.copy(), "distance_mm": dist,
+        arrived, lost = episode_end(self._xy, off, self.target_mm, self.tolerance_mm)
+        return {"success": bool(arrived), "failure": bool(lost), "off_plate": off.copy(),
+                "distance_mm": distance_to_target(self._xy, self.target_mm),
                 "positions_mm": self._xy.copy(), "steps": self._steps}
 
     def reset(self, *, seed: int | None = None,
@@ -251,13 +229,12 @@ class PlateEnv(gymnasium.Env):
         """Start an episode; ``options={"start": [(x, y), ...]}`` overrides the start positions once."""
         super().reset(seed=seed)
         if options and options.get("start") is not None:
-            xy = _points(options["start"], "options['start']")
+            xy = as_positions(options["start"], "options['start']")
             if xy.shape != self.target_mm.shape:
                 raise ValueError(f"options['start'] needs {self.n_particles} positions")
-        elif self.start_mode == "fixed":
-            xy = self.start_mm.copy()
         else:
-            xy = self._draw_start()
+            xy = draw_starts(self.np_random, self.start_mode, self.start_mm, self.target_mm, self.tolerance_mm,
+                             self.plate_size_mm)
         self._xy = np.asarray(self.rig.reset(xy, self.np_random), dtype=float).reshape(-1, 2)
         self._steps = 0
         return self._observation(), self._info(np.zeros(self.n_particles, dtype=bool))
@@ -277,9 +254,8 @@ class PlateEnv(gymnasium.Env):
         reward = float(progress_reward(before, self._xy, self.target_mm))
         info = self._info(off)
         terminated = info["success"] or info["failure"]
-        truncated = (not terminated) and self._steps >= self.max_steps
-        return self._observation(), reward, terminated, truncated, info
+        return self._observation(), reward, terminated, False, info
 
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="chladni_models.envs:PlateEnv")
+    gymnasium.register(id=ENV_ID, entry_point="chladni_models.envs:PlateEnv", max_episode_steps=TRAIN_MAX_PLAYS)

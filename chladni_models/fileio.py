@@ -16,6 +16,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ._version import __version__
 from .errors import InputError
 
 __all__ = [
@@ -105,8 +106,6 @@ def provenance(producer: str, parameters: Mapping[str, Any] | None = None,
     upstream : list of mapping, optional
         Provenance records of the inputs, kept so a plate model can be traced back to its recording.
     """
-    from . import __version__
-
     record: dict[str, Any] = {
         "producer": producer,
         "package": "chladni-models",

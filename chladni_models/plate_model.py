@@ -22,8 +22,9 @@ import pandas as pd
 
 from .errors import InputError
 from .fileio import provenance as make_provenance
-from .fileio import read_parquet_table, write_parquet_table
-from .notes import NOTE_COLUMNS, as_note_indices, chromatic_notes
+from .fileio import write_parquet_table
+from .notes import as_note_indices, chromatic_notes
+from .tables import PLATE_FIELDS, PLATE_MODEL, normalise_notes, read_table, table_metadata
 
 __all__ = ["COLUMNS", "FIELDS", "FORMAT_VERSION", "PlateModel"]
 
@@ -31,10 +32,10 @@ logger = logging.getLogger(__name__)
 
 #: Version of the on-disk format that this package writes and reads.
 FORMAT_VERSION = 1
-#: Per-node float fields, each an array (n_notes, ny, nx) in mm.
-FIELDS = ("dx_mm", "dy_mm", "std_x_mm", "std_y_mm", "se_dx_mm", "se_dy_mm")
-#: Columns of the Parquet table, in order.
-COLUMNS = ("note", "frequency_hz", "x_mm", "y_mm", *FIELDS, "n_samples")
+#: Per-node float fields, each an array (n_notes, ny, nx) in mm (alias of :data:`chladni_models.tables.PLATE_FIELDS`).
+FIELDS = PLATE_FIELDS
+#: Columns of the Parquet table, in order (alias of ``chladni_models.tables.PLATE_MODEL.columns``).
+COLUMNS = PLATE_MODEL.columns
 
 
 def _nan_to_none(value: Any) -> Any:
@@ -110,22 +111,8 @@ class PlateModel:
                           else np.array(n_samples, dtype=np.int64))
         if self.n_samples.shape != shape:
             raise ValueError(f"n_samples has shape {self.n_samples.shape}, expected {shape}")
-        if notes is None:
-            notes = chromatic_notes(shape[0])
-        notes = pd.DataFrame(notes).reset_index(drop=True)
-        missing = [c for c in NOTE_COLUMNS if c not in notes.columns]
-        if missing:
-            raise ValueError(f"note table lacks column(s) {', '.join(missing)}")
-        if len(notes) != shape[0]:
-            raise ValueError(f"note table has {len(notes)} rows for {shape[0]} notes")
-        notes = notes[NOTE_COLUMNS].copy()
-        notes["note"] = np.arange(len(notes), dtype=np.int64)
-        notes["name"] = notes["name"].astype(str)
-        for col in ("frequency_hz", "amplitude", "duration_ms"):
-            notes[col] = notes[col].astype(float)
-        if notes["name"].duplicated().any():
-            raise ValueError("note names must be unique")
-        self.notes = notes
+        # InputError is a ValueError: a bad note table is refused like any other inconsistent argument.
+        self.notes = normalise_notes(chromatic_notes(shape[0]) if notes is None else notes, n_notes=shape[0])
         self.provenance = dict(provenance) if provenance is not None else make_provenance("PlateModel")
 
     # ------------------------------------------------------------------ shape and access
@@ -236,16 +223,11 @@ class PlateModel:
 
     # ------------------------------------------------------------------ table form
     def metadata(self) -> dict[str, Any]:
-        """The JSON document stored in the Parquet schema metadata."""
-        notes = [{k: _nan_to_none(v.item() if hasattr(v, "item") else v) for k, v in row.items()}
-                 for row in self.notes.to_dict(orient="records")]
-        return {
-            "format_version": FORMAT_VERSION,
-            "plate": {"width_mm": self.plate_size_mm[0], "height_mm": self.plate_size_mm[1]},
-            "grid": {"ny": self.grid_shape[0], "nx": self.grid_shape[1]},
-            "notes": notes,
-            "provenance": self.provenance,
-        }
+        """The JSON document stored in the Parquet schema metadata (:func:`chladni_models.tables.table_metadata`
+        of :data:`~chladni_models.tables.PLATE_MODEL` with ``format_version`` and ``grid``)."""
+        return table_metadata(PLATE_MODEL, plate_size_mm=self.plate_size_mm, notes=self.notes,
+                              provenance=self.provenance, format_version=FORMAT_VERSION,
+                              grid={"ny": self.grid_shape[0], "nx": self.grid_shape[1]})
 
     def to_frame(self) -> pd.DataFrame:
         """The model as a long table, one row per (note, grid node), columns :data:`COLUMNS`.
@@ -294,11 +276,12 @@ class PlateModel:
         try:
             plate = metadata["plate"]
             plate_size = (float(plate["width_mm"]), float(plate["height_mm"]))
-            notes = pd.DataFrame(metadata["notes"])
+            note_records = metadata["notes"]
             grid = metadata["grid"]
             ny, nx = int(grid["ny"]), int(grid["nx"])
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(source, f"plate-model metadata is incomplete ({exc!r})") from None
+        notes = normalise_notes(note_records, source)
         frame = frame.sort_values(["note", "y_mm", "x_mm"], kind="stable")
         xs = np.unique(frame["x_mm"].to_numpy(float))
         ys = np.unique(frame["y_mm"].to_numpy(float))
@@ -315,7 +298,6 @@ class PlateModel:
                 and np.array_equal(node_y, np.broadcast_to(ys[None, :, None], shape))):
             raise InputError(source, "plate model rows do not form the same full grid for every note")
         arrays = {name: frame[name].to_numpy(float).reshape(shape) for name in FIELDS}
-        notes = notes.astype({"amplitude": float, "duration_ms": float, "frequency_hz": float})
         try:
             return cls(xs, ys, arrays["dx_mm"], arrays["dy_mm"], arrays["std_x_mm"], arrays["std_y_mm"],
                        n_samples=frame["n_samples"].to_numpy().reshape(shape), se_dx_mm=arrays["se_dx_mm"],
@@ -331,9 +313,10 @@ class PlateModel:
         Raises
         ------
         InputError
-            When the file is missing, not Parquet, truncated, or not a valid plate model.
+            When the file is missing, not Parquet, truncated, another kind of table (a tracks or samples table:
+            the message names both kinds), or not a valid plate model.
         """
-        frame, metadata = read_parquet_table(path, what="plate model")
+        frame, metadata = read_table(path, PLATE_MODEL)
         return cls.from_frame(frame, metadata, source=path)
 
     # ------------------------------------------------------------------ comparison and summary

@@ -17,6 +17,11 @@ Pixel coordinates are ``(x_px, y_px)`` with the origin at the centre of the top-
 down. Plate coordinates are in mm, origin at the plate's top-left corner as the camera sees it. The
 mapping between the two is the homography that sends the four corners to the plate rectangle, so a tilted
 camera is handled exactly.
+
+Why this module is long: it is the one reader of the recording format, and the parts of a recording are
+validated against each other as it is opened (plays against the frame count, corners against the frame shape,
+pair file names against the notes), section by section as ``docs/recording-format.md`` describes them. The
+geometry (homography) and the frame access (:class:`FrameSource`) are the seams along which it would split.
 """
 
 from __future__ import annotations
@@ -35,7 +40,8 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError
-from .notes import NOTE_COLUMNS, chromatic_notes, resolve_notes
+from .notes import DEFAULT_DURATION_MS, chromatic_notes, resolve_notes
+from .tables import PLAYS, normalise_notes
 
 __all__ = [
     "DEFAULT_PARTICLE_DIAMETER_MM",
@@ -67,8 +73,8 @@ RECORDING_FORMAT_VERSION = 1
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mkv", ".mov")
 #: Image files accepted in an image sequence or as pairs.
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-#: Columns of ``plays.csv``, in order.
-PLAYS_COLUMNS = ["play", "note", "frequency_hz", "amplitude", "duration_ms", "start_frame", "end_frame"]
+#: Columns of ``plays.csv``, in order (an alias of ``chladni_models.tables.PLAYS.columns``, kept for old imports).
+PLAYS_COLUMNS = list(PLAYS.columns)
 #: The lab's solder balls.
 DEFAULT_PARTICLE_DIAMETER_MM = 0.6
 #: File names of the lab's before/after pairs: id, play index, frequency (Hz), duration (ms), amplitude, in|out.
@@ -419,6 +425,8 @@ def _plate_size(info: Mapping[str, Any], path: Path, default: tuple[float, float
 
 
 def _notes_from_info(info: Mapping[str, Any], path: Path) -> pd.DataFrame:
+    """The note table of ``recording.json``: its ``notes`` in order (amplitude unknown and 500 ms plays where an
+    entry does not give them), else the chromatic scale."""
     if "notes" not in info or info["notes"] is None:
         return chromatic_notes()
     try:
@@ -426,16 +434,12 @@ def _notes_from_info(info: Mapping[str, Any], path: Path) -> pd.DataFrame:
         missing = [c for c in ("name", "frequency_hz") if c not in notes.columns]
         if missing or notes.empty:
             raise ValueError(f"lacks {', '.join(missing) or 'rows'}")
-        out = pd.DataFrame({"note": np.arange(len(notes), dtype=np.int64), "name": notes["name"].astype(str),
-                            "frequency_hz": notes["frequency_hz"].astype(float),
-                            "amplitude": notes.get("amplitude", pd.Series(np.nan, index=notes.index)).astype(float),
-                            "duration_ms": notes.get("duration_ms", pd.Series(500.0, index=notes.index))
-                            .astype(float)})
-    except (TypeError, ValueError, KeyError) as exc:
+    except (TypeError, ValueError) as exc:
         raise InputError(path, f"'notes' must be a list of {{name, frequency_hz, ...}} objects ({exc})") from None
-    if out["name"].duplicated().any():
-        raise InputError(path, "'notes' has duplicate names")
-    return out[NOTE_COLUMNS]
+    notes = notes.assign(note=np.arange(len(notes), dtype=np.int64))
+    for col, default in (("amplitude", np.nan), ("duration_ms", DEFAULT_DURATION_MS)):
+        notes[col] = notes[col].where(notes[col].notna(), default) if col in notes.columns else default
+    return normalise_notes(notes, path)
 
 
 def read_plays(path: str | os.PathLike[str], notes: pd.DataFrame, n_frames: int | None = None) -> pd.DataFrame:
@@ -453,7 +457,7 @@ def read_plays(path: str | os.PathLike[str], notes: pd.DataFrame, n_frames: int 
     Returns
     -------
     DataFrame
-        Columns :data:`PLAYS_COLUMNS` with ``note`` as a 0-based int, sorted by ``start_frame``.
+        Columns :data:`chladni_models.tables.PLAYS` with ``note`` as a 0-based int, sorted by ``start_frame``.
 
     Raises
     ------
@@ -521,7 +525,7 @@ def read_plays(path: str | os.PathLike[str], notes: pd.DataFrame, n_frames: int 
         raise InputError(path, f"plays {out['play'].iloc[k]} and {out['play'].iloc[k + 1]} overlap (frames "
                                f"{out['start_frame'].iloc[k]}-{out['end_frame'].iloc[k]} and "
                                f"{out['start_frame'].iloc[k + 1]}-{out['end_frame'].iloc[k + 1]})")
-    return out[PLAYS_COLUMNS]
+    return out[list(PLAYS.columns)]
 
 
 def _find_frames(folder: Path, info: Mapping[str, Any], info_path: Path) -> FrameSource:
@@ -633,7 +637,7 @@ def open_recording(path: str | os.PathLike[str], *, corners_px: Any = None,
             rows.append({"play": i, "note": j, "frequency_hz": float(freqs[j]), "amplitude": float(meta["amp"]),
                          "duration_ms": float(meta["duration"]), "start_frame": 2 * k, "end_frame": 2 * k + 1})
             files += [pin, pout]
-        plays = pd.DataFrame(rows, columns=PLAYS_COLUMNS)
+        plays = pd.DataFrame(rows, columns=list(PLAYS.columns))
         frames = FrameSource("images", folder, files)
         fps = float("nan")
         name = str(info.get("name") or folder.name)

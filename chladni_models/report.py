@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from .fileio import atomic_path, json_safe
+from .task import EVAL_MAX_PLAYS
 
 __all__ = ["write_report"]
 
@@ -83,7 +84,7 @@ def _q_maps(learner: Any, snapshots: dict[int, Any], note: int, plate_size_mm: t
 
 def _trajectories(learner: Any, snapshots: dict[int, Any], final_state: Any, env: Any, max_steps: int,
                   plate_size_mm: tuple[float, float], out: Path, seed: int) -> Path:
-    from .nfq import rollout
+    from .learning import run_episode
 
     plt = _plt()
     picks = [e for e in (10, 50, 200) if e in snapshots]
@@ -92,7 +93,7 @@ def _trajectories(learner: Any, snapshots: dict[int, Any], final_state: Any, env
     task = learner.task
     for k, (label, state) in enumerate(states):
         learner.load_state_dict(state)
-        batch, ok = rollout(env, lambda xy: learner.act(xy, explore=False), task, max_steps, seed=seed + k)
+        batch, ok = run_episode(env, lambda xy: learner.act(xy, explore=False), task, max_steps, seed=seed + k)
         xy = np.concatenate([batch.state_mm, batch.next_state_mm[-1:]])
         for p in range(task.n_particles):
             ax.plot(xy[:, p, 0], xy[:, p, 1], lw=1, label=f"{label}: {len(batch)} plays"
@@ -174,8 +175,8 @@ def write_report(run_dir: str | os.PathLike[str], model_path: str | os.PathLike[
     figures["delta_q"], figures["return_60"] = _learning_curves(log, out)
     env_doc = doc["env"]
     env = gymnasium.make("chladni/PlateManipulation-v0", model=model, start=env_doc["start"],
-                         target=env_doc["target"], tolerance_mm=env_doc["tolerance_mm"], max_steps=300,
-                         start_mode="fixed")
+                         target=env_doc["target"], tolerance_mm=env_doc["tolerance_mm"], start_mode="fixed",
+                         max_episode_steps=EVAL_MAX_PLAYS)
     if note is None:
         start = np.asarray(env_doc["start"], float).reshape(1, -1, 2)
         note = int(np.argmax(learner.q_values(start)[0]))
@@ -183,8 +184,8 @@ def write_report(run_dir: str | os.PathLike[str], model_path: str | os.PathLike[
     learner.load_state_dict(final_state)
     if qmap:
         figures["q_maps"] = qmap
-    figures["trajectories"] = _trajectories(learner, snapshots, final_state, env, 300, model.plate_size_mm, out,
-                                            seed)
+    figures["trajectories"] = _trajectories(learner, snapshots, final_state, env, EVAL_MAX_PLAYS,
+                                            model.plate_size_mm, out, seed)
     metrics: dict[str, Any] = {"evaluation": evaluation, "q_map_note": note,
                                "episodes": int(log["episode"].max()), "transitions": int(log["n_transitions"].max())}
     fit_html = ""
@@ -199,6 +200,7 @@ def write_report(run_dir: str | os.PathLike[str], model_path: str | os.PathLike[
         tmp.write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
     task = learner.task
     title = html.escape(str(run_dir))
+    max_plays = evaluation.get("max_steps", EVAL_MAX_PLAYS)
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>chladni report: {title}</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px 8px}}</style></head><body>
@@ -207,7 +209,7 @@ td,th{{border:1px solid #ccc;padding:4px 8px}}</style></head><body>
 ({metrics['transitions']} transitions), seed {doc['seed']}. Task: start {env_doc['start']} mm, target
 {np.asarray(task.target_mm).tolist()} mm, tolerance {task.tolerance_mm} mm. Plate model
 <code>{html.escape(str(model_path))}</code>.</p>
-<h2>Against the reference controllers ({rollouts} rollouts, at most 300 plays)</h2>{_table(evaluation)}
+<h2>Against the reference controllers ({rollouts} rollouts, at most {max_plays} plays)</h2>{_table(evaluation)}
 {fit_html}
 <h2>Learning</h2>{_img(figures['delta_q'])}{_img(figures['return_60'])}
 {('<h2>Q-value maps</h2>' + _img(figures['q_maps'])) if 'q_maps' in figures else ''}

@@ -15,23 +15,23 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from .errors import InputError
-from .notes import NOTE_COLUMNS
 from .recording import Recording, open_recording
+from .tables import SAMPLES, TRACKS, normalise_notes, read_table, table_metadata
 
-__all__ = ["SAMPLE_COLUMNS", "displacement_errors", "extract_samples", "samples_from_recording"]
+__all__ = ["SAMPLE_COLUMNS", "displacement_errors", "extract_samples", "pool_samples", "samples_from_recording"]
 
 logger = logging.getLogger(__name__)
 
-#: Columns of the samples table, in order.
-SAMPLE_COLUMNS = ["note", "frequency_hz", "x_mm", "y_mm", "dx_mm", "dy_mm", "recording", "play", "particle"]
-#: Tracks columns the samples stage needs.
-REQUIRED_TRACK_COLUMNS = ["frame", "particle", "x_px", "y_px", "x_mm", "y_mm"]
+#: Columns of the samples table, in order (an alias of ``chladni_models.tables.SAMPLES.columns``, kept for old
+#: imports).
+SAMPLE_COLUMNS = list(SAMPLES.columns)
 
 
 def _rest_means(tracks: pd.DataFrame, anchor: int, window: tuple[int, int], tol_px: float) -> pd.DataFrame:
@@ -77,14 +77,15 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
         the start of a kept play, ``lost``: seen before but not after (left the plate or lost by the tracker),
         ``appeared``: seen after but not before, ``kept``: samples), ``recording``.
     """
-    missing = [c for c in REQUIRED_TRACK_COLUMNS if c not in tracks.columns]
+    required = list(TRACKS.required)
+    missing = [c for c in required if c not in tracks.columns]
     if missing:
         raise InputError(None, f"tracks lack column(s) {', '.join(missing)}")
     if "recording" in tracks.columns and tracks["recording"].nunique() > 1:
         tracks = tracks[tracks["recording"] == recording.name]
         if tracks.empty:
             raise InputError(recording.path, f"the tracks hold no rows of recording {recording.name!r}")
-    cols = tracks[REQUIRED_TRACK_COLUMNS]
+    cols = tracks[required]
     if not np.all(np.isfinite(cols[["x_px", "y_px", "x_mm", "y_mm"]].to_numpy(float))):
         raise InputError(None, "tracks hold NaN or infinite positions")
     tracks = cols.sort_values("frame", kind="stable")
@@ -144,35 +145,71 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
     if damaged_plays:
         logger.warning("%s: %d play(s) touched by damaged frames dropped: %s", recording.name,
                        len(damaged_plays), damaged_plays[:20])
-    width, height = recording.plate_size_mm
-    metadata = {
-        "table": "samples",
-        "plate": {"width_mm": width, "height_mm": height},
-        "notes": _notes_metadata(recording),
-        "counts": counts,
-        "damaged_plays": damaged_plays,
-        "recording": recording.name,
-        "averaging": {"average_rest": average_rest, "rest_tolerance_px": rest_tolerance_px},
-    }
+    metadata = table_metadata(SAMPLES, plate_size_mm=recording.plate_size_mm, notes=_played_notes(recording),
+                              counts=counts, damaged_plays=damaged_plays, recording=recording.name,
+                              averaging={"average_rest": average_rest, "rest_tolerance_px": rest_tolerance_px})
     return samples, metadata
 
 
-def _notes_metadata(recording: Recording) -> list[dict[str, Any]]:
-    """The note table in :meth:`PlateModel.metadata` form, amplitude and duration from the plays when known."""
-    notes = recording.notes[NOTE_COLUMNS].copy()
+def _played_notes(recording: Recording) -> pd.DataFrame:
+    """The recording's note table with amplitude and duration the median of its plays' where known."""
+    notes = normalise_notes(recording.notes, recording.info_path)
     plays = recording.plays
     for col in ("amplitude", "duration_ms"):
         med = plays.groupby("note")[col].median()
         given = notes["note"].map(med)
         notes[col] = np.where(np.isfinite(given.to_numpy(float)), given.to_numpy(float), notes[col].to_numpy(float))
-    out = []
-    for row in notes.to_dict(orient="records"):
-        item = {}
-        for key, value in row.items():
-            value = value.item() if hasattr(value, "item") else value
-            item[key] = None if isinstance(value, float) and not np.isfinite(value) else value
-        out.append(item)
-    return out
+    return notes
+
+
+def pool_samples(paths: Sequence[str | os.PathLike[str]]) -> tuple[pd.DataFrame, dict[str, Any], list[dict[str, Any]]]:
+    """Read samples tables and pool them, checking that they agree on the plate and the notes.
+
+    Parameters
+    ----------
+    paths : sequence of path-like
+        Samples tables (:data:`chladni_models.tables.SAMPLES`; a table of another declared kind is refused).
+
+    Returns
+    -------
+    samples : DataFrame
+        The rows of every table, in order.
+    metadata : dict
+        ``plate`` and ``notes`` of the pool, where some table carries them (what :meth:`PlateFitter.fit` reads).
+    upstream : list of dict
+        The provenance of each table that carries one.
+
+    Raises
+    ------
+    InputError
+        An unreadable table, one of another kind or lacking a column, or tables whose plates or note tables
+        differ.
+    """
+    if not paths:
+        raise InputError(None, "no samples table given")
+    frames, upstream = [], []
+    plate = notes = None
+    plate_from = notes_from = None
+    for path in paths:
+        frame, meta = read_table(path, SAMPLES)
+        frames.append(frame)
+        if meta.get("provenance"):
+            upstream.append(meta["provenance"])
+        if meta.get("plate"):
+            if plate is not None and meta["plate"] != plate:
+                raise InputError(path, f"plate {meta['plate']} differs from {plate} in {plate_from}")
+            plate, plate_from = meta["plate"], path
+        if meta.get("notes"):
+            if notes is not None and meta["notes"] != notes:
+                raise InputError(path, f"note table differs from the one in {notes_from}")
+            notes, notes_from = meta["notes"], path
+    pooled = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+    metadata: dict[str, Any] = {}
+    if plate:
+        metadata["plate"] = plate
+    if notes:
+        metadata["notes"] = notes
+    return pooled, metadata, upstream
 
 
 def extract_samples(tracks: pd.DataFrame, recording_dir: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict]:

@@ -24,7 +24,7 @@ import numpy as np
 from .notes import as_note_indices
 from .plate_model import PlateModel
 
-__all__ = ["NOISE_MODES", "Simulator", "distance_to_target", "keep_last_known", "load_model", "progress_reward"]
+__all__ = ["NOISE_MODES", "Simulator", "load_model"]
 
 logger = logging.getLogger(__name__)
 
@@ -403,57 +403,3 @@ class Simulator:
 
     def __repr__(self) -> str:
         return f"Simulator({self.model!r}, noise={self.noise!r})"
-
-
-def progress_reward(xy_before_mm: np.ndarray, xy_after_mm: np.ndarray, target_mm: np.ndarray) -> np.ndarray:
-    """Reward of one play (the lab's paper, Eq. 7-8): progress of every particle towards its target, summed.
-
-    Per particle, the signed length of the projection of its displacement ``after - before`` onto the unit
-    vector from ``before`` to its target; a particle exactly on its target contributes 0.
-
-    Parameters
-    ----------
-    xy_before_mm, xy_after_mm : array (..., P, 2)
-        Positions before and after the play, mm.
-    target_mm : array (P, 2) or (..., P, 2)
-        Target of each particle, mm.
-
-    Returns
-    -------
-    array (...)
-        Reward in mm, summed over the ``P`` particles.
-    """
-    before = np.asarray(xy_before_mm, dtype=float)
-    to_target = np.asarray(target_mm, dtype=float) - before
-    dist = np.hypot(to_target[..., 0], to_target[..., 1])
-    disp = np.asarray(xy_after_mm, dtype=float) - before
-    along = np.einsum("...i,...i->...", disp, to_target)
-    per_particle = np.divide(along, dist, out=np.zeros_like(along), where=dist > 0)
-    return per_particle.sum(axis=-1)
-
-
-def keep_last_known(before_mm: np.ndarray, after_mm: np.ndarray) -> np.ndarray:
-    """Positions after a play, with a particle that has none (NaN) kept where it was before the play.
-
-    A particle sent into a cell of the plate model without data (NaN fields, e.g. a hole in a fitted plate)
-    has no next position: the environment and the controllers' rollouts keep its last known one, so the
-    reward stays finite (it contributes 0 for that particle) and observations stay on the plate.
-
-    Parameters
-    ----------
-    before_mm, after_mm : array (..., P, 2)
-        Positions before and after the play, mm.
-
-    Returns
-    -------
-    array (..., P, 2)
-        ``after_mm`` with the rows of particles without a finite position replaced by ``before_mm``.
-    """
-    after = np.asarray(after_mm, dtype=float)
-    return np.where(np.isfinite(after).all(axis=-1, keepdims=True), after, np.asarray(before_mm, dtype=float))
-
-
-def distance_to_target(xy_mm: np.ndarray, target_mm: np.ndarray) -> np.ndarray:
-    """Euclidean distance of every particle to its target, array (..., P) in mm."""
-    diff = np.asarray(xy_mm, dtype=float) - np.asarray(target_mm, dtype=float)
-    return np.hypot(diff[..., 0], diff[..., 1])

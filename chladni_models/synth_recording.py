@@ -36,6 +36,7 @@ from .recording import (
     pair_filename,
     write_recording_json,
 )
+from .tables import PLAYS, TRUTH_TRACKS, table_metadata
 
 __all__ = ["TRUTH_FILE", "SynthRecordingParameters", "synth_recording"]
 
@@ -451,15 +452,15 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
     if p.layout != "pairs":
         info["fps"] = p.fps
         info["frames"] = "video.mp4" if p.layout == "video" else "frames"
-        pd.DataFrame(plays_rows).to_csv(tmp / "plays.csv", index=False)
+        pd.DataFrame(plays_rows, columns=list(PLAYS.columns)).to_csv(tmp / "plays.csv", index=False)
     write_recording_json(tmp / "recording.json", info)
     truth_tracks = pd.concat(truth_rows, ignore_index=True)
     truth_tracks["recording"] = name
     prov = provenance("chladni synth-recording", asdict(p),
                       sources=[truth_source] if truth_source else None, upstream=[truth.provenance])
-    write_parquet_table(truth_tracks, tmp / TRUTH_FILE, {
-        "table": "truth_tracks", "plate": {"width_mm": width_mm, "height_mm": height_mm},
-        "recording": info, "provenance": prov})
+    write_parquet_table(truth_tracks[list(TRUTH_TRACKS.columns)], tmp / TRUTH_FILE,
+                        table_metadata(TRUTH_TRACKS, plate_size_mm=(width_mm, height_mm), recording=info,
+                                       provenance=prov))
     os.replace(tmp, out)
     summary = {"n_frames": frame_no, "n_plays": len(order), "n_particles_total": int(next_id),
                "n_fallen": n_fallen, "n_collisions": n_collisions, "layout": p.layout, "px_per_mm": px_per_mm}

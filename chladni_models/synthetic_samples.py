@@ -17,14 +17,15 @@ import pandas as pd
 
 from .fileio import provenance
 from .plate_model import PlateModel
+from .tables import SAMPLES, table_metadata
 
 __all__ = ["SAMPLES_TABLE_COLUMNS", "draw_samples", "samples_metadata"]
 
 logger = logging.getLogger(__name__)
 
-#: Columns of a samples table, in order (the contract shared by ``chladni samples`` and ``chladni fit``).
-SAMPLES_TABLE_COLUMNS = ("note", "frequency_hz", "x_mm", "y_mm", "dx_mm", "dy_mm", "recording", "play",
-                         "particle")
+#: Columns of a samples table, in order (the contract shared by ``chladni samples`` and ``chladni fit``): an alias
+#: of ``chladni_models.tables.SAMPLES.columns``, kept for old imports.
+SAMPLES_TABLE_COLUMNS = SAMPLES.columns
 
 
 def draw_samples(model: PlateModel, n_per_note: int = 7500, *, seed: int = 0,
@@ -96,9 +97,9 @@ def draw_samples(model: PlateModel, n_per_note: int = 7500, *, seed: int = 0,
 
 
 def samples_metadata(model: PlateModel, frame: pd.DataFrame, **parameters: Any) -> dict[str, Any]:
-    """Metadata of a synthetic samples table (the contract's ``table, plate, notes, counts, provenance``)."""
-    meta = model.metadata()
-    return {"table": "samples", "plate": meta["plate"], "notes": meta["notes"],
-            "counts": {"kept": len(frame)},
-            "provenance": provenance("chladni_models.synthetic_samples.draw_samples", parameters,
-                                     upstream=[model.provenance])}
+    """Metadata of a synthetic samples table (:func:`chladni_models.tables.table_metadata` of
+    :data:`~chladni_models.tables.SAMPLES`: ``table, columns, plate, notes, counts, provenance``)."""
+    return table_metadata(SAMPLES, plate_size_mm=model.plate_size_mm, notes=model.notes,
+                          counts={"kept": len(frame)},
+                          provenance=provenance("chladni_models.synthetic_samples.draw_samples", parameters,
+                                                upstream=[model.provenance]))

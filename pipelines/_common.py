@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
+import math
 import sys
 from typing import Any
 
@@ -21,6 +23,25 @@ def positive_float(text: str) -> float:
     return value
 
 
+def positions(text: str) -> list[tuple[float, float]]:
+    """argparse type: ``"x,y[;x,y...]"`` in mm, every value finite."""
+    points = []
+    for part in text.replace(" ", "").split(";"):
+        if not part:
+            continue
+        values = part.split(",")
+        try:
+            x, y = (float(v) for v in values)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected x,y[;x,y...] in mm, got {text!r}") from None
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise argparse.ArgumentTypeError(f"positions must be finite, got {text!r}")
+        points.append((x, y))
+    if not points:
+        raise argparse.ArgumentTypeError(f"expected x,y[;x,y...] in mm, got {text!r}")
+    return points
+
+
 def plate_size(text: str) -> tuple[float, float]:
     """argparse type: ``W`` or ``W,H`` in mm, both positive."""
     parts = text.split(",")
@@ -30,7 +51,89 @@ def plate_size(text: str) -> tuple[float, float]:
     return (values[0], values[-1])
 
 
+def default_of(function: Any, parameter: str) -> Any:
+    """The default of ``parameter`` in the signature of ``function`` (or a class's ``__init__``): the one source of
+    a CLI option's default when the library call it configures declares it."""
+    return inspect.signature(function).parameters[parameter].default
+
+
 def print_json(data: Any) -> None:
     """Print ``data`` as indented JSON (NaN written as null) on stdout."""
     json.dump(json_safe(data), sys.stdout, indent=2, sort_keys=False)
     sys.stdout.write("\n")
+
+
+# ---------------------------------------------------------------------------------------------- fit options
+def span_value(text: str) -> float | str:
+    """argparse type: ``auto`` or a fraction in (0, 1]."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a fraction in (0, 1], got {text!r}") from None
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"span must be in (0, 1], got {text}")
+    return value
+
+
+#: Worker processes of `chladni fit` and `chladni fit-video` unless --jobs says otherwise (the library's
+#: default is one; a lab machine has at least two cores).
+FIT_JOBS = 2
+
+
+def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str | None = None) -> None:
+    """Options shared by `chladni fit` and `chladni fit-video`; defaults are :class:`PlateFitter`'s (``span``:
+    ``default_span`` when given)."""
+    from chladni_models.fitting import PlateFitter
+
+    span = default_of(PlateFitter, "span") if default_span is None else default_span
+    degree, grid = default_of(PlateFitter, "degree"), default_of(PlateFitter, "grid")
+    iterations, min_samples = default_of(PlateFitter, "iterations"), default_of(PlateFitter, "min_samples")
+    parser.add_argument("--span", type=span_value, default=span, metavar="auto|FRACTION",
+                        help="fraction of a note's samples in each local fit, or 'auto' to choose it per note "
+                             f"by generalised cross-validation (default: {span})")
+    parser.add_argument("--degree", type=int, choices=(1, 2), default=degree,
+                        help=f"local polynomial degree (default: {degree})")
+    parser.add_argument("--grid", type=int, default=grid, help=f"grid nodes per axis (default: {grid}, as the "
+                                                               "lab's MATLAB maps)")
+    parser.add_argument("--iterations", type=int, default=iterations,
+                        help=f"robustness (bisquare) iterations, 0 for least squares (default: {iterations})")
+    parser.add_argument("--min-samples", type=int, default=min_samples,
+                        help=f"notes with fewer usable samples are left unsupported (default: {min_samples})")
+    parser.add_argument("--jobs", type=int, default=FIT_JOBS, help=f"worker processes (default: {FIT_JOBS})")
+
+
+def fitter_from_args(args: argparse.Namespace, plate_size_mm: tuple[float, float] | None = None) -> Any:
+    """A :class:`~chladni_models.fitting.PlateFitter` configured from the parsed options, its parameters checked
+    (a bad one is an :class:`InputError` naming its option, before any input is read)."""
+    from chladni_models.errors import InputError
+    from chladni_models.fitting import InvalidParameterError, PlateFitter
+
+    fitter = PlateFitter(span=args.span, degree=args.degree, grid=args.grid, iterations=args.iterations,
+                         min_samples=args.min_samples, plate_size_mm=plate_size_mm, jobs=args.jobs,
+                         progress=sys.stderr.isatty())
+    try:
+        return fitter.check_params()
+    except InvalidParameterError as exc:
+        raise InputError(None, f"--{exc.parameter.replace('_', '-')}: {exc.problem}") from None
+
+
+def fit_summary_line(out: str, fitter: Any, elapsed_s: float) -> str:
+    """One-line result summary of a fit written to ``out``."""
+    import numpy as np
+
+    c = fitter.counts_
+    model = fitter.model_
+    per_note = np.array(c["per_note"])
+    unfitted = [model.notes["name"].iloc[k] for k in fitter.unfitted_notes_]
+    se = np.hypot(model.fields["se_dx_mm"], model.fields["se_dy_mm"])
+    se_med = float(np.nanmedian(se)) if np.isfinite(se).any() else float("nan")
+    spans = fitter.spans_[np.isfinite(fitter.spans_)]
+    span_text = (f"span {np.median(spans):g}" if spans.size and np.ptp(spans) == 0 else
+                 f"span {spans.min():g}-{spans.max():g} (median {np.median(spans):g})" if spans.size else "no span")
+    return (f"{out}: {model.n_notes} notes, grid {model.grid_shape[0]}x{model.grid_shape[1]}, "
+            f"{c['used']} of {c['rows']} samples used ({c['non_finite']} non-finite, {c['off_plate']} off the "
+            f"plate dropped), median {int(np.median(per_note))} per note, {span_text}, "
+            f"{len(unfitted)} note(s) unfitted{(' (' + ', '.join(unfitted) + ')') if unfitted else ''}, "
+            f"median standard error {se_med:.4f} mm, {elapsed_s:.1f} s")

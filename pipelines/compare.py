@@ -11,9 +11,6 @@ import argparse
 
 from ._common import print_json
 
-COMMAND = "compare"
-ORDER = 40
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model", metavar="MODEL.parquet", help="plate model to judge")

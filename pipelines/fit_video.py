@@ -12,10 +12,8 @@ import argparse
 import logging
 import time
 
-from .fit import add_fit_arguments, fitter_from_args, summary_line
+from ._common import add_fit_arguments, fit_summary_line, fitter_from_args
 
-COMMAND = "fit-video"
-ORDER = 55
 logger = logging.getLogger(__name__)
 
 
@@ -88,6 +86,6 @@ def run(args: argparse.Namespace) -> int:
     model = fitter.to_model()
     model.write(args.out)
     elapsed = time.perf_counter() - start
-    print(summary_line(args.out, fitter, elapsed))
+    print(fit_summary_line(args.out, fitter, elapsed))
     print(summary_paragraph(fitter, samples_meta.get("counts", {}), elapsed))
     return 0

@@ -10,19 +10,20 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import plate_size
+from ._common import default_of, plate_size
 
-COMMAND = "import-mat"
-ORDER = 10
 logger = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from chladni_models.matlab import read_mat_maps
+
+    size = default_of(read_mat_maps, "plate_size_mm")
     parser.add_argument("maps", metavar="MAPS.mat", help="MATLAB file with mapGrid(1..n)")
     parser.add_argument("--mode-info", metavar="MODEINFO.mat", help="MATLAB file with modeInfo (freq, amp, "
                                                                     "duration) if not inside MAPS.mat")
-    parser.add_argument("--plate-size-mm", type=plate_size, default=(50.0, 50.0), metavar="W[,H]",
-                        help="plate width (and height) in mm (default: 50)")
+    parser.add_argument("--plate-size-mm", type=plate_size, default=size, metavar="W[,H]",
+                        help=f"plate width (and height) in mm (default: {size:g})")
     parser.add_argument("--out", required=True, metavar="PLATE.parquet", help="output plate model")
 
 

@@ -9,9 +9,6 @@ import argparse
 
 from ._common import print_json
 
-COMMAND = "info"
-ORDER = 30
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("plate", metavar="PLATE.parquet", help="plate model")

@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-COMMAND = "report"
-ORDER = 80
+from ._common import default_of
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,7 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plate model to show and simulate (default: the one the run was trained on)")
     parser.add_argument("--truth", metavar="PLATE.parquet", help="ground-truth plate: adds the fit quality")
     parser.add_argument("--rollouts", type=int, default=20, help="evaluation rollouts per controller (default: 20)")
-    parser.add_argument("--dp-grid", type=int, default=201, help="dp lattice nodes per axis (default: 201)")
+    from chladni_models.controllers import DPController
+
+    dp_grid = default_of(DPController, "grid")
+    parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
     parser.add_argument("--note", type=int, help="note of the Q maps (default: the policy's first note)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument("--out", required=True, metavar="REPORT_DIR", help="output folder")
@@ -29,10 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from chladni_models.errors import InputError
+    from chladni_models.evaluation import evaluate_run
     from chladni_models.policy import load_policy
     from chladni_models.report import write_report
-
-    from .evaluate import evaluate_run
 
     if args.rollouts < 1:
         raise InputError(None, f"--rollouts must be at least 1, got {args.rollouts}")
@@ -41,8 +42,10 @@ def run(args: argparse.Namespace) -> int:
     if args.note is not None and not 0 <= args.note < learner.n_notes:
         raise InputError(None, f"--note must be 0-{learner.n_notes - 1}, got {args.note}")
     baselines = ["random", "greedy"] + (["dp"] if learner.task.n_particles == 1 else [])
-    evaluation = evaluate_run(args.run_dir, model, args.rollouts, 300, args.seed, baselines, args.dp_grid)
-    path = write_report(args.run_dir, model, args.out, evaluation, truth_path=args.truth, rollouts=args.rollouts,
+    evaluation = evaluate_run(args.run_dir, model, rollouts=args.rollouts, seed=args.seed, baselines=baselines,
+                              dp_grid=args.dp_grid)
+    path = write_report(args.run_dir, model, args.out, evaluation.as_dict(), truth_path=args.truth,
+                        rollouts=args.rollouts,
                         seed=args.seed, note=args.note)
     print(path.resolve())
     return 0

@@ -1,16 +1,14 @@
 """Turn tracks into per-play displacement samples: one row per (play, ball seen before and after it).
 
-Reads the tracks table and the recording's plays; writes the samples table (note, frequency_hz, x_mm, y_mm,
-dx_mm, dy_mm, recording, play, particle) that `chladni fit` reads. Balls not seen both before and after a
-play, and plays touched by damaged frames, are dropped and counted in the summary and the file's metadata.
+Reads the tracks table (or a synthetic recording's truth_tracks.parquet; another kind of table is refused) and the
+recording's plays; writes the samples table (note, frequency_hz, x_mm, y_mm, dx_mm, dy_mm, recording, play,
+particle) that `chladni fit` reads. Balls not seen both before and after a play, and plays touched by damaged
+frames, are dropped and counted in the summary and the file's metadata.
 """
 
 from __future__ import annotations
 
 import argparse
-
-COMMAND = "samples"
-ORDER = 35
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,11 +21,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.fileio import provenance, read_parquet_table, write_parquet_table
+    from chladni_models.fileio import provenance, write_parquet_table
     from chladni_models.recording import open_recording
-    from chladni_models.samples import REQUIRED_TRACK_COLUMNS, samples_from_recording
+    from chladni_models.samples import samples_from_recording
+    from chladni_models.tables import TRACKS, TRUTH_TRACKS, read_table
 
-    tracks, tmeta = read_parquet_table(args.tracks, required=REQUIRED_TRACK_COLUMNS, what="tracks table")
+    # The true positions of a synthetic recording give its true samples.
+    tracks, tmeta = read_table(args.tracks, TRACKS, also=(TRUTH_TRACKS,))
     recording = open_recording(args.recording, require_corners=False)
     samples, meta = samples_from_recording(tracks, recording, average_rest=not args.no_rest_average)
     upstream = [tmeta["provenance"]] if "provenance" in tmeta else None

@@ -12,113 +12,37 @@ from __future__ import annotations
 
 import argparse
 import logging
-from typing import Any
 
-from ._common import positive_float
+from ._common import default_of, positions, positive_float
 
-COMMAND = "simulate"
-ORDER = 60
 logger = logging.getLogger(__name__)
-
-#: Columns of the trajectories table written by ``--out``.
-TRAJECTORY_COLUMNS = ("rollout", "step", "particle", "x_mm", "y_mm", "note", "reward", "success", "lost")
-
-
-def _positions(text: str) -> list[tuple[float, float]]:
-    """argparse type: ``"x,y[;x,y...]"`` in mm."""
-    points = []
-    for part in text.replace(" ", "").split(";"):
-        if not part:
-            continue
-        values = part.split(",")
-        try:
-            x, y = (float(v) for v in values)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected x,y[;x,y...] in mm, got {text!r}") from None
-        if not (x == x and y == y) or abs(x) == float("inf") or abs(y) == float("inf"):
-            raise argparse.ArgumentTypeError(f"positions must be finite, got {text!r}")
-        points.append((x, y))
-    if not points:
-        raise argparse.ArgumentTypeError(f"expected x,y[;x,y...] in mm, got {text!r}")
-    return points
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
-    parser.add_argument("--controller", choices=("random", "greedy", "dp"), default="greedy",
+    from chladni_models.controllers import CONTROLLERS, DPController
+    from chladni_models.task import EVAL_MAX_PLAYS, START_MODES, TOLERANCE_MM
+
+    parser.add_argument("--controller", choices=CONTROLLERS, default="greedy",
                         help="reference controller (default: greedy); dp moves one particle")
-    parser.add_argument("--start", type=_positions, required=True, metavar="X,Y[;X,Y...]",
+    parser.add_argument("--start", type=positions, required=True, metavar="X,Y[;X,Y...]",
                         help="start position of each particle, mm")
-    parser.add_argument("--target", type=_positions, required=True, metavar="X,Y[;X,Y...]",
+    parser.add_argument("--target", type=positions, required=True, metavar="X,Y[;X,Y...]",
                         help="target of each particle, mm")
-    parser.add_argument("--tolerance-mm", type=positive_float, default=1.5,
-                        help="arrival radius, mm (default: 1.5)")
+    parser.add_argument("--tolerance-mm", type=positive_float, default=TOLERANCE_MM,
+                        help=f"arrival radius, mm (default: {TOLERANCE_MM:g})")
     parser.add_argument("--rollouts", type=int, default=100, help="independent episodes (default: 100)")
-    parser.add_argument("--max-steps", type=int, default=300, help="plays per episode at most (default: 300)")
-    parser.add_argument("--start-mode", choices=("fixed", "box", "uniform"), default="fixed",
+    parser.add_argument("--max-steps", type=int, default=EVAL_MAX_PLAYS,
+                        help=f"plays per episode at most (default: {EVAL_MAX_PLAYS})")
+    parser.add_argument("--start-mode", choices=START_MODES, default="fixed",
                         help="fixed: start at --start; box: uniform in the box spanned by start and target; "
                              "uniform: anywhere on the plate (default: fixed)")
     parser.add_argument("--noise", choices=("gaussian", "none"), default="gaussian",
                         help="simulated noise (default: gaussian, the model's per-axis std)")
-    parser.add_argument("--dp-grid", type=int, default=201, help="dp lattice nodes per axis (default: 201)")
+    dp_grid = default_of(DPController, "grid")
+    parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--out", metavar="TRAJECTORIES.parquet", help="write every trajectory here")
-
-
-def summarise(result: Any, max_steps: int) -> dict[str, Any]:
-    """Summary figures of a :class:`chladni_models.controllers.RolloutResult`."""
-    import numpy as np
-
-    ok = result.steps[result.success]
-    returns = result.rewards[:60].sum(0)
-    quart = np.percentile(ok, [25, 50, 75]) if ok.size else [None, None, None]
-    return {
-        "rollouts": int(result.success.size),
-        "success_rate": float(result.success.mean()),
-        "lost_rate": float(result.lost.mean()),
-        "timeout_rate": float((~result.success & ~result.lost).mean()),
-        "median_steps": None if quart[1] is None else float(quart[1]),
-        "steps_q25": None if quart[0] is None else float(quart[0]),
-        "steps_q75": None if quart[2] is None else float(quart[2]),
-        "mean_steps": float(ok.mean()) if ok.size else None,
-        "return_60": float(returns.mean()),
-        "return_60_std": float(returns.std()),
-        "max_steps": int(max_steps),
-    }
-
-
-def trajectory_frame(result: Any) -> Any:
-    """The trajectories as a long table (:data:`TRAJECTORY_COLUMNS`), one row per rollout, step and particle.
-
-    Row ``step`` holds the positions before play ``step + 1``, the note of that play and its reward; the last
-    row of a rollout (its final positions) has ``note = -1`` and ``reward = NaN``.
-    """
-    import numpy as np
-    import pandas as pd
-
-    t_max, _, p, _ = result.positions_mm.shape
-    steps = result.steps
-    step_idx = np.arange(t_max)[:, None]
-    valid = step_idx <= steps[None, :]  # (T+1, B)
-    tt, bb = np.nonzero(valid)
-    order = np.lexsort((tt, bb))
-    tt, bb = tt[order], bb[order]
-    xy = result.positions_mm[tt, bb]  # (R, P, 2)
-    played = tt < steps[bb]
-    note = np.where(played, result.notes[np.minimum(tt, t_max - 2), bb], -1)
-    reward = np.where(played, result.rewards[np.minimum(tt, t_max - 2), bb], np.nan)
-    return pd.DataFrame({
-        "rollout": np.repeat(bb, p).astype(np.int64),
-        "step": np.repeat(tt, p).astype(np.int64),
-        "particle": np.tile(np.arange(p), tt.size).astype(np.int64),
-        "x_mm": xy[..., 0].ravel(),
-        "y_mm": xy[..., 1].ravel(),
-        "note": np.repeat(note, p).astype(np.int64),
-        "reward": np.repeat(reward, p),
-        "success": np.repeat(result.success[bb], p),
-        "lost": np.repeat(result.lost[bb], p),
-    }, columns=list(TRAJECTORY_COLUMNS))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,7 +54,9 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.errors import InputError
     from chladni_models.fileio import provenance, write_parquet_table
     from chladni_models.plate_model import PlateModel
-    from chladni_models.simulator import Simulator, distance_to_target
+    from chladni_models.simulator import Simulator
+    from chladni_models.tables import TRAJECTORIES, table_metadata
+    from chladni_models.task import Task, draw_starts
 
     from ._common import print_json
 
@@ -147,10 +73,10 @@ def run(args: argparse.Namespace) -> int:
     if args.controller == "dp" and args.dp_grid < 3:
         raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
     model = PlateModel.read(args.model)
-    width, height = model.plate_size_mm
-    for name, pts in (("--start", start), ("--target", target)):
-        if not np.all((pts >= 0) & (pts <= (width, height))):
-            raise InputError(None, f"{name} positions must lie on the {width:g}x{height:g} mm plate")
+    try:
+        Task(target, args.tolerance_mm, model.plate_size_mm, start).check()
+    except ValueError as exc:
+        raise InputError(None, f"--start/--target: {exc}") from None
 
     sim_seed, ctrl_seed, start_seed = np.random.SeedSequence(args.seed).spawn(3)
     simulator = Simulator(model, seed=np.random.default_rng(sim_seed), noise=args.noise)
@@ -159,24 +85,14 @@ def run(args: argparse.Namespace) -> int:
     controller = make_controller(args.controller, model, target, tolerance_mm=args.tolerance_mm, **options)
     setup_s = time.perf_counter() - t0
 
-    b, p = args.rollouts, len(target)
-    start_rng = np.random.default_rng(start_seed)
-    if args.start_mode == "fixed":
-        starts = np.broadcast_to(start, (b, p, 2)).copy()
-    else:
-        lo = np.minimum(start, target) if args.start_mode == "box" else np.zeros((p, 2))
-        hi = np.maximum(start, target) if args.start_mode == "box" else np.broadcast_to([width, height], (p, 2))
-        starts = start_rng.uniform(lo, hi, size=(b, p, 2))
-        for _ in range(100):  # redraw starts that are already at the targets, as the environment does
-            done = np.all(distance_to_target(starts, target) <= args.tolerance_mm, axis=-1)
-            if not done.any():
-                break
-            starts[done] = start_rng.uniform(lo, hi, size=(int(done.sum()), p, 2))
+    b = args.rollouts
+    starts = draw_starts(np.random.default_rng(start_seed), args.start_mode, start, target, args.tolerance_mm,
+                         model.plate_size_mm, n=b)
     t0 = time.perf_counter()
     result = rollout(simulator, controller, starts, target, args.tolerance_mm, args.max_steps,
                      rng=np.random.default_rng(ctrl_seed), progress=True)
     rollout_s = time.perf_counter() - t0
-    summary = summarise(result, args.max_steps)
+    summary = result.summary().as_dict()
     parameters = {"model": str(args.model), "controller": args.controller, "start_mm": start.tolist(),
                   "target_mm": target.tolist(), "tolerance_mm": args.tolerance_mm, "rollouts": b,
                   "max_steps": args.max_steps, "start_mode": args.start_mode, "noise": args.noise,
@@ -189,18 +105,17 @@ def run(args: argparse.Namespace) -> int:
     summary["rollout_s"] = round(rollout_s, 3)
 
     if args.out:
-        frame = trajectory_frame(result)
-        meta = {"table": "trajectories", "columns": list(TRAJECTORY_COLUMNS), "summary": summary,
-                "parameters": parameters,
-                "provenance": provenance("chladni simulate", parameters, [args.model], [model.provenance])}
+        frame = result.to_frame()
+        meta = table_metadata(TRAJECTORIES, summary=summary, parameters=parameters,
+                              provenance=provenance("chladni simulate", parameters, [args.model], [model.provenance]))
         write_parquet_table(frame, args.out, meta)
         logger.info("wrote %d trajectory rows to %s", len(frame), args.out)
 
     if args.json:
         print_json({**parameters, **summary})
     else:
-        def fmt(v: Any) -> str:
-            return "-" if v is None else f"{v:g}"
+        def fmt(v: float) -> str:
+            return "-" if not np.isfinite(v) else f"{v:g}"
 
         print(f"{args.controller} on {args.model}: {b} rollouts, success {summary['success_rate']:.1%}, "
               f"lost {summary['lost_rate']:.1%}, timed out {summary['timeout_rate']:.1%}")

@@ -9,19 +9,24 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import positive_float
-
-COMMAND = "synth-plate"
-ORDER = 20
+from ._common import default_of, positive_float
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=0, help="plate seed (default: 0)")
-    parser.add_argument("--grid", type=int, default=51, help="nodes per axis (default: 51, 1 mm spacing)")
-    parser.add_argument("--plate-size-mm", type=positive_float, default=50.0, help="plate side (default: 50)")
-    parser.add_argument("--notes", type=int, default=52, help="number of chromatic notes from C6 (default: 52)")
-    parser.add_argument("--duration-ms", type=positive_float, default=500.0,
-                        help="play duration in ms (default: 500)")
+    from chladni_models.reference_plate import reference_plate
+
+    def default(name: str):
+        return default_of(reference_plate, name)
+
+    parser.add_argument("--seed", type=int, default=default("seed"), help=f"plate seed (default: {default('seed')})")
+    parser.add_argument("--grid", type=int, default=default("grid"),
+                        help=f"nodes per axis (default: {default('grid')}, 1 mm spacing)")
+    parser.add_argument("--plate-size-mm", type=positive_float, default=default("plate_size_mm"),
+                        help=f"plate side (default: {default('plate_size_mm'):g})")
+    parser.add_argument("--notes", type=int, default=default("n_notes"),
+                        help=f"number of chromatic notes from C6 (default: {default('n_notes')})")
+    parser.add_argument("--duration-ms", type=positive_float, default=default("duration_ms"),
+                        help=f"play duration in ms (default: {default('duration_ms'):g})")
     parser.add_argument("--out", required=True, metavar="REFERENCE.parquet", help="output plate model")
 
 

@@ -16,25 +16,32 @@ from __future__ import annotations
 
 import argparse
 
-COMMAND = "synth-recording"
-ORDER = 25
+from ._common import default_of
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from chladni_models.synth_recording import SynthRecordingParameters
+
+    def default(name: str):
+        return default_of(SynthRecordingParameters, name)
+
     parser.add_argument("--truth", required=True, metavar="PLATE.parquet", help="truth plate model")
     parser.add_argument("--out", required=True, metavar="DIR", help="recording folder to create "
                                                                    "(e.g. raw_videos/NAME; must not exist)")
-    parser.add_argument("--particles", type=int, default=600, help="balls on the plate (default: 600)")
-    parser.add_argument("--plays-per-note", type=int, default=6, help="plays of each note (default: 6)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
-    parser.add_argument("--size", type=int, default=512, metavar="PX", help="frame side in pixels (default: 512)")
-    parser.add_argument("--layout", choices=("video", "images", "pairs"), default="video",
-                        help="MPEG-4 video with plays.csv (default), a JPEG image sequence, or the lab's "
-                             "before/after image pairs")
-    parser.add_argument("--reset-every", type=int, default=4, metavar="PLAYS",
+    parser.add_argument("--particles", type=int, default=default("n_particles"),
+                        help=f"balls on the plate (default: {default('n_particles')})")
+    parser.add_argument("--plays-per-note", type=int, default=default("plays_per_note"),
+                        help=f"plays of each note (default: {default('plays_per_note')})")
+    parser.add_argument("--seed", type=int, default=default("seed"), help=f"random seed (default: {default('seed')})")
+    parser.add_argument("--size", type=int, default=default("size_px"), metavar="PX",
+                        help=f"frame side in pixels (default: {default('size_px')})")
+    parser.add_argument("--layout", choices=("video", "images", "pairs"), default=default("layout"),
+                        help="MPEG-4 video with plays.csv, a JPEG image sequence, or the lab's before/after image "
+                             f"pairs (default: {default('layout')})")
+    parser.add_argument("--reset-every", type=int, default=default("reset_every"), metavar="PLAYS",
                         help="sweep the plate and sprinkle fresh balls every this many plays (0: never; "
-                             "default: 4)")
-    parser.add_argument("--fps", type=float, default=42.0, help="frame rate (default: 42)")
+                             f"default: {default('reset_every')})")
+    parser.add_argument("--fps", type=float, default=default("fps"), help=f"frame rate (default: {default('fps'):g})")
     parser.add_argument("--force", action="store_true", help="replace --out if it exists")
 
 

@@ -11,9 +11,6 @@ import argparse
 
 from ._common import plate_size
 
-COMMAND = "track"
-ORDER = 30
-
 
 def _corners(text: str) -> list[float]:
     parts = text.replace(";", ",").split(",")
@@ -45,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.errors import InputError
     from chladni_models.fileio import provenance, write_parquet_table
     from chladni_models.recording import open_recording
+    from chladni_models.tables import TRACKS, table_metadata
     from chladni_models.tracking import track
 
     if args.jobs < 1:
@@ -68,26 +66,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"{rec.name}: {c['frames']} frames, {c['detections']} detections, {c['particles']} tracks, median "
               f"{c['median_per_frame']:.0f} balls per frame{note}")
     tracks = pd.concat(parts, ignore_index=True)
-    width, height = recordings[0].plate_size_mm
-    metadata = {
-        "table": "tracks",
-        "plate": {"width_mm": width, "height_mm": height},
-        "recording": metas[0]["recording"],
-        "detection": metas[0]["detection"],
-        "linking": metas[0]["linking"],
-        "damaged_frames": metas[0]["damaged_frames"],
-        "empty_frames": metas[0]["empty_frames"],
-        "counts": metas[0]["counts"],
-    }
+    per_recording = ("recording", "detection", "linking", "damaged_frames", "empty_frames")
+    extra = {k: metas[0][k] for k in per_recording}
     if len(metas) > 1:
-        metadata["recordings"] = [{k: m[k] for k in ("recording", "detection", "linking", "damaged_frames",
-                                                     "empty_frames", "counts")} for m in metas]
+        extra["recordings"] = [{k: m[k] for k in (*per_recording, "counts")} for m in metas]
     sources = [s for r in recordings for s in r.sources]
     sources += [r.frames.path for r in recordings if r.frames.kind == "video"]
-    metadata["provenance"] = provenance("chladni track", {"recordings": args.recordings, "jobs": args.jobs,
-                                                          "corners_px": args.corners_px,
-                                                          "plate_size_mm": args.plate_size_mm},
-                                        sources=sources)
+    prov = provenance("chladni track", {"recordings": args.recordings, "jobs": args.jobs,
+                                        "corners_px": args.corners_px, "plate_size_mm": args.plate_size_mm},
+                      sources=sources)
+    metadata = table_metadata(TRACKS, plate_size_mm=recordings[0].plate_size_mm, counts=metas[0]["counts"],
+                              provenance=prov, **extra)
     write_parquet_table(tracks, args.out, metadata)
     print(f"{args.out}: {len(tracks)} rows")
     return 0

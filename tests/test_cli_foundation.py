@@ -7,12 +7,12 @@ import pytest
 import scipy.io
 
 from chladni_models import PlateModel
-from chladni_models.cli import main
+from pipelines.cli import main
 
 
 def run_cli(*args, cwd=None):
     """Run the real console entry point in a subprocess (as a user would)."""
-    return subprocess.run([sys.executable, "-m", "chladni_models", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "pipelines", *map(str, args)], capture_output=True,
                           text=True, cwd=cwd)
 
 

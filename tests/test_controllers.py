@@ -9,10 +9,10 @@ import pandas as pd
 import pytest
 
 from chladni_models import PlateModel
-from chladni_models.cli import main
 from chladni_models.controllers import DPController, GreedyController, RandomController, make_controller, rollout
 from chladni_models.reference_plate import reference_plate
 from chladni_models.simulator import Simulator
+from pipelines.cli import main
 
 START, TARGET, TOL = (10.0, 10.0), (40.0, 10.0), 1.5
 

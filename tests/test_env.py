@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import chladni_models.envs as envs
 from chladni_models import PlateModel
 from chladni_models.envs import ENV_ID, PlateEnv, Rig, SimulatedRig
 from chladni_models.simulator import Simulator
+from chladni_models.task import START_MODES, TRAIN_MAX_PLAYS
 
 
 def drift_model(dx: float, dy: float = 0.0, std: float = 1e-4) -> PlateModel:
@@ -31,7 +31,7 @@ def plate_path(tmp_path_factory, reference0):
 def test_registered_and_made_from_a_path(plate_path):
     assert ENV_ID in gymnasium.registry
     env = gymnasium.make(ENV_ID, model=plate_path, start=[(10, 10)], target=[(40, 10)], tolerance_mm=1.5,
-                         max_steps=110, start_mode="fixed")
+                         start_mode="fixed")
     obs, info = env.reset(seed=0)
     assert env.action_space == gymnasium.spaces.Discrete(52)
     assert obs.dtype == np.float32 and obs.shape == (1, 2)
@@ -62,9 +62,9 @@ def rollout(env, seed, actions):
 @pytest.mark.parametrize("mode", ["fixed", "box"])
 def test_same_seed_same_rollout_other_seed_another(reference0, mode):
     actions = np.random.default_rng(0).integers(0, 52, 40)
-    env = PlateEnv(model=reference0, start=[(10, 12)], target=[(40, 30)], start_mode=mode, max_steps=40)
+    env = PlateEnv(model=reference0, start=[(10, 12)], target=[(40, 30)], start_mode=mode)
     a_obs, a_rew = rollout(env, 5, actions)
-    other = PlateEnv(model=reference0, start=[(10, 12)], target=[(40, 30)], start_mode=mode, max_steps=40)
+    other = PlateEnv(model=reference0, start=[(10, 12)], target=[(40, 30)], start_mode=mode)
     b_obs, b_rew = rollout(other, 5, actions)
     np.testing.assert_array_equal(a_obs, b_obs)
     np.testing.assert_array_equal(a_rew, b_rew)
@@ -138,14 +138,21 @@ def test_a_cell_without_data_loses_the_particle_with_a_finite_observation_and_re
     assert rewards[-1] == 0.0 and obs[0, 0] < 35               # last known position, no progress counted
 
 
-def test_truncated_at_max_steps():
-    env = PlateEnv(model=drift_model(1.0), start=[(10, 25)], target=[(40, 25)], max_steps=7)
+def test_the_play_limit_belongs_to_the_registration(tmp_path):
+    plate = tmp_path / "drift.parquet"
+    drift_model(1.0).write(plate)
+    env = gymnasium.make(ENV_ID, model=plate, start=[(10, 25)], target=[(40, 25)], max_episode_steps=7)
     env.reset(seed=0)
     for _ in range(19):
         _, _, term, trunc, info = env.step(2)  # note 2 does not move anything
         if term or trunc:
             break
     assert trunc and not term and info["steps"] == 7
+    # The registered default is the paper's 110 plays; a PlateEnv built directly has no limit of its own.
+    assert gymnasium.spec(ENV_ID).max_episode_steps == TRAIN_MAX_PLAYS == 110
+    direct = PlateEnv(model=drift_model(1.0), start=[(10, 25)], target=[(40, 25)])
+    direct.reset(seed=0)
+    assert not any(direct.step(2)[3] for _ in range(200))
 
 
 class ScriptedRig:
@@ -196,4 +203,4 @@ def test_bad_arguments_raise(reference0):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(52)
-    assert envs.START_MODES == ("fixed", "box", "uniform")
+    assert START_MODES == ("fixed", "box", "uniform")

@@ -11,12 +11,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from chladni_models.cli import main
 from chladni_models.compare import compare_models
 from chladni_models.fileio import sha256_file, write_parquet_table
 from chladni_models.plate_model import PlateModel
 from chladni_models.reference_plate import reference_plate
 from chladni_models.synthetic_samples import draw_samples, samples_metadata
+from pipelines.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +137,39 @@ def test_missing_file_and_bad_options(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["fit", str(tmp_path / "x.parquet"), "--out", str(tmp_path / "o.parquet"), "--span", "2"])
     capsys.readouterr()
+
+
+@pytest.mark.parametrize("option, value, message", [
+    ("--grid", "1", "--grid: must be an integer of at least 2, got 1"),
+    ("--jobs", "0", "--jobs: must be a positive integer, got 0"),
+    ("--iterations", "11", "--iterations: must be an integer 0-10, got 11"),
+    ("--min-samples", "-1", "--min-samples: must be a non-negative integer, got -1"),
+])
+@pytest.mark.parametrize("command", ["fit", "fit-video"])
+def test_bad_fit_options_exit_2_naming_the_option(command, option, value, message, samples_file, tmp_path, capsys):
+    # The options are checked before any input is read (fit-video would track the whole video first).
+    out = tmp_path / "plate.parquet"
+    source = samples_file if command == "fit" else tmp_path / "no-such-recording"
+    code, _, err = run_cli([command, source, "--out", out, option, value], capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and lines == [f"chladni {command}: error: {message}"]
+    assert not out.exists()
+
+
+def test_fit_option_defaults_are_the_fitters():
+    import inspect
+
+    from chladni_models.fitting import PlateFitter
+    from pipelines.cli import build_parser
+
+    init = inspect.signature(PlateFitter.__init__).parameters
+    fit = build_parser("fit").parse_args(["fit", "s.parquet", "--out", "o.parquet"])
+    video = build_parser("fit-video").parse_args(["fit-video", "rec", "--out", "o.parquet"])
+    for name in ("span", "degree", "grid", "iterations", "min_samples"):
+        assert getattr(fit, name) == init[name].default, name
+        if name != "span":
+            assert getattr(video, name) == init[name].default, name
+    assert video.span == "auto"
 
 
 def test_plate_metadata_conflict_between_files(truth, samples_file, tmp_path, capsys):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import logging
 
 import numpy as np
@@ -9,7 +10,8 @@ import pandas as pd
 import pytest
 
 from chladni_models.errors import InputError
-from chladni_models.fitting import NotFittedError, PlateFitter, loess_fit, loess_predict, skmisc_points
+from chladni_models.fitting import InvalidParameterError, NotFittedError, PlateFitter
+from chladni_models.loess import loess_fit, loess_predict, skmisc_points
 from chladni_models.notes import chromatic_notes
 from chladni_models.plate_model import PlateModel
 from chladni_models.synthetic_samples import SAMPLES_TABLE_COLUMNS, draw_samples
@@ -268,12 +270,52 @@ def test_plate_size_comes_from_metadata_or_is_required():
     assert PlateFitter(span=0.1, plate_size_mm=PLATE).fit(samples).model_.n_notes == 52
 
 
-@pytest.mark.parametrize("kw", [{"span": 0.0}, {"span": 1.5}, {"span": "best"}, {"degree": 3}, {"grid": 1},
-                                {"iterations": -1}, {"jobs": 0}])
-def test_bad_parameters(kw):
+@pytest.mark.parametrize("kw", [{"span": 0.0}, {"span": 1.5}, {"span": "best"}, {"span": float("nan")},
+                                {"degree": 3}, {"grid": 1}, {"grid": 2.5}, {"iterations": -1}, {"iterations": 11},
+                                {"jobs": 0}, {"min_samples": -1}, {"noise_span_factor": 0}, {"support_fraction": 2},
+                                {"cell": 0}, {"plate_size_mm": (50, -1)}, {"plate_size_mm": "big"}])
+def test_bad_parameters_raise_value_error_in_fit_not_input_error(kw):
     samples = draw_samples(smooth_model(n_notes=1), 200, seed=13)
-    with pytest.raises(InputError):
-        PlateFitter(plate_size_mm=PLATE, **kw).fit(samples)
+    fitter = PlateFitter(**{"plate_size_mm": PLATE, **kw})  # the constructor only stores
+    (name, value), = kw.items()
+    assert getattr(fitter, name) is value
+    with pytest.raises(InvalidParameterError) as err:
+        fitter.fit(samples)
+    assert isinstance(err.value, ValueError) and not isinstance(err.value, InputError)
+    assert err.value.parameter == name and str(err.value).startswith(f"{name} ")
+    assert not hasattr(fitter, "model_")
+
+
+# ------------------------------------------------------------------------------------- scikit-learn convention
+def test_parameters_come_from_the_signature():
+    init = inspect.signature(PlateFitter.__init__).parameters
+    names = [n for n in init if n != "self"]
+    assert all(init[n].kind is inspect.Parameter.KEYWORD_ONLY for n in names)
+    with pytest.raises(TypeError):
+        PlateFitter(0.05)  # keyword-only
+    fitter = PlateFitter()
+    params = fitter.get_params()
+    assert list(params) == sorted(names)
+    assert params == {n: init[n].default for n in names}
+    assert fitter.get_params(deep=False) == params
+
+
+def test_set_params_round_trip_and_refusal():
+    fitter = PlateFitter(span=0.05)
+    assert fitter.set_params(span="auto", grid=31) is fitter
+    assert fitter.span == "auto" and fitter.grid == 31
+    clone = PlateFitter(**fitter.get_params())
+    assert clone.get_params() == fitter.get_params()
+    with pytest.raises(ValueError, match="invalid parameter 'spam'"):
+        fitter.set_params(spam=1)
+    with pytest.raises(ValueError, match="invalid parameter"):
+        fitter.set_params(model_=None)
+
+
+def test_check_params_validates_early():
+    assert PlateFitter(grid=5).check_params().grid == 5
+    with pytest.raises(InvalidParameterError, match="grid must be an integer of at least 2, got 1"):
+        PlateFitter(grid=1).check_params()
 
 
 def test_synthetic_samples_contract_and_seed():

@@ -104,6 +104,20 @@ def test_constructor_rejects_inconsistent_input():
         PlateModel(x * 2, x, f, f, f, f)
 
 
+def test_constructor_normalises_the_note_table():
+    x = np.linspace(0, 50, 5)
+    f = np.zeros((2, 5, 5))
+    notes = chromatic_notes(2).iloc[::-1].assign(amplitude=[1, 2])  # any row order, ints
+    model = PlateModel(x, x, f, f, f, f, notes=notes)
+    assert model.notes["note"].tolist() == [0, 1] and model.notes["name"].tolist() == ["C6", "C#6"]
+    assert model.notes["amplitude"].dtype == float and model.notes["amplitude"].tolist() == [2.0, 1.0]
+    for bad, message in [(chromatic_notes(3), "3 rows for 2 notes"),
+                         (chromatic_notes(2).assign(name="C6"), "unique"),
+                         (chromatic_notes(2).drop(columns="duration_ms"), "lacks column")]:
+        with pytest.raises(ValueError, match=message):
+            PlateModel(x, x, f, f, f, f, notes=bad)
+
+
 def test_read_rejects_bad_files(tmp_path):
     model = linear_model()
     good = model.write(tmp_path / "good.parquet")

@@ -10,7 +10,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from chladni_models.cli import main
 from chladni_models.errors import InputError
 from chladni_models.notes import chromatic_notes
 from chladni_models.recording import (
@@ -22,6 +21,7 @@ from chladni_models.recording import (
     px_to_mm,
     read_plays,
 )
+from pipelines.cli import main
 
 CORNERS = [[20.0, 24.0], [230.0, 18.0], [236.0, 232.0], [16.0, 228.0]]
 
@@ -130,6 +130,29 @@ def test_open_video_recording(tmp_path):
     assert rec.px_per_mm == pytest.approx(4.3, abs=0.1)
     meta = rec.metadata()
     assert meta["fps"] == 42.0 and meta["n_frames"] == 30 and len(meta["corners_px"]) == 4
+
+
+def test_recording_json_notes_get_defaults_and_the_canonical_form(tmp_path):
+    plays = pd.DataFrame({"play": [0], "note": ["lo"], "start_frame": [2], "end_frame": [12]})
+    notes = [{"name": "lo", "frequency_hz": 1000.0}, {"name": "hi", "frequency_hz": 2000.0, "duration_ms": 250}]
+    rec = open_recording(_video_recording(tmp_path / "rec", plays=plays, info={"notes": notes}))
+    assert list(rec.notes.columns) == ["note", "name", "frequency_hz", "amplitude", "duration_ms"]
+    assert rec.notes["note"].tolist() == [0, 1] and rec.notes["amplitude"].isna().all()
+    assert rec.notes["duration_ms"].tolist() == [500.0, 250.0]
+    assert rec.plays[["note", "frequency_hz", "duration_ms"]].iloc[0].tolist() == [0, 1000.0, 500.0]
+
+
+@pytest.mark.parametrize(("notes", "message"), [
+    ([{"name": "lo"}], "'notes' must be a list"),
+    ([], "'notes' must be a list"),
+    ([{"name": "a", "frequency_hz": 1000}, {"name": "a", "frequency_hz": 2000}], "unique"),
+    ([{"name": "a", "frequency_hz": "loud"}], "not a number"),
+])
+def test_bad_recording_json_notes(tmp_path, notes, message):
+    folder = _video_recording(tmp_path / "rec", info={"notes": notes})
+    with pytest.raises(InputError, match=message) as exc:
+        open_recording(folder)
+    assert str(exc.value).startswith(str(folder / "recording.json"))
 
 
 @pytest.mark.parametrize(("info", "message"), [

@@ -9,7 +9,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from chladni_models.cli import main
 from chladni_models.errors import InputError
 from chladni_models.fileio import read_parquet_table, write_parquet_table
 from chladni_models.plate_model import PlateModel
@@ -18,6 +17,7 @@ from chladni_models.reference_plate import reference_plate
 from chladni_models.samples import SAMPLE_COLUMNS, displacement_errors, extract_samples, samples_from_recording
 from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
 from chladni_models.tracking import track_recording
+from pipelines.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from chladni_models import PlateModel
-from chladni_models.simulator import Simulator, distance_to_target, progress_reward
+from chladni_models.simulator import Simulator
+from chladni_models.task import distance_to_target, progress_reward
 
 
 def constant_model(dx: float, dy: float, sx: float = 0.0, sy: float = 0.0, n_notes: int = 2,

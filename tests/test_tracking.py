@@ -9,12 +9,12 @@ import pandas as pd
 import pytest
 from scipy.spatial import cKDTree
 
-from chladni_models.cli import main
 from chladni_models.errors import InputError
 from chladni_models.fileio import read_parquet_table
 from chladni_models.reference_plate import reference_plate
 from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
 from chladni_models.tracking import TRACK_COLUMNS, track_recording
+from pipelines.cli import main
 
 
 @pytest.fixture(scope="module")

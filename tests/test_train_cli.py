@@ -7,10 +7,14 @@ import json
 import pandas as pd
 import pytest
 
-from chladni_models.cli import main
+from pipelines._common import default_of
+from pipelines.cli import main
 
-FAST = ["--set", "iterations=2", "--set", "steps_per_iteration=20", "--set", "hidden=[16,16]",
-        "--set", "batch_size=128"]
+#: Fast settings per algorithm (the RBF learner is fast as it is).
+FAST = {"nfq": [],
+        "nfq-mlp": ["--set", "iterations=2", "--set", "steps_per_iteration=20", "--set", "hidden=[16,16]",
+                    "--set", "batch_size=128"],
+        "nfq-paper": ["--set", "lm_iterations=5"]}
 
 
 @pytest.fixture(scope="module")
@@ -26,13 +30,14 @@ def _train(plate, out, algo="nfq", seed=0, extra=()):
                  "--algo", algo, "--seed", str(seed), "--out", str(out), *extra])
 
 
-@pytest.mark.parametrize("algo", ["nfq", "nfq-paper"])
+@pytest.mark.parametrize("algo", ["nfq", "nfq-mlp", "nfq-paper"])
 def test_train_writes_policy_and_learning_log(plate, tmp_path, capsys, algo):
-    extra = FAST if algo == "nfq" else ["--set", "lm_iterations=5"]
-    assert _train(plate, tmp_path / "run", algo, extra=extra) == 0
+    assert _train(plate, tmp_path / "run", algo, extra=FAST[algo]) == 0
     assert "greedy evaluation" in capsys.readouterr().out
     doc = json.loads((tmp_path / "run" / "policy.json").read_text())
-    assert doc["algo"] == algo and doc["episodes"] == 2 and doc["n_notes"] == 52
+    assert doc["algo"] == algo and doc["episodes"] == 2 and doc["n_notes"] == 52 and doc["version"] == 2
+    assert doc["env"]["max_episode_steps"] == 20 and set(doc["checkpoints"]) == {"1", "2"}
+    assert doc["checkpoints"]["2"]["max_steps"] == 20
     assert doc["task"]["target_mm"] == [[20.0, 10.0]]
     assert (tmp_path / "run" / "policy.pt").exists() and (tmp_path / "run" / "q_snapshots.pt").exists()
     log = pd.read_parquet(tmp_path / "run" / "learning_log.parquet")
@@ -44,7 +49,7 @@ def test_train_writes_policy_and_learning_log(plate, tmp_path, capsys, algo):
 
 
 def test_evaluate_json_is_deterministic_and_has_the_keys(plate, tmp_path, capsys):
-    assert _train(plate, tmp_path / "run", extra=FAST) == 0
+    assert _train(plate, tmp_path / "run") == 0
     capsys.readouterr()
     args = ["evaluate", str(tmp_path / "run"), "--model", str(plate), "--rollouts", "3", "--max-steps", "40",
             "--baselines", "random,greedy", "--seed", "3", "--json"]
@@ -67,7 +72,7 @@ def test_evaluate_json_is_deterministic_and_has_the_keys(plate, tmp_path, capsys
     assert not [k for k in keys if k.endswith("_s") or "path" in k or "model" in k or k in timing]
     assert json.loads((tmp_path / "evaluation.json").read_text()) == doc
     # The same training seed gives the same policy and so the same evaluation.
-    assert _train(plate, tmp_path / "run2", extra=FAST) == 0
+    assert _train(plate, tmp_path / "run2") == 0
     capsys.readouterr()
     assert main([*args[:1], str(tmp_path / "run2"), *args[2:]]) == 0
     again = json.loads(capsys.readouterr().out)
@@ -79,6 +84,11 @@ def test_bad_input_exits_2(plate, tmp_path, capsys):
     assert "no such run folder" in capsys.readouterr().err
     assert _train(plate, tmp_path / "run", extra=["--set", "no_such_setting=1"]) == 2
     assert "no_such_setting" in capsys.readouterr().err
+    # A field of another algorithm is not a setting of this one: the RBF learner has no gamma (gamma is 0).
+    assert _train(plate, tmp_path / "run", extra=["--set", "gamma=0.9"]) == 2
+    assert "unknown nfq setting(s): gamma" in capsys.readouterr().err
+    assert _train(plate, tmp_path / "run", algo="nfq-mlp", extra=["--set", "rbf_ridge=0.1"]) == 2
+    assert "rbf_ridge" in capsys.readouterr().err
     assert main(["train", "--model", str(plate), "--start", "10,10;20,20", "--target", "20,10",
                  "--out", str(tmp_path / "r")]) == 2
     assert not (tmp_path / "r").exists()
@@ -89,7 +99,7 @@ def test_bad_input_exits_2(plate, tmp_path, capsys):
 
 
 def test_report_renders_a_self_contained_page(plate, tmp_path, capsys):
-    assert _train(plate, tmp_path / "run", extra=FAST) == 0
+    assert _train(plate, tmp_path / "run") == 0
     capsys.readouterr()
     out = tmp_path / "report"
     assert main(["report", str(tmp_path / "run"), "--model", str(plate), "--truth", str(plate), "--rollouts", "2",
@@ -102,3 +112,27 @@ def test_report_renders_a_self_contained_page(plate, tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["evaluation"]["baselines"]) == {"random", "greedy", "dp"}
     assert metrics["fit_vs_truth"]["median_relative_rmse"] == 0.0
+
+
+def test_train_options_take_their_defaults_from_where_they_are_defined(plate, tmp_path, capsys):
+    from chladni_models.learning import ALGORITHMS, DEFAULT_ALGORITHM, train
+    from chladni_models.task import TOLERANCE_MM, TRAIN_MAX_PLAYS
+    from pipelines.cli import build_parser
+
+    required = ["train", "--model", "m", "--start", "1,1", "--target", "2,2", "--out", "o"]
+    args = build_parser("train").parse_args(required)
+    assert args.tolerance_mm == TOLERANCE_MM and args.max_steps == TRAIN_MAX_PLAYS
+    assert args.algo == DEFAULT_ALGORITHM and args.episodes is None
+    for option in ("eval_every", "eval_rollouts", "eval_max_steps"):
+        assert getattr(args, option) == default_of(train, option)
+    for name in ALGORITHMS:                                   # the choices are the registry's names
+        assert build_parser("train").parse_args([*required, "--algo", name]).algo == name
+    with pytest.raises(SystemExit):
+        build_parser("train").parse_args([*required, "--algo", "nfq-rbf"])
+    # Without --episodes the algorithm's default number of episodes is trained.
+    assert main(["train", "--model", str(plate), "--start", "10,10", "--target", "20,10", "--max-steps", "5",
+                 "--eval-every", "20", "--eval-rollouts", "1", "--eval-max-steps", "5",
+                 "--out", str(tmp_path / "run")]) == 0
+    capsys.readouterr()
+    doc = json.loads((tmp_path / "run" / "policy.json").read_text())
+    assert doc["episodes"] == ALGORITHMS["nfq"].default_episodes == 20

@@ -1,8 +1,10 @@
-"""The NFQ learners (chladni_models.nfq): paper-mode networks, targets and LM, env-only access, learning, seeds."""
+"""The learners (chladni_models.learning): the registry, paper-mode networks, targets and LM, the RBF and MLP
+learners, env-only access, the interaction loop, learning, seeds."""
 
 from __future__ import annotations
 
 import ast
+import json
 from pathlib import Path
 
 import gymnasium
@@ -10,7 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from chladni_models import nfq
+from chladni_models import learning
+from chladni_models.learning import MLPConfig, MLPLearner, RBFConfig, RBFLearner, RBFNetwork
+from chladni_models.task import EpisodeSummary, Task, progress_reward, reached
 
 torch.set_num_threads(1)  # tiny networks: threads only add overhead on the shared 2-core machine
 REPO = Path(__file__).resolve().parents[1]
@@ -66,25 +70,28 @@ class OnlyGymAPI:
         raise AssertionError(f"the learner reached past the environment API: .{name}")
 
 
-FAST_NFQ = {"iterations": 3, "steps_per_iteration": 40, "batch_size": 256, "hidden": [32, 32],
-            "epsilon_decay_episodes": 3}
+#: Fast settings of each algorithm for the toy task and the env-only checks.
+FAST = {"nfq": {"epsilon_decay_episodes": 3},
+        "nfq-mlp": {"iterations": 3, "steps_per_iteration": 40, "batch_size": 256, "hidden": [32, 32],
+                    "epsilon_decay_episodes": 3},
+        "nfq-paper": {"lm_iterations": 5}}
 
 
 def _train_toy(config, episodes=6, seed=0, env=None):
     env = env if env is not None else DriftEnv()
-    task = nfq.Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
-    return nfq.train(env, task, config, episodes, seed, max_steps=60), task
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    return learning.train(env, task, config, episodes, seed, max_steps=60), task
 
 
 def _random_return_60(env, task, rollouts, seed):
     rng = np.random.default_rng(seed)
-    return nfq.evaluate(env, lambda xy: int(rng.integers(env.action_space.n)), task, rollouts, 60, seed)
+    return learning.evaluate(env, lambda xy: int(rng.integers(env.action_space.n)), task, rollouts, 60, seed)
 
 
 # ---------------------------------------------------------------- paper mode
 def test_paper_networks_are_2_7_1_per_note_and_jacobian_is_exact():
     gen = torch.Generator().manual_seed(0)
-    nets = nfq.PaperNetworks(52, 2, 7, gen)
+    nets = learning.PaperNetworks(52, 2, 7, gen)
     assert nets.params.shape == (52, 7 * 2 + 7 + 7 + 1)
     x = torch.rand((5, 2), dtype=torch.float64, generator=gen) * 2 - 1
     q = nets.q_all(x)
@@ -110,21 +117,21 @@ def test_paper_targets_formula():
     reward = np.array([0.5, -0.2, 1.0])
     next_q = np.array([[1.0, 3.0, 2.0], [-1.0, -2.0, -0.5], [7.0, 8.0, 9.0]])
     terminal = np.array([False, False, True])
-    got = nfq.q_targets_paper(reward, next_q, terminal, 0.9)
+    got = learning.q_targets_paper(reward, next_q, terminal, 0.9)
     assert np.allclose(got, [0.5 + 0.9 * 3.0, -0.2 + 0.9 * -0.5, 1.0])
 
 
 def test_paper_refit_uses_previous_networks_for_targets():
-    task = nfq.Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0))
-    learner = nfq.PaperLearner(task, 4, nfq.PaperConfig(validation_fraction=0.0, lm_iterations=100), seed=1)
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0))
+    learner = learning.PaperLearner(task, 4, learning.PaperConfig(validation_fraction=0.0, lm_iterations=100), seed=1)
     rng = np.random.default_rng(0)
     n = 200
     s = rng.uniform(5, 45, (n, 1, 2))
     s2 = s + rng.normal(0, 0.5, (n, 1, 2))
-    batch = nfq.Transitions(s, rng.integers(0, 4, n), rng.normal(0, 1, n), s2, np.zeros(n, bool),
+    batch = learning.Transitions(s, rng.integers(0, 4, n), rng.normal(0, 1, n), s2, np.zeros(n, bool),
                             np.zeros(n, bool), np.broadcast_to(task.target_mm, (n, 1, 2)).copy())
     learner.data = batch
-    expected = nfq.q_targets_paper(batch.reward, learner.q_values(s2), batch.terminal, 0.9)
+    expected = learning.q_targets_paper(batch.reward, learner.q_values(s2), batch.terminal, 0.9)
     learner.fit()
     fitted = learner.q_values(s)[np.arange(n), batch.action]
     # The nets regress on the targets from the previous networks: the fit explains most of their variance.
@@ -134,56 +141,138 @@ def test_paper_refit_uses_previous_networks_for_targets():
 
 def test_levenberg_marquardt_fits_a_smooth_function_per_note():
     gen = torch.Generator().manual_seed(3)
-    nets = nfq.PaperNetworks(3, 2, 7, gen)
+    nets = learning.PaperNetworks(3, 2, 7, gen)
     x = torch.rand((450, 2), dtype=torch.float64, generator=gen) * 2 - 1
     note = torch.arange(450) % 3
     y = torch.stack([torch.sin(2 * x[:, 0]), x[:, 0] * x[:, 1], torch.tanh(3 * x[:, 1])])[note, torch.arange(450)]
-    cfg = nfq.PaperConfig(lm_iterations=200)
-    params, its = nfq.levenberg_marquardt(nets, x, note, y, torch.ones(450, dtype=torch.bool), cfg)
+    cfg = learning.PaperConfig(lm_iterations=200)
+    params, its = learning.levenberg_marquardt(nets, x, note, y, torch.ones(450, dtype=torch.bool), cfg)
     out, _ = nets.forward_rows(x, note, params)
     rmse = torch.stack([((out - y)[note == a] ** 2).mean().sqrt() for a in range(3)])
     assert torch.all(rmse < 0.02), rmse
     assert np.all(its > 0)
 
 
+# ---------------------------------------------------------------- the registry and the configurations
+def test_registry_names_the_three_algorithms_in_order_with_their_classes_and_defaults():
+    assert list(learning.ALGORITHMS) == ["nfq", "nfq-mlp", "nfq-paper"] and learning.DEFAULT_ALGORITHM == "nfq"
+    expected = {"nfq": (RBFConfig, RBFLearner, 20), "nfq-mlp": (MLPConfig, MLPLearner, 20),
+                "nfq-paper": (learning.PaperConfig, learning.PaperLearner, 200)}
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    for name, algorithm in learning.ALGORITHMS.items():
+        assert (algorithm.config_class, algorithm.learner_class, algorithm.default_episodes) == expected[name]
+        assert algorithm.name == name == algorithm.learner_class.algo and algorithm.summary
+        learner = learning.make_learner(task, 4, algorithm.config_class(), seed=0)
+        assert isinstance(learner, algorithm.learner_class) and isinstance(learner, learning.Learner)
+    with pytest.raises(TypeError):
+        learning.make_learner(task, 4, {"gamma": 0.0}, seed=0)
+
+
+def test_each_configuration_holds_only_its_own_algorithms_fields():
+    fields = {name: set(a.config_class.__dataclass_fields__) for name, a in learning.ALGORITHMS.items()}
+    assert "gamma" not in fields["nfq"] and "gamma" in fields["nfq-mlp"] and "gamma" in fields["nfq-paper"]
+    assert not any("network" in f for f in fields.values())
+    assert {"rbf_ridge", "objective", "loss_penalty", "explore_goal_fraction"} <= fields["nfq"] - fields["nfq-mlp"]
+    assert {"hidden", "hindsight_future", "double_q", "count_bandwidth_mm"} <= fields["nfq-mlp"] - fields["nfq"]
+    with pytest.raises(ValueError, match="gamma"):        # the RBF learns the one-step progress: no gamma to set
+        learning.config_from_dict("nfq", {"gamma": 0.9})
+    MLPLearner(Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0)), 4, MLPConfig(gamma=0.9), seed=0)
+
+
+def test_config_from_dict_names_unknown_keys_and_round_trips_through_json():
+    with pytest.raises(ValueError, match="no_such, other"):
+        learning.config_from_dict("nfq-mlp", {"other": 1, "no_such": 2, "gamma": 0.5})
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        learning.config_from_dict("nfq-rbf", {})
+    for name in learning.ALGORITHMS:
+        config = learning.config_from_dict(name, FAST[name])
+        doc = json.loads(json.dumps(learning.config_to_dict(config)))
+        assert learning.config_from_dict(name, doc) == config
+    assert learning.config_from_dict("nfq-mlp", {"hidden": [8, 4]}).hidden == (8, 4)
+
+
 # ---------------------------------------------------------------- the learner sees only the environment
-def test_learner_module_does_not_import_the_plate_model_or_simulator():
-    tree = ast.parse((REPO / "chladni_models" / "nfq.py").read_text())
-    imported = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            imported |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom):
-            imported.add(("." * node.level) + (node.module or ""))
-    forbidden = {m for m in imported if any(k in m for k in ("plate_model", "simulator", "controllers",
-                                                              "reference_plate", "envs", "PlateModel"))}
-    assert not forbidden
+def test_learner_modules_do_not_import_the_plate_model_or_simulator():
+    files = sorted((REPO / "chladni_models" / "learning").glob("*.py"))
+    assert {p.name for p in files} >= {"__init__.py", "base.py", "loop.py", "mlp.py", "paper.py", "rbf.py"}
+    for path in files:
+        imported = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                imported |= {("." * node.level) + (node.module or "") + "." + a.name for a in node.names}
+        forbidden = {m for m in imported if any(k in m for k in ("plate_model", "simulator", "controllers",
+                                                                  "reference_plate", "envs", "PlateModel"))}
+        assert not forbidden, f"{path.name} imports {sorted(forbidden)}"
 
 
-@pytest.mark.parametrize("algo", ["nfq", "nfq-paper"])
+@pytest.mark.parametrize("algo", list(learning.ALGORITHMS))
 def test_training_goes_through_the_environment_api_only(algo, reference0):
     import chladni_models.envs  # noqa: F401
 
     inner = gymnasium.make("chladni/PlateManipulation-v0", model=reference0, start=[(10, 10)], target=[(20, 10)],
-                           tolerance_mm=1.5, max_steps=30, start_mode="box")
+                           tolerance_mm=1.5, max_episode_steps=30, start_mode="box")
     env = OnlyGymAPI(inner)
-    task = nfq.Task.from_env(env, [(20, 10)], 1.5, start_mm=[(10, 10)])
-    cfg = nfq.config_from_dict(algo, FAST_NFQ if algo == "nfq" else {"lm_iterations": 5})
-    result = nfq.train(env, task, cfg, 2, seed=0, max_steps=30, eval_env=OnlyGymAPI(inner), eval_every=2,
-                       eval_rollouts=2, eval_max_steps=30)
+    task = Task.from_env(env, [(20, 10)], 1.5, start_mm=[(10, 10)])
+    cfg = learning.config_from_dict(algo, FAST[algo])
+    result = learning.train(env, task, cfg, 2, seed=0, max_steps=30, eval_env=OnlyGymAPI(inner), eval_every=2,
+                            eval_rollouts=2, eval_max_steps=30)
     assert set(env.accessed) >= {"reset", "step"}
     assert len(result.learner.data) > 0 and 2 in result.checkpoints
+    assert isinstance(result.checkpoints[2], EpisodeSummary) and result.checkpoints[2].max_steps == 30
+
+
+# ---------------------------------------------------------------- the interaction loop
+class LineEnv(gymnasium.Env):
+    """Every note moves the particle 1 mm right from (10, 25); the target (13, 25) is reached on the third play."""
+
+    observation_space = gymnasium.spaces.Box(0.0, 50.0, shape=(1, 2), dtype=np.float32)
+    action_space = gymnasium.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.xy = np.array([[10.0, 25.0]])
+        return self.xy.astype(np.float32), {}
+
+    def step(self, action):
+        self.xy = self.xy + np.array([1.0, 0.0])
+        done = bool(np.linalg.norm(self.xy - [13.0, 25.0]) <= 0.5)
+        return self.xy.astype(np.float32), 1.0, done, False, {}
+
+
+@pytest.mark.parametrize(("limit", "arrived"), [(3, True), (2, False)])
+def test_rollout_marks_a_last_play_that_also_arrived_terminal_not_truncated(limit, arrived):
+    env = gymnasium.wrappers.TimeLimit(LineEnv(), max_episode_steps=limit)   # truncated with terminated at 3
+    task = Task(np.array([[13.0, 25.0]]), 0.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    batch, success = learning.run_episode(env, lambda xy: 0, task, max_steps=50, seed=0)
+    assert len(batch) == limit and success == arrived
+    assert batch.terminal.tolist() == [False] * (limit - 1) + [arrived]
+    assert batch.truncated.tolist() == [False] * (limit - 1) + [not arrived]
+    # Our own limit ends the episode the same way.
+    batch, success = learning.run_episode(LineEnv(), lambda xy: 0, task, max_steps=2, seed=0)
+    assert not success and batch.truncated.tolist() == [False, True]
+
+
+def test_evaluate_summarises_with_the_task_rules():
+    task = Task(np.array([[13.0, 25.0]]), 0.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    result = learning.evaluate(LineEnv(), lambda xy: 1, task, rollouts=3, max_steps=5, seed=0)
+    summary = result.summary()
+    assert isinstance(summary, EpisodeSummary) and summary.max_steps == 5 and summary.rollouts == 3
+    assert summary.success_rate == 1.0 and summary.median_steps == 3 and summary.return_60 == 3.0
 
 
 # ---------------------------------------------------------------- learning
-@pytest.mark.parametrize(("algo", "overrides"), [("nfq", FAST_NFQ), ("nfq-paper", {"lm_iterations": 30})])
-def test_learner_beats_random_controller_on_toy_task(algo, overrides):
-    result, task = _train_toy(nfq.config_from_dict(algo, overrides), episodes=8 if algo == "nfq" else 12)
+@pytest.mark.parametrize(("algo", "overrides", "episodes"),
+                         [("nfq", FAST["nfq"], 8), ("nfq-mlp", FAST["nfq-mlp"], 8),
+                          ("nfq-paper", {"lm_iterations": 30}, 12)])
+def test_learner_beats_random_controller_on_toy_task(algo, overrides, episodes):
+    result, task = _train_toy(learning.config_from_dict(algo, overrides), episodes=episodes)
     env = DriftEnv(box=False)
-    learnt = nfq.evaluate(env, lambda xy: result.learner.act(xy, explore=False), task, 10, 60, seed=100)
+    learnt = learning.evaluate(env, lambda xy: result.learner.act(xy, explore=False), task, 10, 60, seed=100)
     rand = _random_return_60(env, task, 10, seed=100)
     assert learnt.return_60.mean() > rand.return_60.mean() + 5.0
-    if algo == "nfq":
+    if algo != "nfq-paper":
         assert learnt.success.mean() >= 0.8 > rand.success.mean()
 
 
@@ -191,18 +280,19 @@ def test_nfq_beats_random_controller_on_a_reference_plate(reference0):
     import chladni_models.envs  # noqa: F401
 
     kw = {"model": reference0, "start": [(10, 10)], "target": [(25, 10)], "tolerance_mm": 1.5}
-    env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=60, start_mode="box", **kw)
-    task = nfq.Task.from_env(env, [(25, 10)], 1.5, start_mm=[(10, 10)])
-    result = nfq.train(env, task, nfq.config_from_dict("nfq", {"gamma": 0.0}), 8, seed=0, max_steps=60)
-    ev_env = gymnasium.make("chladni/PlateManipulation-v0", max_steps=60, start_mode="fixed", **kw)
-    learnt = nfq.evaluate(ev_env, lambda xy: result.learner.act(xy, explore=False), task, 8, 60, seed=5)
+    env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=60, start_mode="box", **kw)
+    task = Task.from_env(env, [(25, 10)], 1.5, start_mm=[(10, 10)])
+    result = learning.train(env, task, RBFConfig(), 8, seed=0, max_steps=60)
+    ev_env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=60, start_mode="fixed", **kw)
+    learnt = learning.evaluate(ev_env, lambda xy: result.learner.act(xy, explore=False), task, 8, 60, seed=5)
     rand = _random_return_60(ev_env, task, 8, seed=5)
     assert learnt.return_60.mean() > rand.return_60.mean() + 2.0
 
 
 # ---------------------------------------------------------------- seeds
-def test_same_seed_same_numbers_different_seed_different():
-    cfg = nfq.config_from_dict("nfq", FAST_NFQ)
+@pytest.mark.parametrize("algo", list(learning.ALGORITHMS))
+def test_same_seed_same_numbers_different_seed_different(algo):
+    cfg = learning.config_from_dict(algo, FAST[algo])
     a, task = _train_toy(cfg, episodes=3, seed=4)
     b, _ = _train_toy(cfg, episodes=3, seed=4)
     c, _ = _train_toy(cfg, episodes=3, seed=5)
@@ -210,23 +300,47 @@ def test_same_seed_same_numbers_different_seed_different():
     assert np.array_equal(a.learner.q_values(probe), b.learner.q_values(probe))
     assert not np.array_equal(a.learner.q_values(probe), c.learner.q_values(probe))
     env = DriftEnv(box=False)
-    ev = [nfq.evaluate(env, lambda xy, r=r: r.learner.act(xy, explore=False), task, 4, 60, seed=9).summary()
+    ev = [learning.evaluate(env, lambda xy, r=r: r.learner.act(xy, explore=False), task, 4, 60, seed=9).summary()
           for r in (a, b)]
-    assert ev[0] == ev[1]
+    np.testing.assert_equal(ev[0].as_dict(), ev[1].as_dict())                # NaN (no arrival) equals NaN
     assert [r.return_ for r in a.log] == [r.return_ for r in b.log]
 
 
+@pytest.mark.parametrize("algo", list(learning.ALGORITHMS))
+def test_learners_neither_touch_nor_depend_on_torchs_global_generator(algo):
+    cfg = learning.config_from_dict(algo, FAST[algo])
+    torch.manual_seed(0)
+    state = torch.get_rng_state()
+    a, _ = _train_toy(cfg, episodes=2, seed=4)
+    assert torch.equal(torch.get_rng_state(), state)
+    torch.manual_seed(123)
+    b, _ = _train_toy(cfg, episodes=2, seed=4)
+    for key, value in a.learner.state_dict().items():
+        assert torch.equal(value, b.learner.state_dict()[key]), key
+
+
+def test_mlp_initial_weights_and_mini_batches_come_from_two_streams_seeded_with_the_seed():
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    learner = MLPLearner(task, 8, MLPConfig(hidden=(4,), ensemble=1), seed=7)
+    fan_in = learner.net.weights[0].shape[1]
+    init = torch.Generator().manual_seed(7)
+    first = torch.empty(1, fan_in, 4).uniform_(-1 / np.sqrt(fan_in), 1 / np.sqrt(fan_in), generator=init)
+    assert torch.equal(learner.net.weights[0].detach(), first.double())       # drawn in float32, kept in float64
+    # The mini-batches have their own generator, seeded with the seed and untouched by the initialisation.
+    assert torch.equal(learner.generator.get_state(), torch.Generator().manual_seed(7).get_state())
+
+
 def test_hindsight_relabelling_recomputes_rewards_and_success():
-    task = nfq.Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
-    learner = nfq.NFQLearner(task, 8, nfq.NFQConfig(network="mlp", hindsight_future=2, hindsight_random=1), seed=0)
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    learner = MLPLearner(task, 8, MLPConfig(hindsight_future=2, hindsight_random=1), seed=0)
     s = np.array([[[10.0, 25.0]], [[11.0, 25.0]], [[12.0, 25.0]]])
     s2 = s + np.array([1.0, 0.0])
-    ep = nfq.Transitions(s, np.zeros(3, np.int64), np.ones(3), s2, np.zeros(3, bool), np.array([0, 0, 1], bool),
-                         np.broadcast_to(task.target_mm, (3, 1, 2)).copy())
+    ep = learning.Transitions(s, np.zeros(3, np.int64), np.ones(3), s2, np.zeros(3, bool), np.array([0, 0, 1], bool),
+                              np.broadcast_to(task.target_mm, (3, 1, 2)).copy())
     out = learner.relabel(ep)
     assert len(out) == 3 * 4
-    assert np.allclose(out.reward, nfq.progress_reward(out.state_mm, out.next_state_mm, out.goal_mm))
-    hit = nfq.reached(out.next_state_mm, out.goal_mm, 1.5)
+    assert np.allclose(out.reward, progress_reward(out.state_mm, out.next_state_mm, out.goal_mm), rtol=0, atol=1e-12)
+    hit = reached(out.next_state_mm, out.goal_mm, 1.5)
     assert np.array_equal(out.terminal[3:], hit[3:])
     # A copy whose goal is its own next position is reached: terminal and not truncated.
     own = np.all(out.goal_mm == out.next_state_mm, axis=(1, 2))
@@ -244,11 +358,11 @@ def _field(xy):
 
 
 def _one_particle_task():
-    return nfq.Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
+    return Task(np.array([[35.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[15.0, 25.0]]))
 
 
 def _two_particle_task():
-    return nfq.Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0), np.array([[15.0, 15.0], [15.0, 35.0]]))
+    return Task(np.array([[35.0, 15.0], [35.0, 35.0]]), 2.0, (50.0, 50.0), np.array([[15.0, 15.0], [15.0, 35.0]]))
 
 
 def _one_particle_plays(rng, n, n_notes):
@@ -266,7 +380,7 @@ def _two_particle_plays(rng, n):
 
 def test_rbf_network_learns_each_notes_move_and_q_is_the_move_towards_the_goal():
     task = _one_particle_task()
-    net = nfq.RBFNetwork(task, 2, nfq.NFQConfig(rbf_ridge=1e-3))
+    net = RBFNetwork(task, 2, RBFConfig(rbf_ridge=1e-3))
     rng = np.random.default_rng(0)
     xy, action = _one_particle_plays(rng, 3000, 2)
     move = _field(xy[:, 0])[np.arange(3000), action][:, None] + 0.05 * rng.standard_normal((3000, 1, 2))
@@ -284,7 +398,7 @@ def test_rbf_network_learns_each_notes_move_and_q_is_the_move_towards_the_goal()
 
 def test_rbf_network_shares_one_field_between_particles_and_never_played_notes_do_not_move():
     task = _two_particle_task()
-    net = nfq.RBFNetwork(task, 3, nfq.NFQConfig(rbf_ridge=1e-3))
+    net = RBFNetwork(task, 3, RBFConfig(rbf_ridge=1e-3))
     rng = np.random.default_rng(1)
     xy, action, after = _two_particle_plays(rng, 1500)               # note 2 is never played
     net.add(xy, action, after)
@@ -295,16 +409,9 @@ def test_rbf_network_shares_one_field_between_particles_and_never_played_notes_d
     assert np.all(learnt[:, 2] == 0) and np.all(net.q(probe, task.target_mm[None])[:, 2] == 0)
 
 
-def test_rbf_network_rejects_gamma_above_zero():
-    task = _one_particle_task()
-    with pytest.raises(ValueError, match="gamma"):
-        nfq.NFQLearner(task, 4, nfq.NFQConfig(gamma=0.9), seed=0)
-    nfq.NFQLearner(task, 4, nfq.NFQConfig(gamma=0.9, network="mlp"), seed=0)
-
-
 def test_rbf_network_woodbury_updates_match_a_direct_solve():
     task = _one_particle_task()
-    net = nfq.RBFNetwork(task, 3, nfq.NFQConfig())
+    net = RBFNetwork(task, 3, RBFConfig())
     rng = np.random.default_rng(2)
     xy, action = _one_particle_plays(rng, 600, 3)
     move = rng.normal(0.0, 0.3, (600, 1, 2))
@@ -319,7 +426,7 @@ def test_rbf_network_woodbury_updates_match_a_direct_solve():
 
 def test_rbf_squared_distance_objective_is_the_expected_decrease_of_squared_distances():
     task = _two_particle_task()
-    net = nfq.RBFNetwork(task, 2, nfq.NFQConfig())                  # auto: squared_distance for two particles
+    net = RBFNetwork(task, 2, RBFConfig())                  # auto: squared_distance for two particles
     assert net.objective == "squared_distance"
     rng = np.random.default_rng(3)
     xy, action, after = _two_particle_plays(rng, 800)
@@ -330,14 +437,14 @@ def test_rbf_squared_distance_objective_is_the_expected_decrease_of_squared_dist
     expected = (((probe - goal) ** 2).sum(-1)[:, :, None] - ((after - goal[:, :, None]) ** 2).sum(-1)).sum(1)
     assert np.allclose(net.q(probe, goal), expected)
     # One particle: the reward itself (the move projected on the unit vector to the goal).
-    one = nfq.RBFNetwork(nfq.Task(task.target_mm[:1], 2.0, (50.0, 50.0), task.start_mm[:1]), 2, nfq.NFQConfig())
+    one = RBFNetwork(Task(task.target_mm[:1], 2.0, (50.0, 50.0), task.start_mm[:1]), 2, RBFConfig())
     assert one.objective == "progress"
 
 
 def test_rbf_learns_which_notes_lose_the_particle_and_avoids_them():
     """Note 0 moves right fast but loses the particle right of x = 25 mm; note 1 moves right slowly, safely."""
     task = _one_particle_task()
-    net = nfq.RBFNetwork(task, 2, nfq.NFQConfig())
+    net = RBFNetwork(task, 2, RBFConfig())
     xy, action = _one_particle_plays(np.random.default_rng(4), 2000, 2)
     lost = (action == 0) & (xy[:, 0, 0] > 25)
     move = np.where(action[:, None, None] == 0, [[1.0, 0.0]], [[0.3, 0.0]])
@@ -352,19 +459,19 @@ def test_rbf_learns_which_notes_lose_the_particle_and_avoids_them():
 def _learner_that_knows_the_drift_notes(config):
     """An nfq learner on the one-particle task after one episode of plays of 4 notes: right, left, down, up 1 mm."""
     task = _one_particle_task()
-    learner = nfq.NFQLearner(task, 4, config, seed=0)
+    learner = RBFLearner(task, 4, config, seed=0)
     n = 2000
     xy, action = _one_particle_plays(np.random.default_rng(3), n, 4)
     after = xy + DriftEnv.MOVES[action][:, None]
     goal = np.broadcast_to(task.target_mm, xy.shape).copy()
-    learner.add_episode(nfq.Transitions(xy, action, nfq.progress_reward(xy, after, goal), after,
+    learner.add_episode(learning.Transitions(xy, action, progress_reward(xy, after, goal), after,
                                         np.zeros(n, bool), np.zeros(n, bool), goal))
     return learner
 
 
 def test_goal_directed_exploration_steers_towards_goals_in_the_manipulation_box():
     quiet = {"epsilon_start": 0.0, "epsilon_end": 0.0, "rbf_ridge": 1e-3}
-    explorer = _learner_that_knows_the_drift_notes(nfq.NFQConfig(explore_goal_fraction=1.0, explore_goal_steps=3,
+    explorer = _learner_that_knows_the_drift_notes(RBFConfig(explore_goal_fraction=1.0, explore_goal_steps=3,
                                                                  **quiet))
     here = np.array([[25.0, 25.0]])                                  # target (35, 25): note 0 (right) is best
     notes = np.array([explorer.act(here, explore=True) for _ in range(300)])
@@ -374,5 +481,5 @@ def test_goal_directed_exploration_steers_towards_goals_in_the_manipulation_box(
     assert np.all(counts > 0) and abs(counts[0] - counts[1]) < 0.25 * 300
     assert np.count_nonzero(np.diff(notes)) <= 300 // 3               # one goal per stretch of 3 plays
     assert explorer.act(here, explore=False) == 0                    # the greedy policy serves the task's target
-    plain = _learner_that_knows_the_drift_notes(nfq.NFQConfig(explore_goal_fraction=0.0, **quiet))
+    plain = _learner_that_knows_the_drift_notes(RBFConfig(explore_goal_fraction=0.0, **quiet))
     assert {plain.act(here, explore=True) for _ in range(50)} == {0}

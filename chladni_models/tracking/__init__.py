@@ -1,0 +1,50 @@
+"""Particle tracking: sub-pixel detection of the balls in every frame and linking them into tracks.
+
+Detection follows trackpy's recipe (Crocker & Grier): a band-pass (Gaussian of ``noise_size`` minus a box
+of 1.7 ball diameters) removes the uneven lighting, the texture and the sensor noise; local maxima above a
+calibrated threshold are the candidates; each is refined to sub-pixel precision by an iterated,
+intensity-weighted centroid in a circular mask. Unlike trackpy the mask is anti-aliased and re-centred on
+the sub-pixel estimate, which removes most of the pixel-locking bias; balls of 7 px and more are first found
+on a 2x-downsampled band-pass and the full-resolution band-pass is evaluated only in patches around them;
+everything is vectorised over the balls of a frame. It is about 30 times faster than trackpy's numba
+``locate`` at a lower RMS error (``benchmarks/track.py``).
+
+Videos are linked by a nearest-neighbour linker with memory whose ambiguous subnetworks are solved by a
+minimum-cost assignment (the tracks of trackpy's ``link``, about 8 times faster); the lab's before/after
+image pairs by a predictive Hungarian assignment, as balls move up to a few mm between the two images.
+
+The tracks table (see ``docs/recording-format.md``) has columns ``frame, particle, x_px, y_px, x_mm, y_mm,
+mass, size, recording``. Pixel coordinates ``(x_px, y_px)`` are full-frame, with their origin at the centre
+of the top-left pixel, x right, y down; ``size`` is the radius of gyration in pixels; ``x_mm, y_mm`` are
+plate coordinates through the recording's homography.
+
+Modules
+-------
+detection
+    :class:`DetectionParameters`, the band-pass, the sub-pixel refinement, the frame detector,
+    :func:`detection_parameters`, :func:`detect_frame` and :func:`detect_frames` (with its worker processes).
+calibration
+    :func:`calibrate`: the detection threshold and minimum mass from a few frames.
+linking
+    :func:`link_video` and :func:`link_pairs`, the two linkers.
+core
+    :data:`TRACK_COLUMNS`, :func:`track` and :func:`track_recording`: calibration, detection and linking of a
+    whole recording into the tracks table.
+"""
+
+from .calibration import calibrate as calibrate
+from .core import TRACK_COLUMNS, track, track_recording
+from .detection import DetectionParameters, detect_frame, detect_frames, detection_parameters
+from .linking import link_pairs, link_video
+
+__all__ = [
+    "TRACK_COLUMNS",
+    "DetectionParameters",
+    "detect_frame",
+    "detect_frames",
+    "detection_parameters",
+    "link_pairs",
+    "link_video",
+    "track",
+    "track_recording",
+]

@@ -1,0 +1,123 @@
+"""The ``chladni`` command line: one sub-command per pipeline stage, from an explicit ordered command table.
+
+:data:`COMMANDS` lists every sub-command in the order ``chladni --help`` shows them (the order of the
+pipeline), each with the stage module that implements it and its one-line summary. Only the module of the
+command being run is imported, so ``chladni --help`` and a typo stay fast (torch, OpenCV and trackpy are
+imported by the stages that need them).
+
+A stage module has a docstring (the command's description), ``add_arguments(parser)`` and ``run(args) -> int``;
+it parses, calls the library, prints, and imports no other stage module (shared argument types live in
+:mod:`pipelines._common`). Errors: :class:`chladni_models.InputError` (bad input) is printed as one line and
+exits with code 2; an interrupt exits with code 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+from typing import NamedTuple
+
+from chladni_models import __version__
+from chladni_models.errors import InputError
+
+__all__ = ["COMMANDS", "Command", "build_parser", "main"]
+
+
+class Command(NamedTuple):
+    """One sub-command: its name, the stage module implementing it, and the line ``chladni --help`` shows."""
+
+    name: str
+    module: str
+    summary: str
+
+
+#: Every sub-command, in pipeline order.
+COMMANDS: tuple[Command, ...] = (
+    Command("synth-plate", "pipelines.synth_plate", "write a physical reference plate (ground truth) as a plate model"),
+    Command("import-mat", "pipelines.import_mat", "import the lab's MATLAB plate maps as a plate model"),
+    Command("info", "pipelines.info", "summarise a plate model; optionally plot every field"),
+    Command("compare", "pipelines.compare", "compare a plate model with a reference: per-note and overall errors"),
+    Command("synth-recording", "pipelines.synth_recording",
+            "write a synthetic camera recording of a truth plate, with the true ball positions"),
+    Command("track", "pipelines.track", "track the balls of a recording: detection, linking, pixels to plate mm"),
+    Command("samples", "pipelines.samples", "turn tracks into per-play displacement samples"),
+    Command("fit", "pipelines.fit", "fit a plate model from displacement samples (robust 2-D LOESS per note)"),
+    Command("fit-video", "pipelines.fit_video", "from a recording straight to a plate model: track, samples, fit"),
+    Command("simulate", "pipelines.simulate", "run a reference controller (random, greedy or dp) on a simulated plate"),
+    Command("train", "pipelines.train", "learn a note-playing policy from interaction with a simulated plate"),
+    Command("evaluate", "pipelines.evaluate", "evaluate a trained policy beside the reference controllers"),
+    Command("report", "pipelines.report", "write the HTML report of a training run, its figures and metrics"),
+)
+
+_BY_NAME = {c.name: c for c in COMMANDS}
+
+
+def _global_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="chladni",
+        description="Plate models for acoustic manipulation on Chladni plates: import, synthesise, track, "
+                    "fit, simulate, learn and report.",
+        epilog="Run 'chladni COMMAND --help' for a command's options. Bad input exits with code 2.")
+    parser.add_argument("--version", action="version", version=f"chladni-models {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    return parser
+
+
+def _chosen(argv: Sequence[str]) -> str | None:
+    """The sub-command named in ``argv`` (the first word that is not an option), if it is one of ours."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in _BY_NAME else None
+    return None
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser: every sub-command listed, with the options of ``command`` (only its module imported);
+    ``None`` gives every command its options (imports them all: for tests and documentation tools)."""
+    parser = _global_parser()
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for entry in COMMANDS:
+        if command is not None and entry.name != command:
+            sub.add_parser(entry.name, help=entry.summary, add_help=False)
+            continue
+        module = importlib.import_module(entry.module)
+        p = sub.add_parser(entry.name, help=entry.summary, description=(module.__doc__ or "").strip(),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (0 success, 2 bad input, 130 interrupted)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chosen = _chosen(argv)
+    # Without a known command argparse only prints help or an error: no stage module is imported ("" names none).
+    parser = build_parser(chosen or "")
+    args = parser.parse_args(argv)
+    level = logging.ERROR if args.quiet else {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if args.verbose == 0:
+        # Third-party chatter (trackpy prints a line per frame at INFO) drowns our own summaries.
+        for noisy in ("trackpy", "matplotlib", "numba", "PIL"):
+            logging.getLogger(noisy).setLevel(logging.WARNING)
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        print(f"chladni {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        # Output piped into `head` and the like: not an error of ours.
+        sys.stderr.close()
+        return 0
+    except KeyboardInterrupt:
+        print(f"chladni {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
