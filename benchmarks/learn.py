@@ -100,14 +100,14 @@ def _controllers(plate: Path, rollouts: int, task_name: str = "one") -> dict:
     start = np.broadcast_to(np.array(START), (rollouts, len(START), 2)).copy()
     for k, name in enumerate(("greedy", "dp")):
         if name == "dp" and len(START) > 1:
-            out[name] = {"success_rate": float("nan"), "median_steps": float("nan")}   # DP: one particle only
+            out[name] = {"success_rate": float("nan"), "median_plays": float("nan")}   # DP: one particle only
             continue
         ctrl = make_controller(name, plate, TARGET, tolerance_mm=TOL)
         res = rollout(Simulator(plate, seed=k), ctrl, start, TARGET, TOL, EVAL_MAX_PLAYS,
                       rng=np.random.default_rng(k))
-        ok = res.steps[res.success]
+        ok = res.plays[res.success]
         out[name] = {"success_rate": float(res.success.mean()),
-                     "median_steps": float(np.median(ok)) if ok.size else float("nan")}
+                     "median_plays": float(np.median(ok)) if ok.size else float("nan")}
     return out
 
 
@@ -206,13 +206,13 @@ def main() -> int:
     print("|" + " --- |" * (len(seeds) + 6))
     for p in plates:
         rows = [r for r in results if r["plate"] == p]
-        cells = [f"{r['final']['success_rate']:.0%}, {r['final']['median_steps']:.0f}" for r in rows]
-        steps = [r["final"]["median_steps"] for r in rows if r["final"]["success_rate"] > 0]
+        cells = [f"{r['final']['success_rate']:.0%}, {r['final']['median_plays']:.0f}" for r in rows]
+        steps = [r["final"]["median_plays"] for r in rows if r["final"]["success_rate"] > 0]
         med = float(np.median(steps)) if steps else float("nan")
         dp, gr = refs[p]["dp"], refs[p]["greedy"]
         print(f"| {p} | " + " | ".join(cells) + f" | {min(r['final']['success_rate'] for r in rows):.0%} | "
-              f"{med / dp['median_steps']:.2f} | {gr['success_rate']:.0%}, {gr['median_steps']:.0f} | "
-              f"{dp['success_rate']:.0%}, {dp['median_steps']:.0f} | "
+              f"{med / dp['median_plays']:.2f} | {gr['success_rate']:.0%}, {gr['median_plays']:.0f} | "
+              f"{dp['success_rate']:.0%}, {dp['median_plays']:.0f} | "
               f"{np.mean([r['train_s'] for r in rows]):.1f} |")
     print("\nsuccess against episodes (10 greedy rollouts per checkpoint, mean over seeds):")
     for p in plates:

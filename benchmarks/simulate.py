@@ -110,7 +110,7 @@ def bench_controllers(name: str, model: PlateModel, rollouts: int, dp: DPControl
     for label, controller in controllers:
         sim = Simulator(model, seed=7)
         result = rollout(sim, controller, start, [TARGET], TOL, 300, rng=np.random.default_rng(8))
-        ok = result.steps[result.success]
+        ok = result.plays[result.success]
         steps = (f"median {np.median(ok):5.0f}, quartiles {np.percentile(ok, 25):.0f}-{np.percentile(ok, 75):.0f},"
                  f" mean {ok.mean():6.1f}") if ok.size else "no success"
         extra = f"; DP expected plays from the start {float(dp.value_at(np.array(START))):.1f}" if label == "dp" else ""

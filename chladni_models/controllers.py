@@ -360,7 +360,7 @@ def make_controller(name: str, model: PlateModel | str | os.PathLike[str], targe
 
 @dataclass
 class RolloutResult:
-    """Outcome of :func:`rollout` for B plates of P particles over at most T steps.
+    """Outcome of :func:`rollout` for B plates of P particles over at most T plays.
 
     Attributes
     ----------
@@ -375,9 +375,9 @@ class RolloutResult:
         Every particle reached tolerance of its target.
     lost : bool array (B,)
         A particle left the plate.
-    steps : int array (B,)
+    plays : int array (B,)
         Plays made (for a success: plays to the target).
-    max_steps : int
+    max_plays : int
         The play limit T.
     """
 
@@ -386,12 +386,12 @@ class RolloutResult:
     rewards: np.ndarray
     success: np.ndarray
     lost: np.ndarray
-    steps: np.ndarray
-    max_steps: int
+    plays: np.ndarray
+    max_plays: int
 
     def summary(self) -> EpisodeSummary:
         """The summary of these rollouts (:func:`chladni_models.task.summarise`)."""
-        return summarise(self.success, self.lost, self.steps, self.rewards[:RETURN_PLAYS].sum(0), self.max_steps)
+        return summarise(self.success, self.lost, self.plays, self.rewards[:RETURN_PLAYS].sum(0), self.max_plays)
 
     def to_frame(self) -> pd.DataFrame:
         """The trajectories as a long table (:data:`chladni_models.tables.TRAJECTORY_COLUMNS`), one row per
@@ -401,13 +401,13 @@ class RolloutResult:
         row of a rollout (its final positions) has ``note = -1`` and ``reward = NaN``.
         """
         t_max, _, p, _ = self.positions_mm.shape
-        steps = self.steps
-        valid = np.arange(t_max)[:, None] <= steps[None, :]  # (T+1, B)
+        plays = self.plays
+        valid = np.arange(t_max)[:, None] <= plays[None, :]  # (T+1, B)
         tt, bb = np.nonzero(valid)
         order = np.lexsort((tt, bb))
         tt, bb = tt[order], bb[order]
         xy = self.positions_mm[tt, bb]  # (R, P, 2)
-        played = tt < steps[bb]
+        played = tt < plays[bb]
         note = np.where(played, self.notes[np.minimum(tt, t_max - 2), bb], -1)
         reward = np.where(played, self.rewards[np.minimum(tt, t_max - 2), bb], np.nan)
         return pd.DataFrame({
@@ -424,9 +424,9 @@ class RolloutResult:
 
 
 def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any,
-            tolerance_mm: float = TOLERANCE_MM, max_steps: int = EVAL_MAX_PLAYS, rng: np.random.Generator | None = None,
+            tolerance_mm: float = TOLERANCE_MM, max_plays: int = EVAL_MAX_PLAYS, rng: np.random.Generator | None = None,
             progress: bool = False) -> RolloutResult:
-    """Run ``controller`` on a batch of simulated plates until success, loss or ``max_steps``.
+    """Run ``controller`` on a batch of simulated plates until success, loss or ``max_plays``.
 
     The episode rules are those of :mod:`chladni_models.task` (as in :class:`chladni_models.envs.PlateEnv`): an
     episode ends when every particle is within ``tolerance_mm`` of its target or any particle leaves the plate.
@@ -441,7 +441,7 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         Start positions, mm.
     target_mm : array (P, 2)
         Targets, mm.
-    tolerance_mm, max_steps : float, int
+    tolerance_mm, max_plays : float, int
         Arrival radius (mm) and step limit.
     rng : numpy Generator, optional
         Randomness of the controller (default: the simulator's stream).
@@ -456,15 +456,15 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         raise ValueError(f"start_mm must be (B, P, 2), got {xy.shape}")
     target = np.asarray(target_mm, dtype=float).reshape(-1, 2)
     b = xy.shape[0]
-    positions = np.empty((max_steps + 1, *xy.shape))
+    positions = np.empty((max_plays + 1, *xy.shape))
     positions[0] = xy
-    notes = np.full((max_steps, b), -1, dtype=np.int64)
-    rewards = np.zeros((max_steps, b))
+    notes = np.full((max_plays, b), -1, dtype=np.int64)
+    rewards = np.zeros((max_plays, b))
     success = reached(xy, target, tolerance_mm)
     lost = np.zeros(b, dtype=bool)
-    steps = np.zeros(b, dtype=np.int64)
+    plays = np.zeros(b, dtype=np.int64)
     active = ~success
-    for t in tqdm(range(max_steps), desc="rollout", disable=None if progress else True, leave=False):
+    for t in tqdm(range(max_plays), desc="rollout", disable=None if progress else True, leave=False):
         if not active.any():
             positions[t + 1:] = xy
             break
@@ -476,10 +476,10 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         rewards[t, ids] = progress_reward(cur, new, target)
         notes[t, ids] = chosen
         xy[ids] = new
-        steps[ids] += 1
+        plays[ids] += 1
         arrived, gone = episode_end(new, off, target, tolerance_mm)
         lost[ids[gone]] = True
         success[ids[arrived]] = True
         active[ids[gone | arrived]] = False
         positions[t + 1] = xy
-    return RolloutResult(positions, notes, rewards, success, lost, steps, int(max_steps))
+    return RolloutResult(positions, notes, rewards, success, lost, plays, int(max_plays))

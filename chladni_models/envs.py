@@ -143,7 +143,7 @@ class PlateEnv(gymnasium.Env):
     (``info["success"]`` True) or any particle has left the plate (``info["failure"]`` True,
     ``info["off_plate"]`` says which). ``truncated`` (by Gymnasium's ``TimeLimit``) after ``max_episode_steps``
     plays, given to ``gymnasium.make`` (default 110). ``info`` also holds ``distance_mm`` (P,),
-    ``positions_mm`` (P, 2) and ``steps``.
+    ``positions_mm`` (P, 2) and ``plays``.
 
     Arguments
     ---------
@@ -210,7 +210,7 @@ class PlateEnv(gymnasium.Env):
         self.observation_space = spaces.Box(low=np.zeros((n, 2), np.float32), high=high, dtype=np.float32)
         self.action_space = spaces.Discrete(int(rig.n_notes))
         self._xy: np.ndarray | None = None
-        self._steps = 0
+        self._plays = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def _observation(self) -> np.ndarray:
@@ -222,7 +222,7 @@ class PlateEnv(gymnasium.Env):
         arrived, lost = episode_end(self._xy, off, self.target_mm, self.tolerance_mm)
         return {"success": bool(arrived), "failure": bool(lost), "off_plate": off.copy(),
                 "distance_mm": distance_to_target(self._xy, self.target_mm),
-                "positions_mm": self._xy.copy(), "steps": self._steps}
+                "positions_mm": self._xy.copy(), "plays": self._plays}
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -236,7 +236,7 @@ class PlateEnv(gymnasium.Env):
             xy = draw_starts(self.np_random, self.start_mode, self.start_mm, self.target_mm, self.tolerance_mm,
                              self.plate_size_mm)
         self._xy = np.asarray(self.rig.reset(xy, self.np_random), dtype=float).reshape(-1, 2)
-        self._steps = 0
+        self._plays = 0
         return self._observation(), self._info(np.zeros(self.n_particles, dtype=bool))
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -250,7 +250,7 @@ class PlateEnv(gymnasium.Env):
         after = np.asarray(after, dtype=float).reshape(-1, 2)
         self._xy = keep_last_known(before, after)          # observations stay in the space, the reward finite
         off = np.asarray(off, dtype=bool).reshape(-1)
-        self._steps += 1
+        self._plays += 1
         reward = float(progress_reward(before, self._xy, self.target_mm))
         info = self._info(off)
         terminated = info["success"] or info["failure"]

@@ -42,7 +42,7 @@ class RunEvaluation:
         The run's algorithm; ``episodes`` its training episodes, ``train_seed`` its training seed.
     start_mm, target_mm : array (P, 2)
         The task's start and targets, mm; ``tolerance_mm`` its arrival radius.
-    max_steps : int
+    max_plays : int
         Plays per rollout at most; ``seed`` the evaluation seed.
     policy : EpisodeSummary
         The learnt policy's rollouts.
@@ -56,35 +56,35 @@ class RunEvaluation:
     start_mm: np.ndarray
     target_mm: np.ndarray
     tolerance_mm: float
-    max_steps: int
+    max_plays: int
     seed: int
     policy: EpisodeSummary
     baselines: dict[str, EpisodeSummary] = field(default_factory=dict)
 
     @property
-    def median_steps_over_dp(self) -> float:
+    def median_plays_over_dp(self) -> float:
         """The policy's median plays over the DP controller's (NaN without a DP baseline or an arrival)."""
         dp = self.baselines.get("dp")
-        if dp is None or not (math.isfinite(dp.median_steps) and dp.median_steps > 0):
+        if dp is None or not (math.isfinite(dp.median_plays) and dp.median_plays > 0):
             return math.nan
-        return self.policy.median_steps / dp.median_steps
+        return self.policy.median_plays / dp.median_plays
 
     def as_dict(self) -> dict[str, Any]:
         """The JSON document of ``chladni evaluate``: the task and the policy's summary at the top level, the
-        controllers' summaries under ``baselines``, and ``median_steps_over_dp`` when it is defined."""
+        controllers' summaries under ``baselines``, and ``median_plays_over_dp`` when it is defined."""
         out: dict[str, Any] = {"algo": self.algo, "episodes": self.episodes, "train_seed": self.train_seed,
                                "start_mm": np.asarray(self.start_mm).tolist(),
                                "target_mm": np.asarray(self.target_mm).tolist(), "tolerance_mm": self.tolerance_mm,
-                               "max_steps": self.max_steps, "seed": self.seed, **self.policy.as_dict(),
+                               "max_plays": self.max_plays, "seed": self.seed, **self.policy.as_dict(),
                                "baselines": {k: v.as_dict() for k, v in self.baselines.items()}}
-        ratio = self.median_steps_over_dp
+        ratio = self.median_plays_over_dp
         if math.isfinite(ratio):
-            out["median_steps_over_dp"] = ratio
+            out["median_plays_over_dp"] = ratio
         return out
 
 
 def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.PathLike[str], *,
-                 rollouts: int = 100, max_steps: int = EVAL_MAX_PLAYS, seed: int = 0,
+                 rollouts: int = 100, max_plays: int = EVAL_MAX_PLAYS, seed: int = 0,
                  baselines: Sequence[str] = BASELINES, dp_grid: int | None = None,
                  progress: bool = False) -> RunEvaluation:
     """Evaluate the policy in ``run_dir`` and the reference ``baselines`` on a simulation of ``model``.
@@ -97,7 +97,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
         The plate model to simulate (and that the controllers know).
     rollouts : int
         Rollouts per policy and controller, each from the task's start.
-    max_steps : int
+    max_plays : int
         Plays per rollout at most.
     seed : int
         Seeds the policy's rollouts (reset seeds ``seed, seed+1, ...``) and each controller's own streams.
@@ -120,8 +120,8 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
     from .learning import evaluate
     from .policy import load_policy
 
-    if rollouts < 1 or max_steps < 1:
-        raise ValueError(f"rollouts and max_steps must be at least 1, got {rollouts} and {max_steps}")
+    if rollouts < 1 or max_plays < 1:
+        raise ValueError(f"rollouts and max_plays must be at least 1, got {rollouts} and {max_plays}")
     unknown = [b for b in baselines if b not in CONTROLLERS]
     if unknown:
         raise ValueError(f"unknown controller(s) {', '.join(unknown)}; choose from {', '.join(CONTROLLERS)}")
@@ -136,8 +136,8 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
         raise InputError(None if isinstance(model, PlateModel) else model,
                          f"has {plate.n_notes} notes but the policy plays {learner.n_notes}")
     env = gymnasium.make("chladni/PlateManipulation-v0", model=plate, start=start.tolist(), target=target.tolist(),
-                         tolerance_mm=tolerance, start_mode="fixed", max_episode_steps=max_steps)
-    policy = evaluate(env, lambda xy: learner.act(xy, explore=False), learner.task, rollouts, max_steps, seed)
+                         tolerance_mm=tolerance, start_mode="fixed", max_episode_steps=max_plays)
+    policy = evaluate(env, lambda xy: learner.act(xy, explore=False), learner.task, rollouts, max_plays, seed)
     summaries: dict[str, EpisodeSummary] = {}
     for k, name in enumerate(baselines):
         if name == "dp" and len(target) != 1:
@@ -148,8 +148,8 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
         sim_seed, ctrl_seed = np.random.SeedSequence([seed, k]).spawn(2)
         simulator = Simulator(plate, seed=np.random.default_rng(sim_seed))
         res = rollout(simulator, controller, np.broadcast_to(start, (rollouts, *start.shape)).copy(), target,
-                      tolerance, max_steps, rng=np.random.default_rng(ctrl_seed), progress=progress)
+                      tolerance, max_plays, rng=np.random.default_rng(ctrl_seed), progress=progress)
         summaries[name] = res.summary()
     return RunEvaluation(algo=doc["algo"], episodes=doc["episodes"], train_seed=doc["seed"], start_mm=start,
-                         target_mm=target, tolerance_mm=tolerance, max_steps=max_steps, seed=seed,
+                         target_mm=target, tolerance_mm=tolerance, max_plays=max_plays, seed=seed,
                          policy=policy.summary(), baselines=summaries)

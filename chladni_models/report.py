@@ -82,7 +82,7 @@ def _q_maps(learner: Any, snapshots: dict[int, Any], note: int, plate_size_mm: t
     return _save(fig, out / "q_maps.png")
 
 
-def _trajectories(learner: Any, snapshots: dict[int, Any], final_state: Any, env: Any, max_steps: int,
+def _trajectories(learner: Any, snapshots: dict[int, Any], final_state: Any, env: Any, max_plays: int,
                   plate_size_mm: tuple[float, float], out: Path, seed: int) -> Path:
     from .learning import run_episode
 
@@ -93,7 +93,7 @@ def _trajectories(learner: Any, snapshots: dict[int, Any], final_state: Any, env
     task = learner.task
     for k, (label, state) in enumerate(states):
         learner.load_state_dict(state)
-        batch, ok = run_episode(env, lambda xy: learner.act(xy, explore=False), task, max_steps, seed=seed + k)
+        batch, ok = run_episode(env, lambda xy: learner.act(xy, explore=False), task, max_plays, seed=seed + k)
         xy = np.concatenate([batch.state_mm, batch.next_state_mm[-1:]])
         for p in range(task.n_particles):
             ax.plot(xy[:, p, 0], xy[:, p, 1], lw=1, label=f"{label}: {len(batch)} plays"
@@ -124,7 +124,7 @@ def _table(evaluation: dict[str, Any]) -> str:
         return f"{100 * v:.0f} %" if pct else f"{v:.1f}"
 
     body = "".join(f"<tr><td>{html.escape(name)}</td><td>{fmt(s['success_rate'], True)}</td>"
-                   f"<td>{fmt(s['median_steps'])}</td><td>{fmt(s['steps_q25'])}-{fmt(s['steps_q75'])}</td>"
+                   f"<td>{fmt(s['median_plays'])}</td><td>{fmt(s['plays_q25'])}-{fmt(s['plays_q75'])}</td>"
                    f"<td>{fmt(s['return_60'])}</td></tr>" for name, s in rows)
     return ("<table><tr><th>controller</th><th>success</th><th>median plays</th><th>quartiles</th>"
             f"<th>return over 60 plays (mm)</th></tr>{body}</table>")
@@ -200,7 +200,7 @@ def write_report(run_dir: str | os.PathLike[str], model_path: str | os.PathLike[
         tmp.write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
     task = learner.task
     title = html.escape(str(run_dir))
-    max_plays = evaluation.get("max_steps", EVAL_MAX_PLAYS)
+    max_plays = evaluation.get("max_plays", EVAL_MAX_PLAYS)
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>chladni report: {title}</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:auto;padding:1em}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px 8px}}</style></head><body>

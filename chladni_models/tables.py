@@ -117,8 +117,8 @@ PLATE_MODEL = TableKind("plate_model", ("note", "frequency_hz", "x_mm", "y_mm", 
 TRAJECTORIES = TableKind("trajectories", ("rollout", "step", "particle", "x_mm", "y_mm", "note", "reward",
                                           "success", "lost"), (), "trajectories table")
 #: The learning log of a training run (``RUN_DIR/learning_log.parquet``): one row per episode.
-LEARNING_LOG = TableKind("learning_log", ("episode", "return_mm", "steps", "success", "n_transitions", "delta_q",
-                                          "epsilon", "eval_success_rate", "eval_return_60", "eval_median_steps"),
+LEARNING_LOG = TableKind("learning_log", ("episode", "return_mm", "plays", "success", "n_transitions", "delta_q",
+                                          "epsilon", "eval_success_rate", "eval_return_60", "eval_median_plays"),
                          (), "learning log")
 
 #: Every kind by name.

@@ -292,11 +292,11 @@ class EpisodeSummary:
         Episodes.
     success_rate, lost_rate, timeout_rate : float
         Fractions of the episodes that arrived, lost a particle off the plate, or reached the play limit.
-    median_steps, steps_q25, steps_q75, mean_steps : float
+    median_plays, plays_q25, plays_q75, mean_plays : float
         Plays to the target of the successful episodes: median, quartiles and mean (NaN when none arrived).
     return_60, return_60_std : float
         Mean and std over episodes of the summed reward of the first 60 plays, mm.
-    max_steps : int
+    max_plays : int
         The play limit of the episodes.
     """
 
@@ -304,13 +304,13 @@ class EpisodeSummary:
     success_rate: float
     lost_rate: float
     timeout_rate: float
-    median_steps: float
-    steps_q25: float
-    steps_q75: float
-    mean_steps: float
+    median_plays: float
+    plays_q25: float
+    plays_q75: float
+    mean_plays: float
     return_60: float
     return_60_std: float
-    max_steps: int
+    max_plays: int
 
     def as_dict(self) -> dict[str, Any]:
         """The summary as a dict (field order)."""
@@ -338,6 +338,6 @@ def summarise(success: Any, lost: Any, plays: Any, return_60_mm: Any, max_plays:
     q25, q50, q75 = (float(v) for v in np.percentile(ok, [25, 50, 75])) if ok.size else (math.nan,) * 3
     return EpisodeSummary(
         rollouts=int(success.size), success_rate=float(success.mean()), lost_rate=float(lost.mean()),
-        timeout_rate=float((~success & ~lost).mean()), median_steps=q50, steps_q25=q25, steps_q75=q75,
-        mean_steps=float(ok.mean()) if ok.size else math.nan, return_60=float(returns.mean()),
-        return_60_std=float(returns.std()), max_steps=int(max_plays))
+        timeout_rate=float((~success & ~lost).mean()), median_plays=q50, plays_q25=q25, plays_q75=q75,
+        mean_plays=float(ok.mean()) if ok.size else math.nan, return_60=float(returns.mean()),
+        return_60_std=float(returns.std()), max_plays=int(max_plays))

@@ -3,7 +3,7 @@
 Rolls the policy in RUN_DIR out --rollouts times from the task's start on a simulation of --model (the
 learner again sees only the environment), and the random, greedy and DP controllers (which know the model) on
 the same task. Prints success rate, plays to target (median and quartiles) and the return over the first 60
-plays; --json prints them as JSON (keys success_rate, median_steps, return_60, ... at the top level for the
+plays; --json prints them as JSON (keys success_rate, median_plays, return_60, ... at the top level for the
 policy, and under "baselines" for the controllers), --out writes that JSON to a file. Same seed, same JSON.
 """
 
@@ -35,15 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from chladni_models.evaluation import evaluate_run
 
     rollouts = default_of(evaluate_run, "rollouts")
-    max_steps = default_of(evaluate_run, "max_steps")
+    max_plays = default_of(evaluate_run, "max_plays")
     baselines = ",".join(default_of(evaluate_run, "baselines"))
     dp_grid = default_of(DPController, "grid")
     parser.add_argument("run_dir", metavar="RUN_DIR", help="output folder of chladni train")
     parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
     parser.add_argument("--rollouts", type=int, default=rollouts,
                         help=f"rollouts per controller (default: {rollouts})")
-    parser.add_argument("--max-steps", type=int, default=max_steps,
-                        help=f"plays per rollout at most (default: {max_steps})")
+    parser.add_argument("--max-plays", type=int, default=max_plays,
+                        help=f"plays per rollout at most (default: {max_plays})")
     parser.add_argument("--baselines", type=_baselines, default=baselines.split(","), metavar="NAMES",
                         help=f"reference controllers, comma-separated, or none (default: {baselines}; "
                              "dp only for one particle)")
@@ -65,9 +65,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.rollouts < 1:
         raise InputError(None, f"--rollouts must be at least 1, got {args.rollouts}")
-    if args.max_steps < 1:
-        raise InputError(None, f"--max-steps must be at least 1, got {args.max_steps}")
-    evaluation = evaluate_run(args.run_dir, args.model, rollouts=args.rollouts, max_steps=args.max_steps,
+    if args.max_plays < 1:
+        raise InputError(None, f"--max-plays must be at least 1, got {args.max_plays}")
+    evaluation = evaluate_run(args.run_dir, args.model, rollouts=args.rollouts, max_plays=args.max_plays,
                               seed=args.seed, baselines=args.baselines, dp_grid=args.dp_grid, progress=True)
     doc = evaluation.as_dict()
     if args.out:
@@ -77,10 +77,10 @@ def run(args: argparse.Namespace) -> int:
         print_json(doc)
         return 0
     rows = [("policy (" + evaluation.algo + ")", evaluation.policy), *evaluation.baselines.items()]
-    print(f"{args.run_dir}: {evaluation.policy.rollouts} rollouts of at most {evaluation.max_steps} plays, start "
+    print(f"{args.run_dir}: {evaluation.policy.rollouts} rollouts of at most {evaluation.max_plays} plays, start "
           f"{doc['start_mm']} -> target {doc['target_mm']} mm, tolerance {evaluation.tolerance_mm} mm")
     for name, s in rows:
-        steps = ("-" if not math.isfinite(s.median_steps)
-                 else f"{s.median_steps:.0f} ({s.steps_q25:.0f}-{s.steps_q75:.0f})")
-        print(f"  {name:<18} success {s.success_rate:6.1%}  plays {steps:<14} return_60 {s.return_60:6.2f} mm")
+        plays = ("-" if not math.isfinite(s.median_plays)
+                 else f"{s.median_plays:.0f} ({s.plays_q25:.0f}-{s.plays_q75:.0f})")
+        print(f"  {name:<18} success {s.success_rate:6.1%}  plays {plays:<14} return_60 {s.return_60:6.2f} mm")
     return 0

@@ -4,7 +4,7 @@ Rolls out N independent episodes of the task "bring the particles from --start t
 --tolerance-mm" on a plate model (mean displacement plus noise per play, see docs/simulator.md), with the
 episode rules of the Gymnasium environment chladni/PlateManipulation-v0. Prints the success rate, the plays
 to target of the successful rollouts (median and quartiles), the share of rollouts that lost a particle
-over an edge, and the return (summed progress reward, mm) over the first 60 steps; --out writes every
+over an edge, and the return (summed progress reward, mm) over the first 60 plays; --out writes every
 trajectory as a Parquet table. The same command with the same --seed gives the same numbers.
 """
 
@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance-mm", type=positive_float, default=TOLERANCE_MM,
                         help=f"arrival radius, mm (default: {TOLERANCE_MM:g})")
     parser.add_argument("--rollouts", type=int, default=100, help="independent episodes (default: 100)")
-    parser.add_argument("--max-steps", type=int, default=EVAL_MAX_PLAYS,
+    parser.add_argument("--max-plays", type=int, default=EVAL_MAX_PLAYS,
                         help=f"plays per episode at most (default: {EVAL_MAX_PLAYS})")
     parser.add_argument("--start-mode", choices=START_MODES, default="fixed",
                         help="fixed: start at --start; box: uniform in the box spanned by start and target; "
@@ -62,8 +62,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.rollouts < 1:
         raise InputError(None, f"--rollouts must be at least 1, got {args.rollouts}")
-    if args.max_steps < 1:
-        raise InputError(None, f"--max-steps must be at least 1, got {args.max_steps}")
+    if args.max_plays < 1:
+        raise InputError(None, f"--max-plays must be at least 1, got {args.max_plays}")
     start = np.asarray(args.start, dtype=float)
     target = np.asarray(args.target, dtype=float)
     if start.shape != target.shape:
@@ -89,17 +89,17 @@ def run(args: argparse.Namespace) -> int:
     starts = draw_starts(np.random.default_rng(start_seed), args.start_mode, start, target, args.tolerance_mm,
                          model.plate_size_mm, n=b)
     t0 = time.perf_counter()
-    result = rollout(simulator, controller, starts, target, args.tolerance_mm, args.max_steps,
+    result = rollout(simulator, controller, starts, target, args.tolerance_mm, args.max_plays,
                      rng=np.random.default_rng(ctrl_seed), progress=True)
     rollout_s = time.perf_counter() - t0
     summary = result.summary().as_dict()
     parameters = {"model": str(args.model), "controller": args.controller, "start_mm": start.tolist(),
                   "target_mm": target.tolist(), "tolerance_mm": args.tolerance_mm, "rollouts": b,
-                  "max_steps": args.max_steps, "start_mode": args.start_mode, "noise": args.noise,
+                  "max_plays": args.max_plays, "start_mode": args.start_mode, "noise": args.noise,
                   "seed": args.seed}
     if args.controller == "dp":
         parameters["dp_grid"] = args.dp_grid
-        summary["dp_expected_steps_at_start"] = float(controller.value_at(start[0]))
+        summary["dp_expected_plays_at_start"] = float(controller.value_at(start[0]))
         summary["dp_iterations"] = int(controller.iterations)
     summary["controller_setup_s"] = round(setup_s, 3)
     summary["rollout_s"] = round(rollout_s, 3)
@@ -119,10 +119,10 @@ def run(args: argparse.Namespace) -> int:
 
         print(f"{args.controller} on {args.model}: {b} rollouts, success {summary['success_rate']:.1%}, "
               f"lost {summary['lost_rate']:.1%}, timed out {summary['timeout_rate']:.1%}")
-        print(f"steps to target: median {fmt(summary['median_steps'])} (quartiles {fmt(summary['steps_q25'])}"
-              f"-{fmt(summary['steps_q75'])}); return over the first 60 steps {summary['return_60']:.2f} mm "
+        print(f"plays to target: median {fmt(summary['median_plays'])} (quartiles {fmt(summary['plays_q25'])}"
+              f"-{fmt(summary['plays_q75'])}); return over the first 60 plays {summary['return_60']:.2f} mm "
               f"(std {summary['return_60_std']:.2f})")
         if args.controller == "dp":
-            print(f"dp: expected plays from the start {summary['dp_expected_steps_at_start']:.1f} "
+            print(f"dp: expected plays from the start {summary['dp_expected_plays_at_start']:.1f} "
                   f"({args.dp_grid}x{args.dp_grid} lattice, solved in {setup_s:.1f} s)")
     return 0

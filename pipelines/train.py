@@ -21,8 +21,8 @@ from ._common import default_of, positions, positive_float
 logger = logging.getLogger(__name__)
 
 #: Columns of RUN_DIR/learning_log.parquet.
-LOG_COLUMNS = ("episode", "return_mm", "steps", "success", "n_transitions", "delta_q", "epsilon",
-               "eval_success_rate", "eval_return_60", "eval_median_steps")
+LOG_COLUMNS = ("episode", "return_mm", "plays", "success", "n_transitions", "delta_q", "epsilon",
+               "eval_success_rate", "eval_return_60", "eval_median_plays")
 #: Episodes after which the weights are kept in q_snapshots.pt (the paper's Fig. 4a and 5).
 SNAPSHOT_EPISODES = (1, 5, 10, 20, 50, 100, 150, 200, 500, 1000, 2000, 5000)
 
@@ -44,8 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     episodes = ", ".join(f"{a.default_episodes} for {a.name}" for a in ALGORITHMS.values())
     algos = "; ".join(f"{a.name}: {a.summary}" for a in ALGORITHMS.values())
-    eval_every, eval_rollouts, eval_max_steps = (default_of(train, k)
-                                                 for k in ("eval_every", "eval_rollouts", "eval_max_steps"))
+    eval_every, eval_rollouts, eval_max_plays = (default_of(train, k)
+                                                 for k in ("eval_every", "eval_rollouts", "eval_max_plays"))
     parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
     parser.add_argument("--start", type=positions, required=True, metavar="X,Y[;X,Y...]",
                         help="start position of each particle, mm")
@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=None, help=f"training episodes (default: {episodes})")
     parser.add_argument("--algo", choices=list(ALGORITHMS), default=DEFAULT_ALGORITHM,
                         help=f"learner (default: {DEFAULT_ALGORITHM}); {algos}")
-    parser.add_argument("--max-steps", type=int, default=TRAIN_MAX_PLAYS,
+    parser.add_argument("--max-plays", type=int, default=TRAIN_MAX_PLAYS,
                         help=f"plays per training episode (default: {TRAIN_MAX_PLAYS})")
     parser.add_argument("--start-mode", choices=START_MODES, default="box",
                         help="training starts (default: box, uniform between start and target)")
@@ -64,8 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"greedy evaluation every N episodes (default: {eval_every})")
     parser.add_argument("--eval-rollouts", type=int, default=eval_rollouts,
                         help=f"rollouts per evaluation (default: {eval_rollouts})")
-    parser.add_argument("--eval-max-steps", type=int, default=eval_max_steps,
-                        help=f"plays per evaluation rollout (default: {eval_max_steps})")
+    parser.add_argument("--eval-max-plays", type=int, default=eval_max_plays,
+                        help=f"plays per evaluation rollout (default: {eval_max_plays})")
     parser.add_argument("--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
                         help="override a field of the algorithm's configuration (repeatable), e.g. --set "
                              "rbf_ridge=0.1")
@@ -90,9 +90,9 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.task import Task
 
     episodes = args.episodes if args.episodes is not None else ALGORITHMS[args.algo].default_episodes
-    for name, value in (("--episodes", episodes), ("--max-steps", args.max_steps),
+    for name, value in (("--episodes", episodes), ("--max-plays", args.max_plays),
                         ("--eval-every", args.eval_every), ("--eval-rollouts", args.eval_rollouts),
-                        ("--eval-max-steps", args.eval_max_steps)):
+                        ("--eval-max-plays", args.eval_max_plays)):
         if value < 1:
             raise InputError(None, f"{name} must be at least 1, got {value}")
     if len(args.start) != len(args.target):
@@ -110,28 +110,28 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)  # tiny networks: threads only add overhead and make timings erratic
     env_kwargs = {"start": [list(p) for p in args.start], "target": [list(p) for p in args.target],
                   "tolerance_mm": args.tolerance_mm}
-    env = gymnasium.make("chladni/PlateManipulation-v0", model=model, max_episode_steps=args.max_steps,
+    env = gymnasium.make("chladni/PlateManipulation-v0", model=model, max_episode_steps=args.max_plays,
                          start_mode=args.start_mode, **env_kwargs)
-    eval_env = gymnasium.make("chladni/PlateManipulation-v0", model=model, max_episode_steps=args.eval_max_steps,
+    eval_env = gymnasium.make("chladni/PlateManipulation-v0", model=model, max_episode_steps=args.eval_max_plays,
                               start_mode="fixed", **env_kwargs)
     task = Task.from_env(env, args.target, args.tolerance_mm, start_mm=args.start)
-    result = train(env, task, config, episodes, args.seed, max_steps=args.max_steps, eval_env=eval_env,
+    result = train(env, task, config, episodes, args.seed, max_plays=args.max_plays, eval_env=eval_env,
                    eval_every=args.eval_every, eval_rollouts=args.eval_rollouts,
-                   eval_max_steps=args.eval_max_steps, snapshot_episodes=SNAPSHOT_EPISODES, progress=True)
+                   eval_max_plays=args.eval_max_plays, snapshot_episodes=SNAPSHOT_EPISODES, progress=True)
 
     rows = []
     for rec in result.log:
         cp = result.checkpoints.get(rec.episode)
-        rows.append({"episode": rec.episode, "return_mm": rec.return_, "steps": rec.steps, "success": rec.success,
+        rows.append({"episode": rec.episode, "return_mm": rec.return_, "plays": rec.plays, "success": rec.success,
                      "n_transitions": rec.n_transitions, "delta_q": rec.delta_q, "epsilon": rec.epsilon,
                      "eval_success_rate": np.nan if cp is None else cp.success_rate,
                      "eval_return_60": np.nan if cp is None else cp.return_60,
-                     "eval_median_steps": np.nan if cp is None else cp.median_steps})
+                     "eval_median_plays": np.nan if cp is None else cp.median_plays})
     frame = pd.DataFrame(rows, columns=list(LOG_COLUMNS))
     parameters = {"model": str(args.model), "algo": args.algo, "config": config_to_dict(config),
-                  "episodes": episodes, "max_steps": args.max_steps, "start_mode": args.start_mode,
+                  "episodes": episodes, "max_plays": args.max_plays, "start_mode": args.start_mode,
                   "eval_every": args.eval_every, "eval_rollouts": args.eval_rollouts,
-                  "eval_max_steps": args.eval_max_steps, "seed": args.seed, **env_kwargs}
+                  "eval_max_plays": args.eval_max_plays, "seed": args.seed, **env_kwargs}
     prov = provenance("chladni train", parameters, [args.model], [model.provenance])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -139,12 +139,12 @@ def run(args: argparse.Namespace) -> int:
                         {"table": "learning_log", "columns": list(LOG_COLUMNS), "provenance": prov})
     with atomic_path(out / "q_snapshots.pt") as tmp:
         torch.save(result.q_snapshots, tmp)
-    env_doc = {**env_kwargs, "model": str(args.model), "max_episode_steps": args.max_steps,
+    env_doc = {**env_kwargs, "model": str(args.model), "max_episode_steps": args.max_plays,
                "start_mode": args.start_mode}
     save_policy(out, result.learner, seed=args.seed, episodes=episodes, env=env_doc, provenance=prov,
                 extra={"checkpoints": {str(k): v.as_dict() for k, v in result.checkpoints.items()}})
     last = result.checkpoints[max(result.checkpoints)]
     print(f"{out}: {args.algo}, {episodes} episodes, {len(result.learner.data)} transitions; greedy evaluation "
-          f"({args.eval_rollouts} rollouts): success {last.success_rate:.0%}, median steps "
-          f"{last.median_steps:.0f}, return over 60 steps {last.return_60:.1f} mm")
+          f"({args.eval_rollouts} rollouts): success {last.success_rate:.0%}, median plays "
+          f"{last.median_plays:.0f}, return over 60 plays {last.return_60:.1f} mm")
     return 0

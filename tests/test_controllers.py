@@ -66,7 +66,7 @@ def test_dp_value_decreases_along_its_own_policy(dp0, plates):
     v = np.array([np.nanmean(dp0.value_at(result.positions_mm[t, :, 0])) for t in (0, 10, 20, 30)])
     assert np.all(np.diff(v) < -5)
     assert v[0] - v[3] == pytest.approx(30, rel=0.25)
-    ok = result.steps[result.success]
+    ok = result.plays[result.success]
     assert result.success.mean() >= 0.95
     assert np.mean(ok) == pytest.approx(v[0], rel=0.2)
 
@@ -80,10 +80,10 @@ def test_greedy_and_dp_reach_the_target_on_reference_plates(plates, dp0, seed):
     greedy = rollout(sim, GreedyController(model, [TARGET]), start, [TARGET], TOL, 300)
     best = rollout(sim, dp, start, [TARGET], TOL, 300)
     assert greedy.success.mean() >= 0.9 and best.success.mean() >= 0.9
-    final = best.positions_mm[best.steps[0], 0, 0]
+    final = best.positions_mm[best.plays[0], 0, 0]
     assert np.hypot(*(final - TARGET)) <= TOL
     # The optimum for the model is not beaten by the one-step greedy rule.
-    assert best.steps[best.success].mean() <= greedy.steps[greedy.success].mean()
+    assert best.plays[best.success].mean() <= greedy.plays[greedy.success].mean()
 
 
 def test_greedy_moves_several_particles_towards_their_targets(plates):
@@ -117,12 +117,12 @@ def test_rollout_keeps_a_particle_lost_in_a_cell_without_data_where_it_was():
     model = line_model()
     model.fields["dx_mm"][0, 5, 7] = np.nan                     # node (35, 25) mm has no data for note 0
     start = np.array([[[25.5, 25.0]], [[10.0, 10.0]]])
-    res = rollout(Simulator(model, seed=0), ConstantController(0), start, [(45.0, 25.0)], 1.5, max_steps=40)
+    res = rollout(Simulator(model, seed=0), ConstantController(0), start, [(45.0, 25.0)], 1.5, max_plays=40)
     assert res.lost[0] and not res.success[0]
     assert np.all(np.isfinite(res.rewards)) and np.all(np.isfinite(res.positions_mm))
-    last = res.positions_mm[res.steps[0], 0, 0]
-    assert last[0] < 35.0 and res.rewards[res.steps[0] - 1, 0] == 0.0    # last known position, no progress
-    assert res.steps[1] == 40 and not res.lost[1]              # the other plate, far from the hole, runs on
+    last = res.positions_mm[res.plays[0], 0, 0]
+    assert last[0] < 35.0 and res.rewards[res.plays[0] - 1, 0] == 0.0    # last known position, no progress
+    assert res.plays[1] == 40 and not res.lost[1]              # the other plate, far from the hole, runs on
 
 
 def test_make_controller_by_name(plates):
@@ -138,7 +138,7 @@ def test_real_plate_greedy_reaches_the_lab_target(real_model):
     result = rollout(Simulator(real_model, seed=0), GreedyController(real_model, [TARGET]),
                      np.tile(START, (50, 1, 1)), [TARGET], TOL, 300)
     assert result.success.mean() >= 0.9
-    assert 30 <= np.median(result.steps[result.success]) <= 200
+    assert 30 <= np.median(result.plays[result.success]) <= 200
 
 
 def test_simulate_cli_end_to_end(tmp_path, capsys, plates):
@@ -149,7 +149,7 @@ def test_simulate_cli_end_to_end(tmp_path, capsys, plates):
             "--rollouts", "8", "--seed", "3", "--json", "--out", str(out)]
     assert main(args) == 0
     first = json.loads(capsys.readouterr().out)
-    for key in ("success_rate", "median_steps", "return_60", "steps_q25", "steps_q75", "lost_rate"):
+    for key in ("success_rate", "median_plays", "return_60", "plays_q25", "plays_q75", "lost_rate"):
         assert key in first
     assert first["success_rate"] >= 0.75 and first["return_60"] > 10
     frame = pd.read_parquet(out)
@@ -166,7 +166,7 @@ def test_simulate_cli_end_to_end(tmp_path, capsys, plates):
     assert main([*args[:-5], "--seed", "4", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["return_60"] != first["return_60"]
     assert main(["simulate", "--model", str(plate), "--controller", "random", "--start", "10,10;20,20",
-                 "--target", "40,10;30,30", "--rollouts", "4", "--max-steps", "20", "--start-mode", "box"]) == 0
+                 "--target", "40,10;30,30", "--rollouts", "4", "--max-plays", "20", "--start-mode", "box"]) == 0
     assert "rollouts" in capsys.readouterr().out
 
 
@@ -191,8 +191,8 @@ def test_real_plate_dp_on_the_full_lattice(real_model):
     greedy = rollout(Simulator(real_model, seed=1), GreedyController(real_model, [TARGET]), start, [TARGET],
                      TOL, 300)
     assert best.success.mean() >= 0.95
-    assert best.steps[best.success].mean() <= greedy.steps[greedy.success].mean()
-    assert best.steps[best.success].mean() == pytest.approx(float(dp.value_at(np.array(START))), rel=0.1)
+    assert best.plays[best.success].mean() <= greedy.plays[greedy.success].mean()
+    assert best.plays[best.success].mean() == pytest.approx(float(dp.value_at(np.array(START))), rel=0.1)
 
 
 def test_dp_stencil_is_the_expected_hat_weight_of_the_noisy_successor():

@@ -107,7 +107,7 @@ def test_success_terminates():
         assert reward == pytest.approx(1.0, abs=1e-3)
         if term:
             break
-    assert info["steps"] == 5 and info["success"] and not info["failure"] and not trunc
+    assert info["plays"] == 5 and info["success"] and not info["failure"] and not trunc
 
 
 def test_leaving_the_plate_terminates_as_failure():
@@ -117,7 +117,7 @@ def test_leaving_the_plate_terminates_as_failure():
         obs, _, term, trunc, info = env.step(0)
         if term:
             break
-    assert info["steps"] == 3 and info["failure"] and not info["success"] and not trunc
+    assert info["plays"] == 3 and info["failure"] and not info["success"] and not trunc
     np.testing.assert_array_equal(info["off_plate"], [True, False])
     assert info["positions_mm"][0, 0] > 50 and env.observation_space.contains(obs)
 
@@ -147,7 +147,7 @@ def test_the_play_limit_belongs_to_the_registration(tmp_path):
         _, _, term, trunc, info = env.step(2)  # note 2 does not move anything
         if term or trunc:
             break
-    assert trunc and not term and info["steps"] == 7
+    assert trunc and not term and info["plays"] == 7
     # The registered default is the paper's 110 plays; a PlateEnv built directly has no limit of its own.
     assert gymnasium.spec(ENV_ID).max_episode_steps == TRAIN_MAX_PLAYS == 110
     direct = PlateEnv(model=drift_model(1.0), start=[(10, 25)], target=[(40, 25)])

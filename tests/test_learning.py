@@ -29,9 +29,9 @@ class DriftEnv(gymnasium.Env):
 
     MOVES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [0, 0], [0, 0], [0, 0], [0, 0]], float)
 
-    def __init__(self, start=(10.0, 25.0), target=(30.0, 25.0), tolerance_mm=1.5, max_steps=60, box=True):
+    def __init__(self, start=(10.0, 25.0), target=(30.0, 25.0), tolerance_mm=1.5, max_plays=60, box=True):
         self.start, self.target = np.array([start], float), np.array([target], float)
-        self.tolerance_mm, self.max_steps, self.box = tolerance_mm, max_steps, box
+        self.tolerance_mm, self.max_plays, self.box = tolerance_mm, max_plays, box
         self.observation_space = gymnasium.spaces.Box(0.0, 50.0, shape=(1, 2), dtype=np.float32)
         self.action_space = gymnasium.spaces.Discrete(len(self.MOVES))
 
@@ -51,7 +51,7 @@ class DriftEnv(gymnasium.Env):
         success = bool(np.linalg.norm(new - self.target) <= self.tolerance_mm) and not off
         terminated = success or off
         return (np.clip(new, 0, 50).astype(np.float32), reward, terminated,
-                not terminated and self.t >= self.max_steps, {"success": success, "failure": off})
+                not terminated and self.t >= self.max_plays, {"success": success, "failure": off})
 
 
 class OnlyGymAPI:
@@ -80,7 +80,7 @@ FAST = {"nfq": {"epsilon_decay_episodes": 3},
 def _train_toy(config, episodes=6, seed=0, env=None):
     env = env if env is not None else DriftEnv()
     task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
-    return learning.train(env, task, config, episodes, seed, max_steps=60), task
+    return learning.train(env, task, config, episodes, seed, max_plays=60), task
 
 
 def _random_return_60(env, task, rollouts, seed):
@@ -216,11 +216,11 @@ def test_training_goes_through_the_environment_api_only(algo, reference0):
     env = OnlyGymAPI(inner)
     task = Task.from_env(env, [(20, 10)], 1.5, start_mm=[(10, 10)])
     cfg = learning.config_from_dict(algo, FAST[algo])
-    result = learning.train(env, task, cfg, 2, seed=0, max_steps=30, eval_env=OnlyGymAPI(inner), eval_every=2,
-                            eval_rollouts=2, eval_max_steps=30)
+    result = learning.train(env, task, cfg, 2, seed=0, max_plays=30, eval_env=OnlyGymAPI(inner), eval_every=2,
+                            eval_rollouts=2, eval_max_plays=30)
     assert set(env.accessed) >= {"reset", "step"}
     assert len(result.learner.data) > 0 and 2 in result.checkpoints
-    assert isinstance(result.checkpoints[2], EpisodeSummary) and result.checkpoints[2].max_steps == 30
+    assert isinstance(result.checkpoints[2], EpisodeSummary) and result.checkpoints[2].max_plays == 30
 
 
 # ---------------------------------------------------------------- the interaction loop
@@ -245,21 +245,21 @@ class LineEnv(gymnasium.Env):
 def test_rollout_marks_a_last_play_that_also_arrived_terminal_not_truncated(limit, arrived):
     env = gymnasium.wrappers.TimeLimit(LineEnv(), max_episode_steps=limit)   # truncated with terminated at 3
     task = Task(np.array([[13.0, 25.0]]), 0.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
-    batch, success = learning.run_episode(env, lambda xy: 0, task, max_steps=50, seed=0)
+    batch, success = learning.run_episode(env, lambda xy: 0, task, max_plays=50, seed=0)
     assert len(batch) == limit and success == arrived
     assert batch.terminal.tolist() == [False] * (limit - 1) + [arrived]
     assert batch.truncated.tolist() == [False] * (limit - 1) + [not arrived]
     # Our own limit ends the episode the same way.
-    batch, success = learning.run_episode(LineEnv(), lambda xy: 0, task, max_steps=2, seed=0)
+    batch, success = learning.run_episode(LineEnv(), lambda xy: 0, task, max_plays=2, seed=0)
     assert not success and batch.truncated.tolist() == [False, True]
 
 
 def test_evaluate_summarises_with_the_task_rules():
     task = Task(np.array([[13.0, 25.0]]), 0.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
-    result = learning.evaluate(LineEnv(), lambda xy: 1, task, rollouts=3, max_steps=5, seed=0)
+    result = learning.evaluate(LineEnv(), lambda xy: 1, task, rollouts=3, max_plays=5, seed=0)
     summary = result.summary()
-    assert isinstance(summary, EpisodeSummary) and summary.max_steps == 5 and summary.rollouts == 3
-    assert summary.success_rate == 1.0 and summary.median_steps == 3 and summary.return_60 == 3.0
+    assert isinstance(summary, EpisodeSummary) and summary.max_plays == 5 and summary.rollouts == 3
+    assert summary.success_rate == 1.0 and summary.median_plays == 3 and summary.return_60 == 3.0
 
 
 # ---------------------------------------------------------------- learning
@@ -282,7 +282,7 @@ def test_nfq_beats_random_controller_on_a_reference_plate(reference0):
     kw = {"model": reference0, "start": [(10, 10)], "target": [(25, 10)], "tolerance_mm": 1.5}
     env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=60, start_mode="box", **kw)
     task = Task.from_env(env, [(25, 10)], 1.5, start_mm=[(10, 10)])
-    result = learning.train(env, task, RBFConfig(), 8, seed=0, max_steps=60)
+    result = learning.train(env, task, RBFConfig(), 8, seed=0, max_plays=60)
     ev_env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=60, start_mode="fixed", **kw)
     learnt = learning.evaluate(ev_env, lambda xy: result.learner.act(xy, explore=False), task, 8, 60, seed=5)
     rand = _random_return_60(ev_env, task, 8, seed=5)

@@ -59,9 +59,9 @@ def _write_v1(run_dir, algo: str, config: dict, learner: learning.Learner) -> No
     doc = {"format": "chladni-nfq-policy", "version": 1, "algo": algo, "config": config, "task": TASK.to_dict(),
            "n_notes": N_NOTES, "seed": 0, "episodes": 1,
            "env": {"start": [[10.0, 25.0]], "target": [[30.0, 25.0]], "tolerance_mm": 1.5, "model": "plate.parquet",
-                   "max_steps": 110, "start_mode": "box"},
+                   "max_plays": 110, "start_mode": "box"},
            "weights": {"file": WEIGHTS_FILE, "sha256": sha256_file(run_dir / WEIGHTS_FILE)},
-           "checkpoints": {"1": {"rollouts": 2, "success_rate": 0.0, "median_steps": float("nan")}},
+           "checkpoints": {"1": {"rollouts": 2, "success_rate": 0.0, "median_plays": float("nan")}},
            "provenance": {"producer": "chladni train"}}
     (run_dir / POLICY_FILE).write_text(json.dumps(doc, indent=2) + "\n")
 

@@ -26,7 +26,7 @@ def plate(tmp_path_factory, reference0):
 
 def _train(plate, out, algo="nfq", seed=0, extra=()):
     return main(["train", "--model", str(plate), "--start", "10,10", "--target", "20,10", "--episodes", "2",
-                 "--max-steps", "20", "--eval-every", "1", "--eval-rollouts", "2", "--eval-max-steps", "20",
+                 "--max-plays", "20", "--eval-every", "1", "--eval-rollouts", "2", "--eval-max-plays", "20",
                  "--algo", algo, "--seed", str(seed), "--out", str(out), *extra])
 
 
@@ -37,21 +37,21 @@ def test_train_writes_policy_and_learning_log(plate, tmp_path, capsys, algo):
     doc = json.loads((tmp_path / "run" / "policy.json").read_text())
     assert doc["algo"] == algo and doc["episodes"] == 2 and doc["n_notes"] == 52 and doc["version"] == 2
     assert doc["env"]["max_episode_steps"] == 20 and set(doc["checkpoints"]) == {"1", "2"}
-    assert doc["checkpoints"]["2"]["max_steps"] == 20
+    assert doc["checkpoints"]["2"]["max_plays"] == 20
     assert doc["task"]["target_mm"] == [[20.0, 10.0]]
     assert (tmp_path / "run" / "policy.pt").exists() and (tmp_path / "run" / "q_snapshots.pt").exists()
     log = pd.read_parquet(tmp_path / "run" / "learning_log.parquet")
     assert list(log["episode"]) == [1, 2]
-    for col in ("return_mm", "steps", "n_transitions", "delta_q", "eval_success_rate", "eval_return_60"):
+    for col in ("return_mm", "plays", "n_transitions", "delta_q", "eval_success_rate", "eval_return_60"):
         assert col in log.columns
-    assert log["n_transitions"].is_monotonic_increasing and (log["steps"] <= 20).all()
+    assert log["n_transitions"].is_monotonic_increasing and (log["plays"] <= 20).all()
     assert log["delta_q"].notna().all() and log["eval_return_60"].notna().all()
 
 
 def test_evaluate_json_is_deterministic_and_has_the_keys(plate, tmp_path, capsys):
     assert _train(plate, tmp_path / "run") == 0
     capsys.readouterr()
-    args = ["evaluate", str(tmp_path / "run"), "--model", str(plate), "--rollouts", "3", "--max-steps", "40",
+    args = ["evaluate", str(tmp_path / "run"), "--model", str(plate), "--rollouts", "3", "--max-plays", "40",
             "--baselines", "random,greedy", "--seed", "3", "--json"]
     assert main(args) == 0
     first = capsys.readouterr().out
@@ -59,7 +59,7 @@ def test_evaluate_json_is_deterministic_and_has_the_keys(plate, tmp_path, capsys
     second = capsys.readouterr().out
     assert first == second
     doc = json.loads(first)
-    for key in ("success_rate", "median_steps", "return_60"):
+    for key in ("success_rate", "median_plays", "return_60"):
         assert key in doc and key in doc["baselines"]["greedy"]
     assert set(doc["baselines"]) == {"random", "greedy"}
     keys = set()
@@ -121,17 +121,17 @@ def test_train_options_take_their_defaults_from_where_they_are_defined(plate, tm
 
     required = ["train", "--model", "m", "--start", "1,1", "--target", "2,2", "--out", "o"]
     args = build_parser("train").parse_args(required)
-    assert args.tolerance_mm == TOLERANCE_MM and args.max_steps == TRAIN_MAX_PLAYS
+    assert args.tolerance_mm == TOLERANCE_MM and args.max_plays == TRAIN_MAX_PLAYS
     assert args.algo == DEFAULT_ALGORITHM and args.episodes is None
-    for option in ("eval_every", "eval_rollouts", "eval_max_steps"):
+    for option in ("eval_every", "eval_rollouts", "eval_max_plays"):
         assert getattr(args, option) == default_of(train, option)
     for name in ALGORITHMS:                                   # the choices are the registry's names
         assert build_parser("train").parse_args([*required, "--algo", name]).algo == name
     with pytest.raises(SystemExit):
         build_parser("train").parse_args([*required, "--algo", "nfq-rbf"])
     # Without --episodes the algorithm's default number of episodes is trained.
-    assert main(["train", "--model", str(plate), "--start", "10,10", "--target", "20,10", "--max-steps", "5",
-                 "--eval-every", "20", "--eval-rollouts", "1", "--eval-max-steps", "5",
+    assert main(["train", "--model", str(plate), "--start", "10,10", "--target", "20,10", "--max-plays", "5",
+                 "--eval-every", "20", "--eval-rollouts", "1", "--eval-max-plays", "5",
                  "--out", str(tmp_path / "run")]) == 0
     capsys.readouterr()
     doc = json.loads((tmp_path / "run" / "policy.json").read_text())

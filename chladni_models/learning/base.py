@@ -79,7 +79,7 @@ class EpisodeRecord(NamedTuple):
         1-based episode number.
     return_ : float
         Summed reward of the episode, mm.
-    steps : int
+    plays : int
         Plays in the episode.
     success : bool
         Whether every particle arrived.
@@ -93,7 +93,7 @@ class EpisodeRecord(NamedTuple):
 
     episode: int
     return_: float
-    steps: int
+    plays: int
     success: bool
     n_transitions: int
     delta_q: float

@@ -33,11 +33,11 @@ __all__ = ["EvaluationResult", "TrainingResult", "evaluate", "run_episode", "tra
 logger = logging.getLogger(__name__)
 
 
-def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_steps: int,
+def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_plays: int,
             seed: int | None = None) -> tuple[Transitions, bool]:
-    """Play one episode of at most ``max_steps`` notes chosen by ``policy(xy_mm)`` (positions (P, 2) mm).
+    """Play one episode of at most ``max_plays`` notes chosen by ``policy(xy_mm)`` (positions (P, 2) mm).
 
-    The environment's own play limit (Gymnasium's ``TimeLimit``) is respected; ``max_steps`` adds one of ours.
+    The environment's own play limit (Gymnasium's ``TimeLimit``) is respected; ``max_plays`` adds one of ours.
     A particle the environment reports no position for keeps its last known one.
 
     Parameters
@@ -46,7 +46,7 @@ def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_s
     policy : callable
         Positions (P, 2) mm -> note index.
     task : Task
-    max_steps : int
+    max_plays : int
         Plays at most.
     seed : int, optional
         Seed of ``env.reset``.
@@ -65,13 +65,13 @@ def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_s
     xy = np.asarray(obs, dtype=float).reshape(p, 2)
     rows: list[tuple] = []
     success = False
-    for t in range(max_steps):
+    for t in range(max_plays):
         action = int(policy(xy))
         obs, reward, terminated, truncated, _info = env.step(action)
         nxt = keep_last_known(xy, np.asarray(obs, dtype=float).reshape(p, 2))
         terminated = bool(terminated)
         success = terminated and bool(reached(nxt, goal, task.tolerance_mm))
-        ended_by_limit = (bool(truncated) or t + 1 == max_steps) and not terminated
+        ended_by_limit = (bool(truncated) or t + 1 == max_plays) and not terminated
         rows.append((xy, action, float(reward), nxt, terminated, ended_by_limit))
         xy = nxt
         if terminated or truncated:
@@ -91,41 +91,41 @@ class EvaluationResult(NamedTuple):
     ----------
     success : bool array
         Whether the rollout arrived.
-    steps : int array
+    plays : int array
         Plays until the end of the rollout.
     return_60 : array
         Summed reward of the first 60 plays (:data:`~chladni_models.task.RETURN_PLAYS`), mm.
     off_plate : bool array
         Whether the rollout ended with a particle lost.
-    max_steps : int
+    max_plays : int
         The play limit of the rollouts.
     """
 
     success: np.ndarray
-    steps: np.ndarray
+    plays: np.ndarray
     return_60: np.ndarray
     off_plate: np.ndarray
-    max_steps: int
+    max_plays: int
 
     def summary(self) -> EpisodeSummary:
         """The summary of the rollouts (:func:`chladni_models.task.summarise`)."""
-        return summarise(self.success, self.off_plate, self.steps, self.return_60, self.max_steps)
+        return summarise(self.success, self.off_plate, self.plays, self.return_60, self.max_plays)
 
 
-def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_steps: int,
+def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_plays: int,
              seed: int) -> EvaluationResult:
-    """``rollouts`` episodes of ``policy`` from reset seeds ``seed, seed + 1, ...``, at most ``max_steps`` plays
+    """``rollouts`` episodes of ``policy`` from reset seeds ``seed, seed + 1, ...``, at most ``max_plays`` plays
     each: the per-rollout results."""
     success = np.zeros(rollouts, bool)
-    steps = np.zeros(rollouts, np.int64)
+    plays = np.zeros(rollouts, np.int64)
     ret60 = np.zeros(rollouts)
     off = np.zeros(rollouts, bool)
     for i in range(rollouts):
-        batch, ok = run_episode(env, policy, task, max_steps, seed=seed + i)
-        success[i], steps[i] = ok, len(batch)
+        batch, ok = run_episode(env, policy, task, max_plays, seed=seed + i)
+        success[i], plays[i] = ok, len(batch)
         ret60[i] = batch.reward[:RETURN_PLAYS].sum()
         off[i] = bool(batch.terminal[-1]) and not ok if len(batch) else False
-    return EvaluationResult(success, steps, ret60, off, int(max_steps))
+    return EvaluationResult(success, plays, ret60, off, int(max_plays))
 
 
 @dataclass
@@ -150,8 +150,8 @@ class TrainingResult:
     q_snapshots: dict[int, dict[str, torch.Tensor]] = field(default_factory=dict)
 
 
-def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_steps: int = TRAIN_MAX_PLAYS,
-          eval_env: Any = None, eval_every: int = 5, eval_rollouts: int = 10, eval_max_steps: int = EVAL_MAX_PLAYS,
+def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays: int = TRAIN_MAX_PLAYS,
+          eval_env: Any = None, eval_every: int = 5, eval_rollouts: int = 10, eval_max_plays: int = EVAL_MAX_PLAYS,
           snapshot_episodes: tuple[int, ...] = (), progress: bool = False) -> TrainingResult:
     """Learn a policy from ``episodes`` episodes of interaction with ``env``.
 
@@ -167,13 +167,13 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_steps
     episodes : int
     seed : int
         Seeds the learner and the environment (first ``reset``).
-    max_steps : int
+    max_plays : int
         Plays per training episode at most (the environment's own limit applies too).
     eval_env : gymnasium.Env, optional
         Environment of the greedy-evaluation rollouts (e.g. the fixed start); none when omitted.
-    eval_every, eval_rollouts, eval_max_steps : int
+    eval_every, eval_rollouts, eval_max_plays : int
         Evaluate the greedy policy every ``eval_every`` episodes (and after the last one), ``eval_rollouts``
-        rollouts of at most ``eval_max_steps`` plays.
+        rollouts of at most ``eval_max_plays`` plays.
     snapshot_episodes : tuple of int
         Episodes after which a copy of the weights is kept (for the report's Q maps).
     progress : bool
@@ -193,7 +193,7 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_steps
                unit="episode")
     for episode in bar:
         eps = learner.exploration()
-        batch, success = run_episode(env, lambda xy: learner.act(xy, explore=True), task, max_steps,
+        batch, success = run_episode(env, lambda xy: learner.act(xy, explore=True), task, max_plays,
                                  seed=env_seed if episode == 1 else None)
         learner.add_episode(batch)
         q_after = learner.q_values(probes)
@@ -205,7 +205,7 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_steps
             result.q_snapshots[episode] = learner.state_dict()
         if eval_env is not None and (episode % eval_every == 0 or episode == episodes):
             ev = evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, eval_rollouts,
-                          eval_max_steps, seed=seed * 1000 + 7)
+                          eval_max_plays, seed=seed * 1000 + 7)
             result.checkpoints[episode] = ev.summary()
             bar.set_postfix(success=f"{result.checkpoints[episode].success_rate:.2f}")
             logger.debug("episode %d: greedy success %.2f", episode, result.checkpoints[episode].success_rate)
