@@ -8,12 +8,13 @@ exactly their union); the modules' docstrings say what each stage does.
 # (the grouping by stage is the point of this module, so imports are not sorted alphabetically)
 
 
-# --- Errors, file IO and provenance, table contracts, notes
+# --- Errors, file IO and provenance, worker pools, table contracts, notes
 from .errors import InputError
 from .fileio import (
-    METADATA_KEY, atomic_path, json_safe, provenance, read_parquet_table, sha256_file, source_record,
-    write_parquet_table,
+    METADATA_KEY, atomic_folder, atomic_path, check_output_file, check_output_folder, json_safe, provenance,
+    read_parquet_table, sha256_file, source_record, write_parquet_table,
 )
+from .workers import process_pool
 from .tables import (
     KINDS, LEARNING_LOG, NOTES, PLATE_FIELDS, PLATE_MODEL, PLAYS, SAMPLES, TRACKS, TRAJECTORIES, TRAJECTORY_COLUMNS,
     TRUTH_TRACKS, TableKind, normalise_notes, notes_records, read_table, table_metadata,
@@ -75,7 +76,7 @@ from .learning import (
     RBFNetwork, TrainingResult, Transitions, algorithm_of, config_from_dict, config_to_dict, evaluate,
     levenberg_marquardt, make_learner, probe_states, q_targets_paper, run_episode, scale_inputs, train,
 )
-from .policy import POLICY_VERSION, POLICY_FILE, WEIGHTS_FILE, load_policy, save_policy
+from .policy import POLICY_FILE, POLICY_VERSION, WEIGHTS_FILE, load_policy, save_policy
 from .evaluation import BASELINES, RunEvaluation, evaluate_run
 from .report import write_report
 
@@ -168,7 +169,10 @@ __all__ = [
     "algorithm_of",
     "as_note_indices",
     "as_positions",
+    "atomic_folder",
     "atomic_path",
+    "check_output_file",
+    "check_output_folder",
     "chromatic_notes",
     "compare_models",
     "config_from_dict",
@@ -212,6 +216,7 @@ __all__ = [
     "plot_fields",
     "pool_samples",
     "probe_states",
+    "process_pool",
     "progress_reward",
     "provenance",
     "px_to_mm",

@@ -7,6 +7,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -21,7 +22,10 @@ from .errors import InputError
 
 __all__ = [
     "METADATA_KEY",
+    "atomic_folder",
     "atomic_path",
+    "check_output_file",
+    "check_output_folder",
     "json_safe",
     "provenance",
     "read_parquet_table",
@@ -34,11 +38,71 @@ __all__ = [
 METADATA_KEY = b"chladni_models"
 
 
+def _reason(exc: OSError) -> str:
+    """The OS's words for a failed write, in one line (``No space left on device``)."""
+    return " ".join(str(exc.strerror or exc).split())
+
+
+def _check_parent(path: Path) -> None:
+    """The folder ``path`` will be written in exists (or can be made) and is writable; raises InputError."""
+    parent = path.parent if str(path.parent) else Path(".")
+    ancestor = parent
+    while not ancestor.exists():
+        if ancestor.parent == ancestor:
+            break
+        ancestor = ancestor.parent
+    if ancestor.exists() and not ancestor.is_dir():
+        raise InputError(path, f"cannot write here: {ancestor} is a file, not a folder")
+    if ancestor.exists() and not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(path, f"cannot write here: folder {ancestor} is not writable")
+
+
+def check_output_file(path: str | os.PathLike[str]) -> Path:
+    """Check, before any work starts, that a file output can be written at ``path``; returns it as a Path.
+
+    Raises
+    ------
+    InputError
+        ``path`` is a folder, its parent is a file, or its folder is not writable.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(path, "is a folder; give a file name for this output")
+    _check_parent(path)
+    return path
+
+
+def check_output_folder(path: str | os.PathLike[str], *, force: bool = False) -> Path:
+    """Check, before any work starts, that a folder output can be built at ``path``; returns it as a Path.
+
+    Parameters
+    ----------
+    path : path-like
+        The output folder.
+    force : bool
+        Whether an existing folder may be replaced (only after the new one is complete: :func:`atomic_folder`).
+
+    Raises
+    ------
+    InputError
+        ``path`` is a file, exists without ``force``, or its parent is not a writable folder.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(path, "is a file; give a folder for this output")
+    if path.exists() and not force:
+        raise InputError(path, "exists; use --force to replace it (it is replaced only once the new one is complete)")
+    _check_parent(path)
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` and rename it into place only on success.
 
-    Nothing is left behind when the body raises: a half-written output never replaces a good one.
+    Nothing is left behind when the body raises: a half-written output never replaces a good one. An OS error
+    while writing (a full disk, a read-only folder, ``path`` a folder) becomes an :class:`InputError` naming
+    ``path``.
 
     Parameters
     ----------
@@ -47,22 +111,67 @@ def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iter
     suffix : str, optional
         Suffix of the temporary file (some writers pick the format from it); default: that of ``path``.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=(path.suffix if suffix is None else suffix) + ".tmp",
-                               dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    # mkstemp creates the file private (0600); give the output the permissions a plain open() would.
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp_path, 0o666 & ~umask)
+    path = check_output_file(path)
+    tmp_path: Path | None = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.",
+                                   suffix=(path.suffix if suffix is None else suffix) + ".tmp", dir=path.parent)
+        os.close(fd)
+        tmp_path = Path(tmp)
+        # mkstemp creates the file private (0600); give the output the permissions a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_path, 0o666 & ~umask)
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as exc:
+        raise InputError(path, f"cannot write ({_reason(exc)})") from None
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
+        if tmp_path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                tmp_path.unlink()
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | os.PathLike[str], *, force: bool = False) -> Iterator[Path]:
+    """Yield a temporary folder beside ``path``; swap it in for ``path`` only when the body completes.
+
+    A failure or an interrupt removes the temporary folder and leaves an existing ``path`` as it was, byte for
+    byte; with ``force`` an existing ``path`` is replaced only after the new folder is complete (moved aside,
+    the new one renamed into place, the old one deleted). OS errors become an :class:`InputError` naming
+    ``path``.
+
+    Raises
+    ------
+    InputError
+        See :func:`check_output_folder`, and any OS error while building or swapping.
+    """
+    path = check_output_folder(path, force=force)
+    tmp: Path | None = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)
+        yield tmp
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.replace(path, old / path.name)
+            try:
+                os.replace(tmp, path)
+            except OSError:
+                os.replace(old / path.name, path)
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(path, f"cannot write ({_reason(exc)})") from None
+    finally:
+        if tmp is not None and tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def json_safe(data: Any) -> Any:

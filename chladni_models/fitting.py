@@ -26,7 +26,6 @@ import numbers
 import os
 import sys
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -38,6 +37,7 @@ from .loess import AUTO_SPANS, ROBUST_CUTOFF, FitSettings, NoteFit, engine_versi
 from .notes import DEFAULT_N_NOTES, chromatic_notes
 from .plate_model import PlateModel
 from .tables import PLATE_FIELDS, SAMPLES, normalise_notes
+from .workers import process_pool
 
 __all__ = [
     "AUTO_SPANS",
@@ -432,11 +432,11 @@ class PlateFitter:
                 # fork is fast; spawn is safe when torch (whose threads do not survive a fork) is loaded.
                 methods = multiprocessing.get_all_start_methods()
                 use_fork = "fork" in methods and "torch" not in sys.modules
-                ctx = multiprocessing.get_context("fork" if use_fork else "spawn")
+                method = "fork" if use_fork else "spawn"
                 # Largest notes first so the workers finish together.
                 ordered = sorted(jobs, key=lambda job: -len(job.xy))
-                with ProcessPoolExecutor(max_workers=min(self.jobs, len(jobs)), mp_context=ctx) as pool:
-                    for k, res in pool.map(_fit_note_job, ordered, chunksize=1):
+                with process_pool(min(self.jobs, len(jobs)), method) as pool:
+                    for k, res in pool.imap(_fit_note_job, ordered, chunksize=1):
                         results[k] = res
                         bar.update()
         finally:

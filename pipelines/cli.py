@@ -14,8 +14,10 @@ exits with code 2; an interrupt exits with code 130.
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import logging
+import signal
 import sys
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -55,15 +57,39 @@ COMMANDS: tuple[Command, ...] = (
 _BY_NAME = {c.name: c for c in COMMANDS}
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, with a suggestion for a mistyped option, and exit code 2."""
+
+    #: The words being parsed (set by :func:`main`), to find a mistyped option behind any error.
+    words: tuple[str, ...] = ()
+
+    def _suggestion(self) -> str:
+        known = [s for s in self._option_string_actions if s.startswith("--")]
+        for word in self.words:
+            name = word.split("=")[0]
+            if name.startswith("--") and name not in known:
+                close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+                if close:
+                    return f" (unknown option {name}: did you mean {close[0]}?)"
+        return ""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}{self._suggestion()} (see '{self.prog} --help')\n")
+
+
+def _add_output_options(parser: argparse.ArgumentParser, *, default: object) -> None:
+    parser.add_argument("-v", "--verbose", action="count", default=default, help="more log output (-vv: debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", default=default, help="only errors")
+
+
 def _global_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="chladni",
         description="Plate models for acoustic manipulation on Chladni plates: import, synthesise, track, "
                     "fit, simulate, learn and report.",
         epilog="Run 'chladni COMMAND --help' for a command's options. Bad input exits with code 2.")
     parser.add_argument("--version", action="version", version=f"chladni-models {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
-    parser.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    _add_output_options(parser, default=None)
     return parser
 
 
@@ -79,7 +105,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The argument parser: every sub-command listed, with the options of ``command`` (only its module imported);
     ``None`` gives every command its options (imports them all: for tests and documentation tools)."""
     parser = _global_parser()
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser.commands = {}  # type: ignore[attr-defined]
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
     for entry in COMMANDS:
         if command is not None and entry.name != command:
             sub.add_parser(entry.name, help=entry.summary, add_help=False)
@@ -88,23 +115,40 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p = sub.add_parser(entry.name, help=entry.summary, description=(module.__doc__ or "").strip(),
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         module.add_arguments(p)
+        # -q and -v work after the command too; SUPPRESS keeps a global one given before it.
+        _add_output_options(p, default=argparse.SUPPRESS)
         p.set_defaults(_run=module.run)
+        parser.commands[entry.name] = p  # type: ignore[attr-defined]
     return parser
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like an interrupt (outputs are built aside, so nothing half-written is left)."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (0 success, 2 bad input, 130 interrupted)."""
+    """Run the CLI; returns the exit code (0 success, 2 bad input or an output that cannot be written, 130
+    interrupted by Ctrl-C, 143 terminated by SIGTERM)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = _chosen(argv)
     # Without a known command argparse only prints help or an error: no stage module is imported ("" names none).
     parser = build_parser(chosen or "")
-    args = parser.parse_args(argv)
-    level = logging.ERROR if args.quiet else {0: logging.WARNING, 1: logging.INFO}.get(args.verbose, logging.DEBUG)
+    _Parser.words = tuple(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # reported by the command's own parser, which knows the options to suggest
+        parser.commands.get(args.command, parser).error(f"unrecognized arguments: {' '.join(unknown)}")
+    verbose, quiet = args.verbose or 0, bool(args.quiet)
+    level = logging.ERROR if quiet else {0: logging.WARNING, 1: logging.INFO}.get(verbose, logging.DEBUG)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    if args.verbose == 0:
+    if verbose == 0:
         # Third-party chatter (trackpy prints a line per frame at INFO) drowns our own summaries.
         for noisy in ("trackpy", "matplotlib", "numba", "PIL"):
             logging.getLogger(noisy).setLevel(logging.WARNING)
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args._run(args) or 0)
     except InputError as exc:
@@ -114,9 +158,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Output piped into `head` and the like: not an error of ours.
         sys.stderr.close()
         return 0
-    except KeyboardInterrupt:
-        print(f"chladni {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"chladni {args.command}: {'terminated' if isinstance(exc, _Terminated) else 'interrupted'}",
+              file=sys.stderr)
+        return 143 if isinstance(exc, _Terminated) else 130
+    except OSError as exc:
+        # The last resort for a fault the stage did not name (writes go through fileio, which names the file).
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"chladni {args.command}: error: {where}{' '.join(str(exc.strerror or exc).split())}", file=sys.stderr)
+        return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -161,7 +161,7 @@ def test_write_is_atomic(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(fileio.pq, "write_table", boom)
-    with pytest.raises(OSError):
+    with pytest.raises(fileio.InputError, match=r"plate\.parquet: cannot write \(disk full\)"):
         model.write(target)
     assert target.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["plate.parquet"]

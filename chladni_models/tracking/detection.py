@@ -430,16 +430,12 @@ def detect_frames(recording: Recording, params: DetectionParameters, *, frames: 
     bar = tqdm(total=sum(b - a for a, b in ranges), desc=f"track {recording.name}", unit="frame",
                disable=not progress, leave=False)
     if jobs > 1 and len(tasks) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
+        from ..workers import process_pool
 
         # Not fork: OpenCV's thread pool in this process would deadlock the children. The fork server
-        # imports this module once and forks the workers from that clean process.
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["chladni_models.tracking"])
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
-                                 initializer=_worker_init) as pool:
-            for (a, b), res in zip(ranges, pool.map(_detect_chunk, tasks), strict=True):
+        # imports the package once and forks the workers from that clean process.
+        with process_pool(jobs, "forkserver", initializer=_worker_init, preload=["chladni_models.tracking"]) as pool:
+            for (a, b), res in zip(ranges, pool.imap(_detect_chunk, tasks), strict=True):
                 results.append(res)
                 bar.update(b - a)
     else:
