@@ -74,13 +74,13 @@ $(DEMO)/fit_vs_truth.txt: $(DEMO)/plate.parquet $(DEMO)/reference.parquet
 TASK := --start "10,10" --target "40,10" --tolerance-mm 1.5
 
 $(DEMO)/run/policy.json: $(DEMO)/plate.parquet
-	$(CHLADNI) train --model $< $(TASK) --episodes 200 --seed $(SEED) --out $(DEMO)/run
+	$(CHLADNI) train --model $< $(TASK) --episodes 200 --seed $(SEED) --force --out $(DEMO)/run
 
 $(DEMO)/evaluation.json: $(DEMO)/run/policy.json $(DEMO)/plate.parquet
 	$(CHLADNI) evaluate $(DEMO)/run --model $(DEMO)/plate.parquet --seed $(SEED) --out $@
 
 $(DEMO)/report/index.html: $(DEMO)/evaluation.json $(DEMO)/reference.parquet
-	$(CHLADNI) report $(DEMO)/run --model $(DEMO)/plate.parquet --truth $(DEMO)/reference.parquet --rollouts 100 --seed $(SEED) --out $(DEMO)/report
+	$(CHLADNI) report $(DEMO)/run --model $(DEMO)/plate.parquet --truth $(DEMO)/reference.parquet --evaluation $(DEMO)/evaluation.json --force --out $(DEMO)/report
 
 # Stages in demo order as COMMAND:TARGET; the demo stops (and says so) at the first stage not yet built.
 DEMO_STAGES := synth-plate:$(DEMO)/reference_fields.png synth-recording:$(RECORDING)/plays.csv \

@@ -11,6 +11,7 @@ greedy and DP controllers (which know the model) on the same plate, and the trai
     .venv/bin/python benchmarks/learn.py --quick               # one reference plate, 2 seeds
     .venv/bin/python benchmarks/learn.py --task two --episodes 500 --checkpoints 100 --plates real,ref0 --seeds 0,1,2
     .venv/bin/python benchmarks/learn.py --task three --episodes 5000 --checkpoints 500 --plates real,ref0 --seeds 0,1,2
+    .venv/bin/python benchmarks/learn.py --speed --plates real,ref0   # learning.train beside `chladni train`
 
 Tasks: "one" (above), "two" ((15,15)->(35,15) and (15,35)->(35,35), tolerance 2 mm) and "three" (a third
 particle (15,25)->(35,25)); one note moves every particle. DP is a one-particle controller (shown as nan for
@@ -18,6 +19,11 @@ several particles).
 
 Plates are built on the fly (reference plates by seed; the real 2020 plate from ../shared/real_plates when
 present). Runs are spread over --jobs processes (torch single-threaded in each).
+
+--speed times, on each plate of --plates, 200 episodes (or --episodes) of the library call ``learning.train``
+(no evaluation rollouts, in this process) and of the command ``chladni train --eval-every 0`` and ``chladni train``
+with its default evaluations (each a new process: wall time including start-up, imports and writing the run
+folder, with the BLAS threads the command chooses itself), and checks that they learn the same transitions.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -33,7 +40,10 @@ from pathlib import Path
 
 # One BLAS thread per process (set before numpy loads; the workers inherit it): the learner's matrices are
 # small, and --jobs processes each running multi-threaded BLAS on the 2 cores slowed training about 6-fold.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+# The variables set here are not passed on to the `chladni train` that --speed times: it sets its own.
+_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+_SET_HERE = [v for v in _THREAD_VARS if v not in os.environ]
+for _var in _THREAD_VARS:
     os.environ.setdefault(_var, "1")
 
 import numpy as np  # noqa: E402
@@ -111,8 +121,27 @@ def _controllers(plate: Path, rollouts: int, task_name: str = "one") -> dict:
     return out
 
 
+def _time_cli(plate: Path, algo: str, episodes: int, extra: list[str]) -> tuple[float, int]:
+    """Wall time of ``chladni train`` (a new process: start-up, imports, training, writing the run folder) on the
+    one-particle task, seed 0, and the transitions it learnt from."""
+    import pandas as pd
+
+    START, TARGET, TOL = TASKS["one"]
+    out = Path(tempfile.mkdtemp(prefix="chladni-speed-")) / "run"
+    env = {k: v for k, v in os.environ.items() if k not in _SET_HERE}
+    command = [sys.executable, "-m", "pipelines", "train", "--model", str(plate),
+               "--start", ";".join(f"{x:g},{y:g}" for x, y in START),
+               "--target", ";".join(f"{x:g},{y:g}" for x, y in TARGET), "--tolerance-mm", f"{TOL:g}",
+               "--episodes", str(episodes), "--algo", algo, "--seed", "0", *extra, "--out", str(out)]
+    t0 = time.perf_counter()
+    subprocess.run(command, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    return wall, int(pd.read_parquet(out / "learning_log.parquet")["n_transitions"].iloc[-1])
+
+
 def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
-    """Time nfq-paper (no evaluation rollouts) and compare one refit with per-note scipy LM on the same data."""
+    """Time ``learning.train`` (no evaluation rollouts) beside ``chladni train`` on ``plate``; for nfq-paper also
+    compare one refit with per-note scipy LM on the same data."""
     import gymnasium
     import torch
     from scipy.optimize import least_squares
@@ -129,8 +158,14 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
     for algo in algos:
         t0 = time.perf_counter()
         res = learning.train(env, task, learning.config_from_dict(algo), episodes, 0)
-        print(f"{algo}: {episodes} episodes ({len(res.learner.data)} transitions) in "
+        print(f"{plate.stem}, {algo}: learning.train {episodes} episodes ({len(res.learner.data)} transitions) in "
               f"{time.perf_counter() - t0:.1f} s, no evaluation rollouts")
+        for label, extra in (("chladni train --eval-every 0", ["--eval-every", "0"]),
+                             ("chladni train (default evaluations)", [])):
+            wall, transitions = _time_cli(plate, algo, episodes, extra)
+            same = "same transitions" if transitions == len(res.learner.data) else f"{transitions} transitions (!)"
+            print(f"{plate.stem}, {algo}: {label} {episodes} episodes in {wall:.1f} s wall (start-up, run folder "
+                  f"included; {same})")
         if algo != "nfq-paper":
             continue
         learner = res.learner
@@ -178,12 +213,14 @@ def main() -> int:
     parser.add_argument("--quick", action="store_true", help="ref0 only, seeds 0,1, 30 rollouts")
     parser.add_argument("--json", metavar="FILE", help="also write every result as JSON")
     parser.add_argument("--speed", action="store_true", help="only time --episodes (default 200 here) episodes "
-                                                                "on the first plate")
+                                                                "of learning.train and chladni train on each plate")
     args = parser.parse_args()
     if args.speed:
         folder = Path(tempfile.mkdtemp(prefix="chladni-learn-"))
-        speed(_plate_path(args.plates.split(",")[0], folder), 200 if args.episodes == 20 else args.episodes,
-              (args.algo,))
+        print(f"load average before: {', '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
+        for name in args.plates.split(","):
+            speed(_plate_path(name, folder), 200 if args.episodes == 20 else args.episodes, (args.algo,))
+        print(f"load average after: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
         return 0
     if args.quick:
         args.plates, args.seeds, args.rollouts = "ref0", "0,1", 30

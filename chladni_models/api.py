@@ -11,8 +11,9 @@ exactly their union); the modules' docstrings say what each stage does.
 # --- Errors, file IO and provenance, worker pools, table contracts, notes
 from .errors import InputError
 from .fileio import (
-    METADATA_KEY, atomic_folder, atomic_path, check_output_file, check_output_folder, json_safe, provenance,
-    read_parquet_table, sha256_file, source_record, write_parquet_table,
+    METADATA_KEY, atomic_folder, atomic_path, atomic_paths, check_output_file, check_output_files,
+    check_output_folder, interrupts_deferred, json_safe, provenance, read_parquet_table, sha256_file, source_record,
+    write_parquet_table,
 )
 from .workers import process_pool
 from .tables import (
@@ -21,17 +22,17 @@ from .tables import (
 )
 from .notes import (
     DEFAULT_DURATION_MS, DEFAULT_N_NOTES, NOTE_COLUMNS, as_note_indices, chromatic_notes, frequency_to_name,
-    note_name, notes_table, resolve_notes,
+    note_name, notes_table, parse_note, resolve_notes,
 )
 
 # --- Plate models: the format, comparison, plots, realism statistics
-from .plate_model import COLUMNS, FIELDS, FORMAT_VERSION, PlateModel
+from .plate_model import COLUMNS, FIELDS, FORMAT_VERSION, MIN_NODE_SPACING_FRACTION, PlateModel
 from .compare import compare_models, weighted_median
-from .plotting import plot_fields
+from .plotting import FIGURE_FORMATS, check_figure_path, note_label, plate_axes, plot_fields, save_figure
 from .realism import REAL_PLATE_RANGES, plate_statistics
 
 # --- Import of the lab's MATLAB maps
-from .matlab import read_mat_maps, read_mode_info
+from .matlab import read_mat_maps, read_mode_info, write_mat_maps
 
 # --- Physical reference plate (ground truth)
 from .reference_plate import ReferencePlateParameters, draw_parameters, reference_plate
@@ -62,7 +63,7 @@ from .task import (
     EVAL_MAX_PLAYS, START_MODES, TOLERANCE_MM, TRAIN_MAX_PLAYS, EpisodeSummary, Task, as_positions,
     distance_to_target, draw_starts, episode_end, keep_last_known, progress_reward, reached, summarise,
 )
-from .simulator import NOISE_MODES, Simulator, load_model
+from .simulator import MAX_TABLE_BYTES, NOISE_MODES, Simulator, load_model
 from .envs import ENV_ID, PlateEnv, Rig, SimulatedRig
 from .controllers import (
     CONTROLLERS, Controller, DPController, GreedyController, RandomController, RolloutResult, make_controller,
@@ -73,35 +74,49 @@ from .controllers import (
 from .learning import (
     ALGORITHMS, DEFAULT_ALGORITHM, Algorithm, EnsembleMLP, EpisodeRecord, EvaluationResult, Learner,
     LinearEpsilonConfig, MLPConfig, MLPLearner, PaperConfig, PaperLearner, PaperNetworks, RBFConfig, RBFLearner,
-    RBFNetwork, TrainingResult, Transitions, algorithm_of, config_from_dict, config_to_dict, evaluate,
+    RBFNetwork, TrainingResult, TrainingState, Transitions, algorithm_of, config_from_dict, config_to_dict, evaluate,
     levenberg_marquardt, make_learner, probe_states, q_targets_paper, run_episode, scale_inputs, train,
 )
-from .policy import POLICY_FILE, POLICY_VERSION, WEIGHTS_FILE, load_policy, save_policy
-from .evaluation import BASELINES, RunEvaluation, evaluate_run
-from .report import write_report
+from .policy import (
+    CHECKPOINT_EVERY, CHECKPOINT_FILE, PARTIAL_SUFFIX, POLICY_FILE, POLICY_VERSION, SNAPSHOTS_FILE, TRAINING_FILE,
+    WEIGHTS_FILE, load_checkpoint, load_policy, locate_model, model_record, partial_path, read_training,
+    run_model_path, save_checkpoint, save_policy, save_snapshots, training_lock, write_training,
+)
+from .evaluation import (
+    BASELINES, RunEvaluation, evaluate_run, evaluation_frame, export_csv, read_evaluation, wilson_interval,
+)
+from .report import DIVERGENCE_FACTOR, PAPER, write_report
 
 __all__ = [
     "ALGORITHMS",
     "AUTO_SPANS",
     "BASELINES",
+    "CHECKPOINT_EVERY",
+    "CHECKPOINT_FILE",
     "COLUMNS",
     "CONTROLLERS",
     "DEFAULT_ALGORITHM",
     "DEFAULT_DURATION_MS",
     "DEFAULT_N_NOTES",
     "DEFAULT_PARTICLE_DIAMETER_MM",
+    "DIVERGENCE_FACTOR",
     "ENV_ID",
     "EVAL_MAX_PLAYS",
     "FIELDS",
+    "FIGURE_FORMATS",
     "FORMAT_VERSION",
     "IMAGE_SUFFIXES",
     "KINDS",
     "LEARNING_LOG",
+    "MAX_TABLE_BYTES",
     "METADATA_KEY",
+    "MIN_NODE_SPACING_FRACTION",
     "NOISE_MODES",
     "NOTES",
     "NOTE_COLUMNS",
     "PAIR_PATTERN",
+    "PAPER",
+    "PARTIAL_SUFFIX",
     "PLATE_FIELDS",
     "PLATE_MODEL",
     "PLAYS",
@@ -114,10 +129,12 @@ __all__ = [
     "SAMPLES",
     "SAMPLES_TABLE_COLUMNS",
     "SAMPLE_COLUMNS",
+    "SNAPSHOTS_FILE",
     "START_MODES",
     "TOLERANCE_MM",
     "TRACKS",
     "TRACK_COLUMNS",
+    "TRAINING_FILE",
     "TRAIN_MAX_PLAYS",
     "TRAJECTORIES",
     "TRAJECTORY_COLUMNS",
@@ -165,13 +182,17 @@ __all__ = [
     "TableKind",
     "Task",
     "TrainingResult",
+    "TrainingState",
     "Transitions",
     "algorithm_of",
     "as_note_indices",
     "as_positions",
     "atomic_folder",
     "atomic_path",
+    "atomic_paths",
+    "check_figure_path",
     "check_output_file",
+    "check_output_files",
     "check_output_folder",
     "chromatic_notes",
     "compare_models",
@@ -190,28 +211,38 @@ __all__ = [
     "episode_end",
     "evaluate",
     "evaluate_run",
+    "evaluation_frame",
+    "export_csv",
     "extract_samples",
     "fit_note",
     "frequency_to_name",
     "homography",
+    "interrupts_deferred",
     "json_safe",
     "keep_last_known",
     "levenberg_marquardt",
     "link_pairs",
     "link_video",
+    "load_checkpoint",
     "load_model",
     "load_policy",
+    "locate_model",
     "loess_fit",
     "loess_predict",
     "make_controller",
     "make_learner",
     "mm_to_px",
+    "model_record",
     "normalise_notes",
+    "note_label",
     "note_name",
     "notes_records",
     "notes_table",
     "open_recording",
     "pair_filename",
+    "parse_note",
+    "partial_path",
+    "plate_axes",
     "plate_statistics",
     "plot_fields",
     "pool_samples",
@@ -222,18 +253,24 @@ __all__ = [
     "px_to_mm",
     "q_targets_paper",
     "reached",
+    "read_evaluation",
     "read_mat_maps",
     "read_mode_info",
     "read_parquet_table",
     "read_plays",
     "read_table",
+    "read_training",
     "reference_plate",
     "resolve_notes",
     "rollout",
     "run_episode",
+    "run_model_path",
     "samples_from_recording",
     "samples_metadata",
+    "save_checkpoint",
+    "save_figure",
     "save_policy",
+    "save_snapshots",
     "scale_inputs",
     "sha256_file",
     "skmisc_points",
@@ -244,7 +281,11 @@ __all__ = [
     "track",
     "track_recording",
     "train",
+    "training_lock",
     "weighted_median",
+    "wilson_interval",
+    "write_mat_maps",
     "write_parquet_table",
     "write_report",
+    "write_training",
 ]

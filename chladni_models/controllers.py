@@ -24,6 +24,7 @@ import pandas as pd
 import scipy.sparse as sp
 from scipy.special import ndtr
 
+from .errors import InputError
 from .plate_model import PlateModel
 from .simulator import Simulator, load_model
 from .tables import TRAJECTORY_COLUMNS
@@ -107,6 +108,22 @@ class GreedyController:
         score = np.where(np.isfinite(safe).any(-1, keepdims=True), safe, score)
         score = np.where(np.isnan(score), np.inf, score)
         return score.argmin(-1)
+
+
+def _lattice_misses_target(grid: int, target_mm: np.ndarray, tolerance_mm: float,
+                           plate_size_mm: tuple[float, float]) -> str:
+    """Why a DP lattice of ``grid`` nodes per axis cannot be used: no node is an arrival node; and which can."""
+    def hits(n: int) -> bool:
+        # The lattice node nearest to the target along each axis, computed as the lattice itself is.
+        gaps = [np.abs(np.linspace(0.0, size, n) - t).min() for t, size in zip(target_mm, plate_size_mm, strict=True)]
+        return bool(np.hypot(*gaps) <= tolerance_mm)
+
+    # Nodes at most tolerance * sqrt(2) apart put one within tolerance of any point on the plate.
+    always = int(np.ceil(max(plate_size_mm) / (tolerance_mm * np.sqrt(2)))) + 1
+    finer = next((n for n in range(grid + 1, max(always, grid + 1) + 1) if hits(n)), max(always, grid + 1))
+    return (f"the DP lattice of {grid}x{grid} nodes has no node within {tolerance_mm:g} mm of the target "
+            f"({target_mm[0]:g}, {target_mm[1]:g}) mm; the next finer lattice that has one is {finer}x{finer}, and "
+            f"every lattice of {always} or more nodes per axis has one")
 
 
 def _axis_weights(mu: np.ndarray, sigma: np.ndarray, n: int, length: float
@@ -197,7 +214,7 @@ class DPController:
     sweeps : int
         Policy-evaluation sweeps between Bellman updates.
     progress : bool
-        Show a progress bar (stderr, TTY only) while the transitions are built.
+        Show progress bars (stderr, TTY only) while the transitions are built and while the value is solved.
 
     Attributes
     ----------
@@ -209,6 +226,12 @@ class DPController:
         The note achieving it (-1 on the target nodes).
     iterations : int
         Bellman updates made; ``residual`` the last change; ``solve_seconds`` the wall time of the solve.
+
+    Raises
+    ------
+    InputError
+        A model without any node with data, or a lattice with no node within ``tolerance_mm`` of the target (the
+        message names the next finer lattice that has one); a ``ValueError`` for other bad parameters.
     """
 
     def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any,
@@ -223,6 +246,11 @@ class DPController:
             raise ValueError("the DP controller moves one particle: target_mm must be one (x, y)")
         if grid < 3:
             raise ValueError("grid needs at least 3 nodes per axis")
+        if not (np.isfinite(tolerance_mm) and tolerance_mm > 0):
+            raise ValueError(f"tolerance_mm must be positive, got {tolerance_mm}")
+        if not np.all(np.isfinite(target) & (target >= 0) & (target <= model.plate_size_mm)):
+            raise ValueError(f"target_mm must lie on the {model.plate_size_mm[0]:g}x{model.plate_size_mm[1]:g} mm "
+                             f"plate, got {target.tolist()}")
         self.model = model
         self.target_mm = target
         self.tolerance_mm = float(tolerance_mm)
@@ -239,7 +267,7 @@ class DPController:
         s = nodes.shape[0]
         self._target_nodes = distance_to_target(nodes, target) <= self.tolerance_mm
         if not self._target_nodes.any():
-            raise ValueError("no grid node lies within tolerance of the target; use a finer grid")
+            raise InputError(None, _lattice_misses_target(self.grid, target, self.tolerance_mm, (width, height)))
         counts, cols, vals = [], [], []
         cost = np.empty((self.n_notes, s))
         for a in tqdm(range(self.n_notes), desc="dp transitions", unit="note", leave=False,
@@ -257,7 +285,7 @@ class DPController:
         self._matrix = sp.csr_matrix((np.concatenate(vals), columns, indptr), shape=(self.n_notes * s, s))
         self._cost = cost
         build = time.perf_counter() - t0
-        value, policy = self._solve(tol, max_iterations, sweeps)
+        value, policy = self._solve(tol, max_iterations, sweeps, progress)
         self._value_flat = value
         self.value = value.reshape(grid, grid)
         self.policy = policy.reshape(grid, grid)
@@ -282,7 +310,9 @@ class DPController:
         w = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
         return idx, w, px * py
 
-    def _solve(self, tol: float, max_iterations: int, sweeps: int) -> tuple[np.ndarray, np.ndarray]:
+    def _solve(self, tol: float, max_iterations: int, sweeps: int, progress: bool) -> tuple[np.ndarray, np.ndarray]:
+        from tqdm import tqdm
+
         s = self._target_nodes.size
         k = self.n_notes
         target = self._target_nodes
@@ -291,7 +321,11 @@ class DPController:
         policy = np.zeros(s, dtype=np.int64)
         self.residual = np.inf
         self.iterations = 0
-        for it in range(1, max_iterations + 1):
+        # No total: the cap max_iterations is rarely reached (the residual falls below tol long before), so the bar
+        # counts Bellman updates and shows the residual, the measure of how far the solve still has to go.
+        bar = tqdm(range(1, max_iterations + 1), total=float("inf"), desc="dp solve", unit=" update", leave=False,
+                   disable=None if progress else True)
+        for it in bar:
             q = self._cost + (self._matrix @ value).reshape(k, s)
             policy = q.argmin(0)
             new = q[policy, arange]
@@ -299,6 +333,7 @@ class DPController:
             self.residual = float(np.max(np.abs(new - value)))
             value = new
             self.iterations = it
+            bar.set_postfix_str(f"residual {self.residual:.3g} plays (stops below {tol:g})", refresh=False)
             if self.residual < tol:
                 break
             rows = policy * s + arange
@@ -312,6 +347,7 @@ class DPController:
         else:
             logger.warning("DP value iteration stopped after %d updates with residual %.3g plays",
                            self.iterations, self.residual)
+        bar.close()
         policy = np.where(target, -1, policy)
         return value, policy
 

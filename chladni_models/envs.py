@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import gymnasium
@@ -226,12 +227,24 @@ class PlateEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode; ``options={"start": [(x, y), ...]}`` overrides the start positions once."""
+        """Start an episode; ``options={"start": [(x, y), ...]}`` overrides the start positions once.
+
+        Raises
+        ------
+        ValueError
+            For a start in ``options`` that the constructor would refuse (off the plate, the wrong number of
+            positions, not finite).
+        """
         super().reset(seed=seed)
         if options and options.get("start") is not None:
             xy = as_positions(options["start"], "options['start']")
             if xy.shape != self.target_mm.shape:
                 raise ValueError(f"options['start'] needs {self.n_particles} positions")
+            try:
+                # The constructor's rules: a start off the plate is refused, not clipped into the observation.
+                replace(self.task, start_mm=xy).check()
+            except ValueError as exc:
+                raise ValueError(f"options['start']: {exc}") from None
         else:
             xy = draw_starts(self.np_random, self.start_mode, self.start_mm, self.target_mm, self.tolerance_mm,
                              self.plate_size_mm)

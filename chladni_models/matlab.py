@@ -1,4 +1,5 @@
-"""Import of the lab's MATLAB plate maps (``mapGrid`` with ``gU``, ``gV``, ``STD``; ``modeInfo``)."""
+"""The lab's MATLAB plate maps (``mapGrid`` with ``gU``, ``gV``, ``STD``; ``modeInfo``): import (:func:`read_mat_maps`,
+:func:`read_mode_info`) and export (:func:`write_mat_maps`, the same layout)."""
 
 from __future__ import annotations
 
@@ -12,11 +13,11 @@ import pandas as pd
 import scipy.io
 
 from .errors import InputError
-from .fileio import provenance
+from .fileio import atomic_path, provenance
 from .notes import DEFAULT_DURATION_MS, chromatic_notes, notes_table
 from .plate_model import PlateModel
 
-__all__ = ["read_mat_maps", "read_mode_info"]
+__all__ = ["read_mat_maps", "read_mode_info", "write_mat_maps"]
 
 logger = logging.getLogger(__name__)
 
@@ -93,6 +94,10 @@ def read_mode_info(path: str | os.PathLike[str], mat: dict[str, Any] | None = No
                                f"duration {dur.size})")
     if not np.all(np.isfinite(freq) & (freq > 0)):
         raise InputError(path, "modeInfo.freq must be positive frequencies in Hz")
+    if np.isinf(amp).any():
+        raise InputError(path, "modeInfo.amp holds an infinite amplitude")
+    if not np.all(np.isnan(dur) | (np.isfinite(dur) & (dur > 0))):
+        raise InputError(path, "modeInfo.duration must be positive durations in ms")
     return notes_table(freq, amp, dur)
 
 
@@ -119,8 +124,9 @@ def read_mat_maps(path: str | os.PathLike[str], plate_size_mm: float | tuple[flo
     Raises
     ------
     InputError
-        For a missing or unreadable file, no ``mapGrid``, inconsistent grid shapes, a non-positive plate size,
-        or a note count that disagrees with ``modeInfo``.
+        For a missing or unreadable file, no ``mapGrid``, inconsistent grid shapes, an infinite value or a negative
+        ``STD``, maps that are NaN at every node (nothing to import), a non-positive plate size, or a note count
+        that disagrees with ``modeInfo``.
     """
     path = Path(path)
     size = np.broadcast_to(np.asarray(plate_size_mm, dtype=float), (2,))
@@ -144,10 +150,22 @@ def read_mat_maps(path: str | os.PathLike[str], plate_size_mm: float | tuple[flo
             raise InputError(path, f"mapGrid({i + 1}) grids have shapes gU {u.shape}, gV {v.shape}, "
                                    f"STD {s.shape}; expected matching 2-D grids like those of mapGrid(1) "
                                    f"{shape}")
+        for field, values in (("gU", u), ("gV", v), ("STD", s)):
+            # NaN marks a node without data; the format has no place for an infinite or negative value.
+            bad = np.isinf(values) | ((values < 0) if field == "STD" else False)
+            if bad.any():
+                row, col = (int(c[0]) + 1 for c in np.nonzero(bad))
+                rule = "is infinite" if np.isinf(values[row - 1, col - 1]) else "is negative (an RMS length)"
+                raise InputError(path, f"mapGrid({i + 1}).{field}({row},{col}) {rule}")
         gu.append(u)
         gv.append(v)
         std.append(s)
     n = len(entries)
+    u, v, s = np.stack(gu), np.stack(gv), np.stack(std)
+    finite = np.isfinite(u) & np.isfinite(v) & np.isfinite(s)
+    if not finite.any():
+        # Valid as a plate model, but no use to anything downstream: refused before the caller writes anything.
+        raise InputError(path, f"every node of all {n} maps is NaN: no data to import")
     notes = None
     info_source = None
     if mode_info is not None:
@@ -164,10 +182,8 @@ def read_mat_maps(path: str | os.PathLike[str], plate_size_mm: float | tuple[flo
     elif len(notes) != n:
         raise InputError(info_source, f"modeInfo lists {len(notes)} notes but {path} has {n} maps")
     ny, nx = shape
-    u, v, s = np.stack(gu), np.stack(gv), np.stack(std)
     sx = s / np.sqrt(2.0) * width
     sy = s / np.sqrt(2.0) * height
-    finite = np.isfinite(u) & np.isfinite(v) & np.isfinite(s)
     n_samples = np.where(finite, -1, 0)
     sources: list[str | os.PathLike[str]] = [path]
     if info_source is not None and info_source != path:
@@ -180,3 +196,80 @@ def read_mat_maps(path: str | os.PathLike[str], plate_size_mm: float | tuple[flo
                        notes=notes, plate_size_mm=(width, height), provenance=prov)
     logger.info("imported %d maps on a %dx%d grid from %s", n, ny, nx, path)
     return model
+
+
+def _preimage(target: np.ndarray, guess: np.ndarray, forward: Any) -> np.ndarray:
+    """``guess`` nudged by a few ulps wherever that makes ``forward(value)`` equal ``target`` bit for bit.
+
+    The reader multiplies what the file holds by the plate size; ``(d / w) * w`` is not always ``d`` in floating
+    point, but a neighbour of ``d / w`` is, and writing that one makes a round trip exact.
+    """
+    out = guess.copy()
+    wrong = np.isfinite(target) & (forward(out) != target)
+    for ulps in (1, -1, 2, -2, 3, -3, 4, -4):
+        if not wrong.any():
+            break
+        candidate = guess.copy()
+        step = np.sign(ulps) * np.inf
+        for _ in range(abs(ulps)):
+            candidate = np.nextafter(candidate, step)
+        hit = wrong & (forward(candidate) == target)
+        out[hit] = candidate[hit]
+        wrong &= ~hit
+    return out
+
+
+def write_mat_maps(model: PlateModel, path: str | os.PathLike[str]) -> Path:
+    """Write a plate model as the lab's MATLAB maps (the layout :func:`read_mat_maps` reads), for MATLAB tools.
+
+    The file holds ``mapGrid(1..n)`` with ``gU``, ``gV`` (mean displacement after one play, in plate units:
+    mm divided by the plate's width and height) and ``STD`` (RMS length of the 2-D residual displacement, plate
+    units), arrays indexed ``[row=y, col=x]`` on ``meshgrid(linspace(0,1,nx), linspace(0,1,ny))``, and
+    ``modeInfo`` (one struct of per-note ``freq`` in Hz, ``amp``, ``duration`` in ms). MATLAB v5 format.
+
+    :func:`read_mat_maps` with the same plate size gives the model's fields back bit for bit where the model
+    came from MATLAB maps (isotropic noise, as ``import-mat`` makes it). Not part of the layout, and so not kept:
+    per-axis noise (``STD`` is the RMS length ``hypot(std_x / W, std_y / H)``, split evenly on reading), the
+    standard errors, the support counts, note names (re-derived from the frequencies) and the provenance.
+
+    Parameters
+    ----------
+    model : PlateModel
+        The model; its grid must be the plate's uniform grid from edge to edge (as the lab's maps are).
+    path : path-like
+        The ``.mat`` file (written atomically).
+
+    Raises
+    ------
+    InputError
+        A grid that does not span the plate uniformly, or an output that cannot be written.
+    """
+    path = Path(path)
+    width, height = model.plate_size_mm
+    ny, nx = model.grid_shape
+    for name, axis, size, n in (("x", model.x_mm, width, nx), ("y", model.y_mm, height, ny)):
+        if not np.allclose(axis, np.linspace(0.0, size, n), rtol=0, atol=1e-9 * size):
+            raise InputError(path, f"the plate model's {name} grid does not run uniformly from 0 to {size:g} mm; "
+                                   "the lab's maps need the plate's grid from edge to edge")
+    root2 = np.sqrt(2.0)
+    u = _preimage(model.dx_mm, model.dx_mm / width, lambda a: a * width)
+    v = _preimage(model.dy_mm, model.dy_mm / height, lambda a: a * height)
+    sx, sy = model.std_x_mm, model.std_y_mm
+    rms = np.hypot(sx / width, sy / height)
+    if width == height:
+        std = _preimage(sx, rms, lambda a: a / root2 * width)
+        std = np.where(sx == sy, std, rms)
+    else:
+        std = rms
+    # Each field as it is: NaN where the model has none (the reader marks a node unsupported when any is NaN).
+    grid = np.empty((1, model.n_notes), dtype=[("gU", "O"), ("gV", "O"), ("STD", "O")])
+    for i in range(model.n_notes):
+        grid[0, i] = (u[i], v[i], std[i])
+    notes = model.notes
+    info = np.empty((1, 1), dtype=[("freq", "O"), ("amp", "O"), ("duration", "O")])
+    info[0, 0] = (notes["frequency_hz"].to_numpy(float)[None, :], notes["amplitude"].to_numpy(float)[None, :],
+                  notes["duration_ms"].to_numpy(float)[None, :])
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        scipy.io.savemat(fh, {"mapGrid": grid, "modeInfo": info}, do_compression=True, oned_as="row")
+    logger.info("wrote %d maps on a %dx%d grid to %s", model.n_notes, ny, nx, path)
+    return path

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,6 +20,7 @@ __all__ = [
     "frequency_to_name",
     "note_name",
     "notes_table",
+    "parse_note",
     "resolve_notes",
 ]
 
@@ -84,9 +86,65 @@ def notes_table(frequency_hz: Sequence[float], amplitude: Sequence[float] | None
                          "amplitude": amp, "duration_ms": dur})
 
 
+def _names_text(names: Sequence[str]) -> str:
+    """The valid names for a message: all of a short table, else the first two and the last."""
+    if len(names) <= 12:
+        return ", ".join(names)
+    return f"{names[0]}, {names[1]}, ..., {names[-1]}"
+
+
+class _NoteParser:
+    """Parses note names or indices against one note table (the name lookup is built once)."""
+
+    def __init__(self, notes: pd.DataFrame, source: str | os.PathLike[str] | None) -> None:
+        self.names = [str(name) for name in notes["name"]]
+        self.by_name = {name.upper(): int(i) for i, name in zip(notes["note"], self.names, strict=True)}
+        self.source = source
+
+    def __call__(self, value: object) -> int:
+        text = str(value).strip()
+        index = self.by_name.get(text.upper())
+        if index is not None:
+            return index
+        n = len(self.names)
+        try:
+            number = float(text)
+        except ValueError:
+            number = math.nan
+        # Whole floats are accepted: a plays.csv column with a gap is read as floats ("3.0").
+        if not (number.is_integer() and 0 <= number < n):
+            raise InputError(self.source, f"unknown note {text!r} (expected a name: {_names_text(self.names)}, "
+                                          f"case-insensitive; or a whole index 0-{n - 1})")
+        return int(number)
+
+
+def parse_note(value: object, notes: pd.DataFrame, source: str | os.PathLike[str] | None = None) -> int:
+    """The 0-based index of one note given by name (``"D8"``, ``"c#7"``: case-insensitive) or index (``3``, ``"3"``).
+
+    Wherever a note is given (an option, a file), this is the one parser: the names are those of the note table,
+    as ``chladni info`` lists them.
+
+    Parameters
+    ----------
+    value : str or int
+        A name from ``notes["name"]`` or a 0-based index.
+    notes : DataFrame
+        A note table (:data:`NOTE_COLUMNS`).
+    source : path-like, optional
+        Where the value came from (a file), named in the error; None for an option.
+
+    Raises
+    ------
+    InputError
+        For a value that is neither a known name nor an index in range; the one-line message gives the valid
+        names and the index range.
+    """
+    return _NoteParser(notes, source)(value)
+
+
 def resolve_notes(values: Sequence[object] | pd.Series, notes: pd.DataFrame,
-                  source: str | None = None) -> np.ndarray:
-    """Map note indices or names (``3``, ``"3"``, ``"A7"``) to 0-based note indices.
+                  source: str | os.PathLike[str] | None = None) -> np.ndarray:
+    """Map note indices or names (``3``, ``"3"``, ``"A7"``) to 0-based note indices (:func:`parse_note` each).
 
     Parameters
     ----------
@@ -94,7 +152,7 @@ def resolve_notes(values: Sequence[object] | pd.Series, notes: pd.DataFrame,
         Indices (ints or digit strings) or names from ``notes["name"]`` (case-insensitive).
     notes : DataFrame
         A note table (:data:`NOTE_COLUMNS`).
-    source : str, optional
+    source : path-like, optional
         File the values came from, named in the error.
 
     Raises
@@ -102,23 +160,8 @@ def resolve_notes(values: Sequence[object] | pd.Series, notes: pd.DataFrame,
     InputError
         For a value that is neither a known name nor an index in range.
     """
-    by_name = {str(name).upper(): int(i) for i, name in zip(notes["note"], notes["name"], strict=True)}
-    n = len(notes)
-    out = np.empty(len(values), dtype=np.int64)
-    for k, value in enumerate(values):
-        text = str(value).strip()
-        if text.upper() in by_name:
-            out[k] = by_name[text.upper()]
-            continue
-        try:
-            number = float(text)
-        except ValueError:
-            raise InputError(source, f"unknown note {text!r} (expected a name such as C6 or an index "
-                                     f"0-{n - 1})") from None
-        if not number.is_integer() or not 0 <= number < n:
-            raise InputError(source, f"unknown note {text!r} (index must be a whole number 0-{n - 1})")
-        out[k] = int(number)
-    return out
+    parse = _NoteParser(notes, source)
+    return np.array([parse(value) for value in values], dtype=np.int64)
 
 
 def as_note_indices(notes: object, n_notes: int) -> np.ndarray:

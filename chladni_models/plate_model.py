@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import numbers
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -26,7 +27,7 @@ from .fileio import write_parquet_table
 from .notes import as_note_indices, chromatic_notes
 from .tables import PLATE_FIELDS, PLATE_MODEL, normalise_notes, read_table, table_metadata
 
-__all__ = ["COLUMNS", "FIELDS", "FORMAT_VERSION", "PlateModel"]
+__all__ = ["COLUMNS", "FIELDS", "FORMAT_VERSION", "MIN_NODE_SPACING_FRACTION", "PlateModel"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +48,148 @@ def _nan_to_none(value: Any) -> Any:
 def _lerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     # Exact at the nodes even when the unused neighbour is NaN (so a model compared with itself gives 0).
     return np.where(t == 0.0, a, np.where(t == 1.0, b, a + t * (b - a)))
+
+
+#: Smallest spacing of grid nodes a plate model may have, as a fraction of the plate's width (x) or height (y).
+#: Nodes this close (0.05 mm on the lab's 50 mm plate, below a particle's size and the tracking precision) carry
+#: no measurement of their own, so an axis with them is corrupt (e.g. a node repeated with rounding noise); and the
+#: simulator resamples a non-uniform grid onto a uniform one at its smallest spacing, so its tables grow as
+#: (plate / spacing)^2 cells per note: two nodes 1e-9 mm apart on a 50 mm plate asked for 373 GiB.
+MIN_NODE_SPACING_FRACTION = 1e-3
+
+#: Fields that are NaN exactly where the node has no data (the standard errors may also be NaN: unknown).
+_SUPPORT_FIELDS = ("dx_mm", "dy_mm", "std_x_mm", "std_y_mm")
+
+
+def _text(value: Any) -> str:
+    """A value for a message: numbers compactly (``25``, ``nan``, ``inf``), anything else as its repr."""
+    return f"{float(value):g}" if isinstance(value, numbers.Real) and not isinstance(value, bool) else repr(value)
+
+
+def _is_whole(value: Any) -> bool:
+    """An int, or a whole float as some JSON writers give (never a bool)."""
+    return not isinstance(value, bool) and (isinstance(value, numbers.Integral)
+                                            or (isinstance(value, float) and value.is_integer()))
+
+
+def _checked_metadata(metadata: Mapping[str, Any], source: str | os.PathLike[str] | None
+                      ) -> tuple[tuple[float, float], tuple[int, int], pd.DataFrame, dict[str, Any]]:
+    """Plate size, grid shape ``(ny, nx)``, note table and provenance of a metadata document, each checked."""
+    def fail(problem: str) -> None:
+        raise InputError(source, f"plate-model metadata {problem}")
+
+    for key in ("plate", "grid"):
+        if key not in metadata:
+            fail(f"lacks {key}")
+        if not isinstance(metadata[key], Mapping):
+            fail(f"{key} must be a JSON object, got {type(metadata[key]).__name__}")
+    plate, grid = metadata["plate"], metadata["grid"]
+    for key in ("width_mm", "height_mm"):
+        v = plate.get(key)
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and v > 0):
+            fail(f"plate.{key} must be a positive number, got {_text(v)}")
+    for key in ("ny", "nx"):
+        if not (_is_whole(grid.get(key)) and grid[key] >= 2):
+            fail(f"grid.{key} must be a whole number of nodes >= 2, got {_text(grid.get(key))}")
+    records = metadata.get("notes")
+    if not (isinstance(records, list) and records and all(isinstance(r, Mapping) for r in records)):
+        fail("notes must be a non-empty list of note objects")
+    if not all(_is_whole(r.get("note")) for r in records):
+        raise InputError(source, "note table: every note index must be a whole number")
+    notes = normalise_notes(records, source)
+    freq, amp, dur = (notes[c].to_numpy(float) for c in ("frequency_hz", "amplitude", "duration_ms"))
+    for col, v, ok, rule in (
+            ("frequency_hz", freq, np.isfinite(freq) & (freq > 0), "a positive number of Hz"),
+            ("amplitude", amp, ~np.isinf(amp), "a finite number or null (unknown)"),
+            ("duration_ms", dur, np.isnan(dur) | (np.isfinite(dur) & (dur > 0)), "a positive number of ms or null")):
+        if not ok.all():
+            k = int(np.flatnonzero(~ok)[0])
+            raise InputError(source, f"note table: {col} of note {k} ({notes['name'].iloc[k]}) is {_text(v[k])}, "
+                                     f"expected {rule}")
+    provenance = metadata.get("provenance", {})
+    if not isinstance(provenance, Mapping):
+        fail(f"provenance must be a JSON object, got {type(provenance).__name__}")
+    return ((float(plate["width_mm"]), float(plate["height_mm"])), (int(grid["ny"]), int(grid["nx"])), notes,
+            dict(provenance))
+
+
+class _TableCheck:
+    """The checks of a plate-model table (see :meth:`PlateModel.from_frame`); a failure names the file, the column
+    and the first offending row (its position in the file, note and node).
+
+    ``values`` holds every column as a float array once :meth:`columns` has passed.
+    """
+
+    def __init__(self, frame: pd.DataFrame, source: str | os.PathLike[str] | None) -> None:
+        self.frame = frame
+        self.source = source
+        self.values: dict[str, np.ndarray] = {}
+
+    def row(self, mask: np.ndarray) -> str:
+        """The first row where ``mask`` holds, for a message, and how many more there are."""
+        i = int(np.flatnonzero(mask)[0])
+        r = self.frame.iloc[i]
+        more = int(np.count_nonzero(mask)) - 1
+        return (f"row {i} (note {_text(r['note'])}, x_mm {_text(r['x_mm'])}, y_mm {_text(r['y_mm'])})"
+                f"{f' and {more} other row(s)' if more else ''}")
+
+    def refuse(self, name: str, bad: np.ndarray, rule: str) -> None:
+        """Raise an InputError when ``bad`` holds anywhere: column ``name``, its first bad value and row, ``rule``."""
+        if bad.any():
+            raise InputError(self.source, f"column {name} holds {_text(self.values[name][bad][0])} at "
+                                          f"{self.row(bad)}: {rule}")
+
+    def columns(self) -> None:
+        """Every column holds numbers; ``note`` and ``n_samples`` whole ones."""
+        for name in COLUMNS:
+            column = self.frame[name]
+            if column.dtype.kind not in "fiu":  # bool, strings, objects, dates: not the numbers the format asks for
+                given = column.dropna()
+                example = f" such as {given.iloc[0]!r}" if len(given) else ""
+                raise InputError(self.source, f"column {name} must hold numbers, got {column.dtype} values{example}")
+            self.values[name] = column.to_numpy(float)
+        for name, hint in (("note", ""), ("n_samples", "; 0 marks a node without data, -1 an unknown count")):
+            v = self.values[name]
+            self.refuse(name, ~np.isfinite(v) | (v != np.round(v)), f"it must hold whole numbers{hint}")
+
+    def numbers(self, notes: pd.DataFrame) -> None:
+        """Finiteness and signs, NaN only at nodes without data, frequencies those of the note table."""
+        values, refuse = self.values, self.refuse
+        for name in ("frequency_hz", "x_mm", "y_mm"):
+            refuse(name, ~np.isfinite(values[name]), "it must be a finite number")
+        for name in FIELDS:
+            refuse(name, np.isinf(values[name]), "a field is a finite number, or NaN at a node without data")
+        for name in ("std_x_mm", "std_y_mm", "se_dx_mm", "se_dy_mm"):
+            refuse(name, values[name] < 0, "a standard deviation or error cannot be negative")
+        n_samples = values["n_samples"]
+        refuse("n_samples", n_samples < -1, "it counts the samples behind a node (0: no data) or is -1 (unknown)")
+        for name in _SUPPORT_FIELDS:
+            bad = np.isnan(values[name]) & (n_samples != 0)
+            if bad.any():
+                refuse(name, bad, f"only a node without data (n_samples 0) may be NaN, and this one's n_samples is "
+                                  f"{_text(n_samples[bad][0])}")
+        note = values["note"]
+        known = (note >= 0) & (note < len(notes))
+        expected = np.full(note.shape, np.nan)
+        expected[known] = notes["frequency_hz"].to_numpy(float)[note[known].astype(np.int64)]
+        # The column repeats the note table; a tool that stored it as float32 is still right to 1e-7.
+        refuse("frequency_hz", known & ~np.isclose(values["frequency_hz"], expected, rtol=1e-6, atol=0.0),
+               "it disagrees with the frequency of that note in the note table (metadata notes)")
+
+    def axes(self, xs: np.ndarray, ys: np.ndarray, plate_size: tuple[float, float]) -> None:
+        """Grid nodes on the plate, and at least :data:`MIN_NODE_SPACING_FRACTION` of the plate apart."""
+        for name, axis, size in (("x_mm", xs, plate_size[0]), ("y_mm", ys, plate_size[1])):
+            column = self.values[name]
+            # The constructor's tolerance: nodes computed as k * size / (n - 1) may overshoot the edge by rounding.
+            self.refuse(name, (column < -1e-9) | (column > size + 1e-9),
+                        f"grid nodes must lie on the plate [0, {size:g}] mm")
+            gaps = np.diff(axis)
+            spacing = MIN_NODE_SPACING_FRACTION * size
+            if gaps.size and gaps.min() < spacing:
+                i = int(np.argmin(gaps))
+                raise InputError(self.source, f"column {name}: grid nodes {axis[i]:.12g} and {axis[i + 1]:.12g} mm "
+                                              f"are only {gaps[i]:.3g} mm apart; nodes must be at least {spacing:g} "
+                                              f"mm ({MIN_NODE_SPACING_FRACTION:g} of the {size:g} mm plate) apart")
 
 
 class PlateModel:
@@ -114,6 +257,8 @@ class PlateModel:
         # InputError is a ValueError: a bad note table is refused like any other inconsistent argument.
         self.notes = normalise_notes(chromatic_notes(shape[0]) if notes is None else notes, n_notes=shape[0])
         self.provenance = dict(provenance) if provenance is not None else make_provenance("PlateModel")
+        #: The file the model was read from (set by :meth:`read`), named in messages of its users; None otherwise.
+        self.source: str | None = None
 
     # ------------------------------------------------------------------ shape and access
     @property
@@ -145,6 +290,16 @@ class PlateModel:
     def std_y_mm(self) -> np.ndarray:
         """Noise standard deviation along y, array (n_notes, ny, nx) in mm."""
         return self.fields["std_y_mm"]
+
+    @property
+    def supported(self) -> np.ndarray:
+        """Nodes with data, bool array (n_notes, ny, nx): ``n_samples`` not 0 and every mean and noise field finite.
+
+        A model may have none (every node NaN, ``n_samples`` 0: valid per the format, e.g. a fit of too few
+        samples); it can be read and summarised, but not simulated.
+        """
+        finite = np.logical_and.reduce([np.isfinite(self.fields[name]) for name in _SUPPORT_FIELDS])
+        return finite & (self.n_samples != 0)
 
     def node_xy_mm(self) -> np.ndarray:
         """Coordinates of the grid nodes, array (ny, nx, 2) in mm."""
@@ -257,13 +412,23 @@ class PlateModel:
     @classmethod
     def from_frame(cls, frame: pd.DataFrame, metadata: Mapping[str, Any],
                    source: str | os.PathLike[str] | None = None) -> PlateModel:
-        """Build a model from its table and metadata, checking both; errors name ``source``.
+        """Build a model from its table and metadata, checking both; errors name ``source`` and the column.
+
+        The rules are those of ``docs/plate-model-format.md`` ("Validation"): numeric columns, finite grid
+        positions and frequencies, fields finite or NaN (NaN only at a node without data, ``n_samples`` 0; ``inf``
+        never), standard deviations and errors ``>= 0``, ``n_samples >= -1``, the same full rectangular grid for
+        every note with nodes on the plate at least :data:`MIN_NODE_SPACING_FRACTION` of the plate apart, and
+        metadata of the documented types. A valid model is read unchanged (the same arrays).
 
         Raises
         ------
         InputError
-            For a missing column, an unknown ``format_version``, an incomplete grid or inconsistent metadata.
+            For a missing or non-numeric column, a value the format does not allow (the message names the column
+            and the row), an unknown ``format_version``, an incomplete or irregular grid, or metadata of the wrong
+            type.
         """
+        if not isinstance(metadata, Mapping):
+            raise InputError(source, f"plate model metadata must be a JSON object, got {type(metadata).__name__}")
         if not metadata:
             raise InputError(source, "not a chladni plate model (no chladni_models metadata in the schema)")
         version = metadata.get("format_version")
@@ -273,38 +438,39 @@ class PlateModel:
         missing = [c for c in COLUMNS if c not in frame.columns]
         if missing:
             raise InputError(source, f"plate model lacks column(s) {', '.join(missing)}")
-        try:
-            plate = metadata["plate"]
-            plate_size = (float(plate["width_mm"]), float(plate["height_mm"]))
-            note_records = metadata["notes"]
-            grid = metadata["grid"]
-            ny, nx = int(grid["ny"]), int(grid["nx"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(source, f"plate-model metadata is incomplete ({exc!r})") from None
-        notes = normalise_notes(note_records, source)
-        frame = frame.sort_values(["note", "y_mm", "x_mm"], kind="stable")
-        xs = np.unique(frame["x_mm"].to_numpy(float))
-        ys = np.unique(frame["y_mm"].to_numpy(float))
+        plate_size, (ny, nx), notes, provenance = _checked_metadata(metadata, source)
+        check = _TableCheck(frame, source)
+        check.columns()
+        check.numbers(notes)
+        values = check.values
+        order = np.lexsort((values["x_mm"], values["y_mm"], values["note"]))  # as a stable sort by note, y, x
+        xs, ys = np.unique(values["x_mm"]), np.unique(values["y_mm"])
+        check.axes(xs, ys, plate_size)
         n = len(notes)
         if (xs.size, ys.size) != (nx, ny) or len(frame) != n * nx * ny:
             raise InputError(source, f"plate model grid is incomplete: {len(frame)} rows for {n} notes on a "
                                      f"{ny}x{nx} grid")
-        if not np.array_equal(np.unique(frame["note"].to_numpy()), np.arange(n)):
+        if not np.array_equal(np.unique(values["note"]), np.arange(n)):
             raise InputError(source, f"plate model notes must be 0-{n - 1}, matching its note table")
         shape = (n, ny, nx)
-        node_x = frame["x_mm"].to_numpy(float).reshape(shape)
-        node_y = frame["y_mm"].to_numpy(float).reshape(shape)
-        if not (np.array_equal(node_x, np.broadcast_to(xs[None, None, :], shape))
+        node_note = values["note"][order].reshape(shape)
+        node_x = values["x_mm"][order].reshape(shape)
+        node_y = values["y_mm"][order].reshape(shape)
+        if not (np.array_equal(node_note, np.broadcast_to(np.arange(n)[:, None, None], shape))
+                and np.array_equal(node_x, np.broadcast_to(xs[None, None, :], shape))
                 and np.array_equal(node_y, np.broadcast_to(ys[None, :, None], shape))):
             raise InputError(source, "plate model rows do not form the same full grid for every note")
+        frame = frame.iloc[order]
         arrays = {name: frame[name].to_numpy(float).reshape(shape) for name in FIELDS}
         try:
-            return cls(xs, ys, arrays["dx_mm"], arrays["dy_mm"], arrays["std_x_mm"], arrays["std_y_mm"],
-                       n_samples=frame["n_samples"].to_numpy().reshape(shape), se_dx_mm=arrays["se_dx_mm"],
-                       se_dy_mm=arrays["se_dy_mm"], notes=notes, plate_size_mm=plate_size,
-                       provenance=metadata.get("provenance", {}))
+            model = cls(xs, ys, arrays["dx_mm"], arrays["dy_mm"], arrays["std_x_mm"], arrays["std_y_mm"],
+                        n_samples=frame["n_samples"].to_numpy().reshape(shape), se_dx_mm=arrays["se_dx_mm"],
+                        se_dy_mm=arrays["se_dy_mm"], notes=notes, plate_size_mm=plate_size,
+                        provenance=provenance)
         except ValueError as exc:
             raise InputError(source, f"invalid plate model ({exc})") from None
+        model.source = None if source is None else str(source)
+        return model
 
     @classmethod
     def read(cls, path: str | os.PathLike[str]) -> PlateModel:
@@ -332,7 +498,14 @@ class PlateModel:
                 and self.provenance == other.provenance)
 
     def summary(self) -> dict[str, Any]:
-        """Plain-data summary: plate, grid, notes and per-note displacement and noise statistics (mm)."""
+        """Plain-data summary: plate, grid, notes and per-note displacement and noise statistics (mm).
+
+        A statistic over no node with data (a note left unfitted, a model without any supported node) is NaN, so a
+        printed summary says ``nan`` and a JSON one ``null``.
+        """
+        def stat(function: Any, values: np.ndarray) -> float:
+            return float(function(values)) if values.size else math.nan
+
         mag = np.hypot(self.dx_mm, self.dy_mm).reshape(self.n_notes, -1)
         noise = np.hypot(self.std_x_mm, self.std_y_mm).reshape(self.n_notes, -1)
         supported = np.isfinite(mag)
@@ -345,9 +518,9 @@ class PlateModel:
                 "amplitude": _nan_to_none(float(row["amplitude"])),
                 "duration_ms": _nan_to_none(float(row["duration_ms"])),
                 "supported_nodes": int(supported[i].sum()),
-                "median_displacement_mm": _nan_to_none(float(np.median(m))) if m.size else None,
-                "max_displacement_mm": _nan_to_none(float(np.max(m))) if m.size else None,
-                "median_noise_mm": _nan_to_none(float(np.median(s))) if s.size else None,
+                "median_displacement_mm": stat(np.median, m),
+                "max_displacement_mm": stat(np.max, m),
+                "median_noise_mm": stat(np.median, s),
             })
         finite = mag[supported]
         noise_finite = noise[supported]
@@ -358,9 +531,9 @@ class PlateModel:
             "frequency_range_hz": [float(self.notes["frequency_hz"].min()),
                                    float(self.notes["frequency_hz"].max())],
             "supported_fraction": float(supported.mean()),
-            "median_displacement_mm": float(np.median(finite)) if finite.size else None,
-            "max_displacement_mm": float(np.max(finite)) if finite.size else None,
-            "median_noise_mm": float(np.median(noise_finite)) if noise_finite.size else None,
+            "median_displacement_mm": stat(np.median, finite),
+            "max_displacement_mm": stat(np.max, finite),
+            "median_noise_mm": stat(np.median, noise_finite),
             "producer": self.provenance.get("producer"),
             "per_note": per_note,
         }

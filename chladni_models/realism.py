@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .plate_model import PlateModel
@@ -31,7 +33,10 @@ def plate_statistics(model: PlateModel, grid: int = 21, n_directions: int = 16,
         ``median_abs_correlation``: median over note pairs of ``|corr|`` of the fields (dx and dy stacked);
         ``controllable_fraction``: share of the nodes in the central ``inner_fraction`` of the plate where, in
         each of ``n_directions`` directions, some note pushes a particle at least ``min_push_mm``.
+        A model without supported nodes (all NaN) gives NaN for every figure.
     """
+    if not model.supported.any():
+        return dict.fromkeys(REAL_PLATE_RANGES, math.nan)
     w, h = model.plate_size_mm
     g = np.linspace(0.0, 1.0, grid)
     m = model if (model.grid_shape == (grid, grid) and np.allclose(model.x_mm, g * w)

@@ -14,6 +14,7 @@ e.g. one that did not decode) are dropped and counted.
 from __future__ import annotations
 
 import logging
+import numbers
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -50,8 +51,26 @@ def _rest_means(tracks: pd.DataFrame, anchor: int, window: tuple[int, int], tol_
     return means.reset_index()
 
 
+def _check_positions(tracks: pd.DataFrame, source: str | os.PathLike[str] | None) -> None:
+    """Every position of the tracks is a finite number; else an InputError naming the column, frame and particle."""
+    for column in ("x_px", "y_px", "x_mm", "y_mm"):
+        values = pd.to_numeric(tracks[column], errors="coerce").to_numpy(float)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            more = int(bad.sum()) - 1
+            given = tracks[column].iloc[row]
+            text = f"{float(given):g}" if isinstance(given, numbers.Real) else repr(given)
+            # The index label is the row in the file even after rows of other recordings were left out.
+            raise InputError(source, f"tracks column {column} holds {text} at row {tracks.index[row]} "
+                                     f"(frame {tracks['frame'].iloc[row]}, particle {tracks['particle'].iloc[row]})"
+                                     f"{f' and {more} other row(s)' if more else ''}: positions must be finite "
+                                     "numbers, not NaN or infinite")
+
+
 def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, average_rest: bool = True,
-                           rest_tolerance_px: float = 0.5) -> tuple[pd.DataFrame, dict[str, Any]]:
+                           rest_tolerance_px: float = 0.5, tracks_source: str | os.PathLike[str] | None = None
+                           ) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Build the samples table from tracks of an opened recording.
 
     Parameters
@@ -67,6 +86,8 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
     rest_tolerance_px : float
         How far (px) from its place at ``start_frame`` / ``end_frame`` a ball may be in a silent frame that
         is averaged.
+    tracks_source : path-like, optional
+        The file ``tracks`` was read from, named in the messages about them.
 
     Returns
     -------
@@ -80,14 +101,13 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
     required = list(TRACKS.required)
     missing = [c for c in required if c not in tracks.columns]
     if missing:
-        raise InputError(None, f"tracks lack column(s) {', '.join(missing)}")
+        raise InputError(tracks_source, f"tracks lack column(s) {', '.join(missing)}")
     if "recording" in tracks.columns and tracks["recording"].nunique() > 1:
         tracks = tracks[tracks["recording"] == recording.name]
         if tracks.empty:
             raise InputError(recording.path, f"the tracks hold no rows of recording {recording.name!r}")
     cols = tracks[required]
-    if not np.all(np.isfinite(cols[["x_px", "y_px", "x_mm", "y_mm"]].to_numpy(float))):
-        raise InputError(None, "tracks hold NaN or infinite positions")
+    _check_positions(cols, tracks_source)
     tracks = cols.sort_values("frame", kind="stable")
     frame_col = tracks["frame"].to_numpy()
     present = np.unique(frame_col)
@@ -212,7 +232,8 @@ def pool_samples(paths: Sequence[str | os.PathLike[str]]) -> tuple[pd.DataFrame,
     return pooled, metadata, upstream
 
 
-def extract_samples(tracks: pd.DataFrame, recording_dir: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict]:
+def extract_samples(tracks: pd.DataFrame, recording_dir: str | os.PathLike[str], *,
+                    tracks_source: str | os.PathLike[str] | None = None) -> tuple[pd.DataFrame, dict]:
     """One displacement sample per (play, ball seen before and after it) from a recording's tracks.
 
     Parameters
@@ -221,6 +242,8 @@ def extract_samples(tracks: pd.DataFrame, recording_dir: str | os.PathLike[str])
         Tracks table from :func:`chladni_models.tracking.track_recording`.
     recording_dir : path-like
         The recording folder (its plays: ``plays.csv`` or the pair file names).
+    tracks_source : path-like, optional
+        The file ``tracks`` was read from, named in the messages about them.
 
     Returns
     -------
@@ -237,7 +260,7 @@ def extract_samples(tracks: pd.DataFrame, recording_dir: str | os.PathLike[str])
         For an unreadable recording or tracks that lack columns or hold NaN.
     """
     recording = open_recording(recording_dir, require_corners=False)
-    return samples_from_recording(tracks, recording)
+    return samples_from_recording(tracks, recording, tracks_source=tracks_source)
 
 
 def displacement_errors(samples: pd.DataFrame, true_samples: pd.DataFrame, match_radius_mm: float = 0.05) -> np.ndarray:

@@ -21,10 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from .errors import InputError
 from .notes import as_note_indices
 from .plate_model import PlateModel
 
-__all__ = ["NOISE_MODES", "Simulator", "load_model"]
+__all__ = ["MAX_TABLE_BYTES", "NOISE_MODES", "Simulator", "load_model"]
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +33,8 @@ logger = logging.getLogger(__name__)
 NOISE_MODES = ("gaussian", "none", "residuals")
 
 _F32 = np.float32
+#: Memory the tables of a model on a non-uniform grid may take once resampled onto a uniform grid, bytes.
+MAX_TABLE_BYTES = 2 << 30
 
 
 def load_model(model: PlateModel | str | os.PathLike[str]) -> PlateModel:
@@ -72,8 +75,10 @@ class Simulator:
     Notes
     -----
     The tables need a uniform grid; a model on a non-uniform grid is first resampled (bilinearly) onto a
-    uniform grid with its smallest node spacing. Positions beyond the outermost nodes but on the plate use
-    the edge values (as :meth:`PlateModel.displacement` does). A cell with a NaN node (unsupported by data)
+    uniform grid with its smallest node spacing (refused when the tables would exceed :data:`MAX_TABLE_BYTES`).
+    A model without any node with data (:attr:`PlateModel.supported`) is refused with an :class:`InputError`
+    naming its file. Positions beyond the outermost nodes but on the plate use the edge values (as
+    :meth:`PlateModel.displacement` does). A cell with a NaN node (unsupported by data)
     gives NaN positions, which are flagged like positions off the plate.
     """
 
@@ -82,6 +87,10 @@ class Simulator:
         model = load_model(model)
         if noise not in NOISE_MODES:
             raise ValueError(f"noise must be one of {', '.join(NOISE_MODES)}, got {noise!r}")
+        if not model.supported.any():
+            # Valid as a file (a fit of too few samples), but every play would lose every particle.
+            raise InputError(model.source, "the plate model has no node with data (every field NaN, n_samples 0): "
+                                           "nothing to simulate")
         self.model = model
         self.noise = noise
         self.dtype = np.dtype(dtype)
@@ -95,6 +104,12 @@ class Simulator:
             h = min(np.diff(model.x_mm).min(), np.diff(model.y_mm).min())
             nx = int(np.ceil((model.x_mm[-1] - model.x_mm[0]) / h)) + 1
             ny = int(np.ceil((model.y_mm[-1] - model.y_mm[0]) / h)) + 1
+            table_bytes = 16 * self.n_notes * (nx - 1) * (ny - 1) * self.dtype.itemsize
+            if table_bytes > MAX_TABLE_BYTES:
+                # A few closely spaced nodes in an otherwise coarse grid would make the tables huge.
+                raise InputError(model.source, f"the non-uniform grid (smallest spacing {h:.3g} mm) would need "
+                                               f"{ny}x{nx} uniform nodes, {table_bytes / 2**30:.1f} GiB of "
+                                               f"simulator tables (at most {MAX_TABLE_BYTES / 2**30:g} GiB)")
             grid = model.resampled(np.linspace(model.x_mm[0], model.x_mm[-1], nx),
                                    np.linspace(model.y_mm[0], model.y_mm[-1], ny))
             logger.info("resampled the non-uniform model grid onto %dx%d nodes for the simulator tables", ny, nx)

@@ -15,10 +15,11 @@ the plate. The true positions of every frame go to ``truth_tracks.parquet`` in t
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
-import shutil
+import struct
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .fileio import provenance, write_parquet_table
+from .errors import InputError
+from .fileio import atomic_folder, check_output_folder, provenance, write_parquet_table
 from .plate_model import PlateModel
 from .recording import (
     DEFAULT_PARTICLE_DIAMETER_MM,
@@ -203,9 +205,14 @@ class _Writer:
         self.count = 0
         if layout == "video":
             self.path = folder / "video.mp4"
+            # A frame that cannot be written (a full disk) is a warning line per frame from OpenCV, and no error:
+            # quiet here, the finished file is checked instead (close()).
+            self.log_level = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
             self.video = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (size, size),
                                          isColor=False)
             if not self.video.isOpened():
+                cv2.utils.logging.setLogLevel(self.log_level)
                 raise RuntimeError("OpenCV cannot write MPEG-4 video (mp4v) here")
         elif layout == "images":
             (folder / "frames").mkdir()
@@ -224,8 +231,65 @@ class _Writer:
         self.count += 1
 
     def close(self) -> None:
-        if self.layout == "video":
+        """Finish the output; raises InputError for a video that could not be written completely."""
+        self.release()
+        if self.layout == "video" and not _mp4_complete(self.path):
+            raise InputError(self.path, f"cannot write ({_write_failure(self.path)})")
+
+    def release(self) -> None:
+        """Close the video file and give OpenCV its log level back (again: nothing)."""
+        import cv2
+
+        if self.layout == "video" and self.video is not None:
             self.video.release()
+            self.video = None
+            cv2.utils.logging.setLogLevel(self.log_level)
+
+    def __enter__(self) -> _Writer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+
+def _write_failure(path: Path) -> str:
+    """Why a file that OpenCV wrote is incomplete, in the OS's words when it can be told (OpenCV only warns)."""
+    try:
+        import resource
+
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+        if limit != resource.RLIM_INFINITY and path.stat().st_size >= limit:
+            return os.strerror(errno.EFBIG)
+    except ImportError:  # pragma: no cover - not POSIX
+        pass
+    if hasattr(os, "statvfs") and os.statvfs(path.parent).f_bavail == 0:
+        return os.strerror(errno.ENOSPC)
+    return "the video is incomplete: OpenCV could not write every frame"
+
+
+def _mp4_complete(path: Path) -> bool:
+    """Whether an MPEG-4 file is whole: its boxes tile the file exactly and the index (``moov``) is there."""
+    size = path.stat().st_size
+    offset, has_index = 0, False
+    with open(path, "rb") as fh:
+        while offset < size:
+            fh.seek(offset)
+            header = fh.read(8)
+            if len(header) < 8:
+                return False
+            length, kind = struct.unpack(">I4s", header)
+            if length == 1:  # a 64-bit length follows
+                wide = fh.read(8)
+                if len(wide) < 8:
+                    return False
+                length = struct.unpack(">Q", wide)[0]
+            elif length == 0:  # the box runs to the end of the file
+                length = size - offset
+            if length < 8:
+                return False
+            has_index |= kind == b"moov"
+            offset += length
+    return offset == size and has_index
 
 
 def _sprinkle(rng: np.random.Generator, xy: np.ndarray, n_new: int, size_mm: tuple[float, float],
@@ -273,36 +337,44 @@ def _separate(xy: np.ndarray, sep_mm: float, iterations: int = 8) -> np.ndarray:
 
 def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
                     params: SynthRecordingParameters | None = None, *, progress: bool = True,
-                    truth_source: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """Write a synthetic recording of ``truth`` into the folder ``out`` (which must not exist).
+                    truth_source: str | os.PathLike[str] | None = None, force: bool = False) -> dict[str, Any]:
+    """Write a synthetic recording of ``truth`` into the folder ``out``.
 
     Parameters
     ----------
     truth : PlateModel
         The plate the balls follow.
     out : path-like
-        Recording folder to create. It is built beside under a temporary name and renamed when complete.
+        Recording folder to create. It is built beside it in a temporary folder (``.NAME.partial-*``) and swapped
+        in when complete: a failure or an interrupt leaves no trace and an existing ``out`` as it was.
     params : SynthRecordingParameters, optional
         Defaults: 600 balls, 6 plays per note, 512 x 512 px MPEG-4 video, swept every 4 plays.
     progress : bool
         Show a progress bar on stderr.
     truth_source : path-like, optional
         File the truth plate was read from (recorded in the provenance).
+    force : bool
+        Replace an existing ``out`` (once the new recording is complete); without it an existing ``out`` is
+        refused.
 
     Returns
     -------
     dict
         Summary: ``n_frames``, ``n_plays``, ``n_particles_total`` (balls ever on the plate),
         ``n_fallen`` (balls that left the plate), ``n_collisions`` (balls pushed apart), ``layout``.
+
+    Raises
+    ------
+    InputError
+        ``out`` exists (without ``force``) or cannot be written: a file, a parent that is a file, a read-only
+        folder (all checked before any frame is drawn), a full disk.
     """
     from tqdm import tqdm
 
     p = params or SynthRecordingParameters()
     if p.layout not in ("video", "images", "pairs"):
         raise ValueError(f"layout must be video, images or pairs, got {p.layout!r}")
-    out = Path(out)
-    if out.exists():
-        raise FileExistsError(out)
+    out = check_output_folder(out, force=force)
     rng = np.random.default_rng(p.seed)
     size = int(p.size_px)
     width_mm, height_mm = truth.plate_size_mm
@@ -319,149 +391,145 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
 
     notes = truth.notes
     order = np.concatenate([rng.permutation(truth.n_notes) for _ in range(p.plays_per_note)])
-    tmp = out.parent / f".{out.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    # Built in a temporary folder beside `out`, swapped in when complete: an interrupt or a full disk leaves
+    # an existing recording as it was.
     name = out.name
-    writer = _Writer(tmp, p.layout, size, p.fps, p.quality, name)
+    bar = tqdm(total=len(order), desc="synth-recording", unit="play", disable=None if progress else True, leave=False)
+    with atomic_folder(out, force=force) as tmp, bar, _Writer(tmp, p.layout, size, p.fps, p.quality, name) as writer:
+        # Ball state.
+        xy = _sprinkle(rng, np.empty((0, 2)), p.n_particles, (width_mm, height_mm), margin, sep)
+        ids = np.arange(len(xy))
+        next_id = len(xy)
+        diam = p.particle_diameter_mm * np.exp(rng.normal(0, p.diameter_spread, len(xy)))
+        bright = rng.uniform(0.85, 1.0, len(xy))
+        truth_rows: list[pd.DataFrame] = []
+        plays_rows = []
+        frame_no = 0
+        n_fallen = 0
+        n_collisions = 0
+        exp_sub = 4
 
-    # Ball state.
-    xy = _sprinkle(rng, np.empty((0, 2)), p.n_particles, (width_mm, height_mm), margin, sep)
-    ids = np.arange(len(xy))
-    next_id = len(xy)
-    diam = p.particle_diameter_mm * np.exp(rng.normal(0, p.diameter_spread, len(xy)))
-    bright = rng.uniform(0.85, 1.0, len(xy))
-    truth_rows: list[pd.DataFrame] = []
-    plays_rows = []
-    frame_no = 0
-    n_fallen = 0
-    n_collisions = 0
-    exp_sub = 4
+        def emit(positions_mm: np.ndarray, moving: bool, play: int, filename: str | None = None,
+                 truth_mm: np.ndarray | None = None) -> None:
+            """Render and write one frame; positions (n, s, 2) in mm of the visible balls."""
+            nonlocal frame_no
+            vis = np.all((positions_mm[..., 0] >= 0) & (positions_mm[..., 0] <= width_mm)
+                         & (positions_mm[..., 1] >= 0) & (positions_mm[..., 1] <= height_mm), axis=1)
+            pos_px = mm_to_px(h, positions_mm[vis])
+            image = renderer.frame(pos_px, diam[vis] / 2 * px_per_mm, bright[vis])
+            writer.write(image, filename)
+            centre_mm = positions_mm[vis].mean(axis=1) if truth_mm is None else truth_mm[vis]
+            centre_px = mm_to_px(h, centre_mm)
+            truth_rows.append(pd.DataFrame({
+                "frame": np.full(int(vis.sum()), frame_no, np.int64), "particle": ids[vis].astype(np.int64),
+                "x_px": centre_px[:, 0], "y_px": centre_px[:, 1], "x_mm": centre_mm[:, 0], "y_mm": centre_mm[:, 1],
+                "diameter_mm": diam[vis], "moving": np.full(int(vis.sum()), moving), "play": np.full(
+                    int(vis.sum()), play, np.int64)}))
+            frame_no += 1
 
-    def emit(positions_mm: np.ndarray, moving: bool, play: int, filename: str | None = None,
-             truth_mm: np.ndarray | None = None) -> None:
-        """Render and write one frame; positions (n, s, 2) in mm of the visible balls."""
-        nonlocal frame_no
-        vis = np.all((positions_mm[..., 0] >= 0) & (positions_mm[..., 0] <= width_mm)
-                     & (positions_mm[..., 1] >= 0) & (positions_mm[..., 1] <= height_mm), axis=1)
-        pos_px = mm_to_px(h, positions_mm[vis])
-        image = renderer.frame(pos_px, diam[vis] / 2 * px_per_mm, bright[vis])
-        writer.write(image, filename)
-        centre_mm = positions_mm[vis].mean(axis=1) if truth_mm is None else truth_mm[vis]
-        centre_px = mm_to_px(h, centre_mm)
-        truth_rows.append(pd.DataFrame({
-            "frame": np.full(int(vis.sum()), frame_no, np.int64), "particle": ids[vis].astype(np.int64),
-            "x_px": centre_px[:, 0], "y_px": centre_px[:, 1], "x_mm": centre_mm[:, 0], "y_mm": centre_mm[:, 1],
-            "diameter_mm": diam[vis], "moving": np.full(int(vis.sum()), moving), "play": np.full(
-                int(vis.sum()), play, np.int64)}))
-        frame_no += 1
-
-    bar = tqdm(total=len(order), desc="synth-recording", unit="play", disable=not progress, leave=False)
-    rest_before = p.rest_frames
-    for k, note in enumerate(order):
-        note = int(note)
-        row = notes.iloc[note]
-        # Silent frames before the play; the first ones still show the balls that were there, then the
-        # freshly sprinkled ones appear.
-        if p.layout == "pairs":
-            start = frame_no
-            emit(xy[:, None, :], False, -1, pair_filename(name, k, row["frequency_hz"], row["duration_ms"],
-                                                          row["amplitude"] if np.isfinite(row["amplitude"])
-                                                          else 1.0, "in"))
-        else:
-            for _ in range(rest_before):
+        rest_before = p.rest_frames
+        for k, note in enumerate(order):
+            note = int(note)
+            row = notes.iloc[note]
+            # Silent frames before the play; the first ones still show the balls that were there, then the
+            # freshly sprinkled ones appear.
+            if p.layout == "pairs":
+                start = frame_no
+                emit(xy[:, None, :], False, -1, pair_filename(name, k, row["frequency_hz"], row["duration_ms"],
+                                                              row["amplitude"] if np.isfinite(row["amplitude"])
+                                                              else 1.0, "in"))
+            else:
+                for _ in range(rest_before):
+                    emit(xy[:, None, :], False, -1)
+                start = frame_no - 1
+            # The play.
+            mean = truth.displacement(note, xy)
+            std = truth.noise_std(note, xy)
+            mean = np.nan_to_num(mean)
+            std = np.nan_to_num(std)
+            end_xy = xy + mean + std * rng.standard_normal(xy.shape)
+            on_plate = ((end_xy[:, 0] >= 0) & (end_xy[:, 0] <= width_mm) & (end_xy[:, 1] >= 0)
+                        & (end_xy[:, 1] <= height_mm))
+            if on_plate.sum() > 1:
+                separated = _separate(end_xy[on_plate], sep)
+                moved = np.hypot(*(separated - end_xy[on_plate]).T) > 1e-9
+                n_collisions += int(moved.sum())
+                end_xy[on_plate] = separated
+            if p.layout != "pairs":
+                n = len(xy)
+                # Jittered path: a Brownian bridge about the straight line from start to end.
+                m = n_play_frames * exp_sub
+                steps = rng.standard_normal((n, m + 1, 2)) * (p.path_jitter_mm / math.sqrt(m / 4))
+                walk = np.cumsum(steps, axis=1)
+                t_grid = np.linspace(0, 1, m + 1)
+                bridge = walk - t_grid[None, :, None] * walk[:, -1:, :]
+                ease = 0.5 - 0.5 * np.cos(np.pi * t_grid)
+                path = xy[:, None, :] + ease[None, :, None] * (end_xy - xy)[:, None, :] + bridge
+                for f in range(n_play_frames):
+                    # Sub-exposure samples around the frame's mid-exposure time.
+                    centre = (f + 0.5) * exp_sub
+                    idx = np.clip(np.round(centre + (np.arange(exp_sub) - (exp_sub - 1) / 2) * p.exposure).astype(int),
+                                  0, m)
+                    emit(path[:, idx, :], True, k)
+            xy = end_xy
+            # Balls off the plate fall and are gone.
+            gone = ~on_plate
+            n_fallen += int(gone.sum())
+            if p.layout == "pairs":
+                emit(xy[:, None, :], False, -1, pair_filename(name, k, row["frequency_hz"], row["duration_ms"],
+                                                              row["amplitude"] if np.isfinite(row["amplitude"])
+                                                              else 1.0, "out"))
+                end = frame_no - 1
+            else:
                 emit(xy[:, None, :], False, -1)
-            start = frame_no - 1
-        # The play.
-        mean = truth.displacement(note, xy)
-        std = truth.noise_std(note, xy)
-        mean = np.nan_to_num(mean)
-        std = np.nan_to_num(std)
-        end_xy = xy + mean + std * rng.standard_normal(xy.shape)
-        on_plate = ((end_xy[:, 0] >= 0) & (end_xy[:, 0] <= width_mm) & (end_xy[:, 1] >= 0)
-                    & (end_xy[:, 1] <= height_mm))
-        if on_plate.sum() > 1:
-            separated = _separate(end_xy[on_plate], sep)
-            moved = np.hypot(*(separated - end_xy[on_plate]).T) > 1e-9
-            n_collisions += int(moved.sum())
-            end_xy[on_plate] = separated
+                end = frame_no - 1
+            plays_rows.append({"play": k, "note": str(row["name"]),
+                               "frequency_hz": round(float(row["frequency_hz"]), 3),
+                               "amplitude": round(float(row["amplitude"]), 4), "duration_ms": float(row["duration_ms"]),
+                               "start_frame": start, "end_frame": end})
+            if p.reset_every and (k + 1) % p.reset_every == 0:
+                gone[:] = True
+            xy, ids, diam, bright = xy[~gone], ids[~gone], diam[~gone], bright[~gone]
+            # Sprinkle fresh balls to top the plate up.
+            new = _sprinkle(rng, xy, p.n_particles - len(xy), (width_mm, height_mm), margin, sep)
+            if len(new):
+                xy = np.vstack([xy, new])
+                ids = np.concatenate([ids, np.arange(next_id, next_id + len(new))])
+                next_id += len(new)
+                diam = np.concatenate([diam, p.particle_diameter_mm * np.exp(rng.normal(0, p.diameter_spread,
+                                                                                        len(new)))])
+                bright = np.concatenate([bright, rng.uniform(0.85, 1.0, len(new))])
+            rest_before = p.rest_frames - 1
+            bar.update()
         if p.layout != "pairs":
-            n = len(xy)
-            # Jittered path: a Brownian bridge about the straight line from start to end.
-            m = n_play_frames * exp_sub
-            steps = rng.standard_normal((n, m + 1, 2)) * (p.path_jitter_mm / math.sqrt(m / 4))
-            walk = np.cumsum(steps, axis=1)
-            t_grid = np.linspace(0, 1, m + 1)
-            bridge = walk - t_grid[None, :, None] * walk[:, -1:, :]
-            ease = 0.5 - 0.5 * np.cos(np.pi * t_grid)
-            path = xy[:, None, :] + ease[None, :, None] * (end_xy - xy)[:, None, :] + bridge
-            for f in range(n_play_frames):
-                # Sub-exposure samples around the frame's mid-exposure time.
-                centre = (f + 0.5) * exp_sub
-                idx = np.clip(np.round(centre + (np.arange(exp_sub) - (exp_sub - 1) / 2) * p.exposure).astype(int),
-                              0, m)
-                emit(path[:, idx, :], True, k)
-        xy = end_xy
-        # Balls off the plate fall and are gone.
-        gone = ~on_plate
-        n_fallen += int(gone.sum())
-        if p.layout == "pairs":
-            emit(xy[:, None, :], False, -1, pair_filename(name, k, row["frequency_hz"], row["duration_ms"],
-                                                          row["amplitude"] if np.isfinite(row["amplitude"])
-                                                          else 1.0, "out"))
-            end = frame_no - 1
-        else:
             emit(xy[:, None, :], False, -1)
-            end = frame_no - 1
-        plays_rows.append({"play": k, "note": str(row["name"]), "frequency_hz": round(float(row["frequency_hz"]), 3),
-                           "amplitude": round(float(row["amplitude"]), 4), "duration_ms": float(row["duration_ms"]),
-                           "start_frame": start, "end_frame": end})
-        if p.reset_every and (k + 1) % p.reset_every == 0:
-            gone[:] = True
-        xy, ids, diam, bright = xy[~gone], ids[~gone], diam[~gone], bright[~gone]
-        # Sprinkle fresh balls to top the plate up.
-        new = _sprinkle(rng, xy, p.n_particles - len(xy), (width_mm, height_mm), margin, sep)
-        if len(new):
-            xy = np.vstack([xy, new])
-            ids = np.concatenate([ids, np.arange(next_id, next_id + len(new))])
-            next_id += len(new)
-            diam = np.concatenate([diam, p.particle_diameter_mm * np.exp(rng.normal(0, p.diameter_spread,
-                                                                                    len(new)))])
-            bright = np.concatenate([bright, rng.uniform(0.85, 1.0, len(new))])
-        rest_before = p.rest_frames - 1
-        bar.update()
-    if p.layout != "pairs":
-        emit(xy[:, None, :], False, -1)
-    bar.close()
-    writer.close()
+        writer.close()
 
-    info = {
-        "format_version": RECORDING_FORMAT_VERSION,
-        "name": name,
-        "plate_size_mm": [width_mm, height_mm],
-        "corners_px": {"top_left": corners[0].tolist(), "top_right": corners[1].tolist(),
-                       "bottom_right": corners[2].tolist(), "bottom_left": corners[3].tolist()},
-        "particle_diameter_mm": p.particle_diameter_mm,
-        "particle_polarity": "bright",
-        "camera": f"synthetic {size}x{size} 8-bit grayscale, {p.fps:g} frames/s, exposure "
-                  f"{p.exposure:g} of the frame interval",
-        "material": "synthetic plate; solder balls (Sn/Pb) on silicon",
-        "synthetic": True,
-    }
-    if p.layout != "pairs":
-        info["fps"] = p.fps
-        info["frames"] = "video.mp4" if p.layout == "video" else "frames"
-        pd.DataFrame(plays_rows, columns=list(PLAYS.columns)).to_csv(tmp / "plays.csv", index=False)
-    write_recording_json(tmp / "recording.json", info)
-    truth_tracks = pd.concat(truth_rows, ignore_index=True)
-    truth_tracks["recording"] = name
-    prov = provenance("chladni synth-recording", asdict(p),
-                      sources=[truth_source] if truth_source else None, upstream=[truth.provenance])
-    write_parquet_table(truth_tracks[list(TRUTH_TRACKS.columns)], tmp / TRUTH_FILE,
-                        table_metadata(TRUTH_TRACKS, plate_size_mm=(width_mm, height_mm), recording=info,
-                                       provenance=prov))
-    os.replace(tmp, out)
+        info = {
+            "format_version": RECORDING_FORMAT_VERSION,
+            "name": name,
+            "plate_size_mm": [width_mm, height_mm],
+            "corners_px": {"top_left": corners[0].tolist(), "top_right": corners[1].tolist(),
+                           "bottom_right": corners[2].tolist(), "bottom_left": corners[3].tolist()},
+            "particle_diameter_mm": p.particle_diameter_mm,
+            "particle_polarity": "bright",
+            "camera": f"synthetic {size}x{size} 8-bit grayscale, {p.fps:g} frames/s, exposure "
+                      f"{p.exposure:g} of the frame interval",
+            "material": "synthetic plate; solder balls (Sn/Pb) on silicon",
+            "synthetic": True,
+        }
+        if p.layout != "pairs":
+            info["fps"] = p.fps
+            info["frames"] = "video.mp4" if p.layout == "video" else "frames"
+            pd.DataFrame(plays_rows, columns=list(PLAYS.columns)).to_csv(tmp / "plays.csv", index=False)
+        write_recording_json(tmp / "recording.json", info)
+        truth_tracks = pd.concat(truth_rows, ignore_index=True)
+        truth_tracks["recording"] = name
+        prov = provenance("chladni synth-recording", asdict(p),
+                          sources=[truth_source] if truth_source else None, upstream=[truth.provenance])
+        write_parquet_table(truth_tracks[list(TRUTH_TRACKS.columns)], tmp / TRUTH_FILE,
+                            table_metadata(TRUTH_TRACKS, plate_size_mm=(width_mm, height_mm), recording=info,
+                                           provenance=prov))
     summary = {"n_frames": frame_no, "n_plays": len(order), "n_particles_total": int(next_id),
                "n_fallen": n_fallen, "n_collisions": n_collisions, "layout": p.layout, "px_per_mm": px_per_mm}
     logger.info("synthetic recording %s: %s", out, summary)

@@ -63,6 +63,14 @@ def print_json(data: Any) -> None:
     sys.stdout.write("\n")
 
 
+def write_json(path: str, data: Any) -> None:
+    """Write ``data`` as :func:`print_json` prints it to the file ``path``, atomically."""
+    from chladni_models.fileio import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(json_safe(data), indent=2, sort_keys=False) + "\n")
+
+
 # ---------------------------------------------------------------------------------------------- fit options
 def span_value(text: str) -> float | str:
     """argparse type: ``auto`` or a fraction in (0, 1]."""
@@ -137,3 +145,28 @@ def fit_summary_line(out: str, fitter: Any, elapsed_s: float) -> str:
             f"plate dropped), median {int(np.median(per_note))} per note, {span_text}, "
             f"{len(unfitted)} note(s) unfitted{(' (' + ', '.join(unfitted) + ')') if unfitted else ''}, "
             f"median standard error {se_med:.4f} mm, {elapsed_s:.1f} s")
+
+
+def add_task_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options that name a task on a plate model: ``--model``, ``--start``, ``--target``, ``--tolerance-mm``
+    (the tolerance's default from :data:`chladni_models.task.TOLERANCE_MM`)."""
+    from chladni_models.task import TOLERANCE_MM
+
+    parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
+    parser.add_argument("--start", type=positions, required=True, metavar="X,Y[;X,Y...]",
+                        help="start position of each particle, mm")
+    parser.add_argument("--target", type=positions, required=True, metavar="X,Y[;X,Y...]",
+                        help="target of each particle, mm")
+    parser.add_argument("--tolerance-mm", type=positive_float, default=TOLERANCE_MM,
+                        help=f"arrival radius, mm (default: {TOLERANCE_MM:g})")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value

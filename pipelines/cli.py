@@ -52,6 +52,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("train", "pipelines.train", "learn a note-playing policy from interaction with a simulated plate"),
     Command("evaluate", "pipelines.evaluate", "evaluate a trained policy beside the reference controllers"),
     Command("report", "pipelines.report", "write the HTML report of a training run, its figures and metrics"),
+    Command("export", "pipelines.export", "export a plate model as the lab's MATLAB maps, or results as CSV"),
 )
 
 _BY_NAME = {c.name: c for c in COMMANDS}
@@ -134,6 +135,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (0 success, 2 bad input or an output that cannot be written, 130
     interrupted by Ctrl-C, 143 terminated by SIGTERM)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    # From the first moment: a SIGTERM while the stage's modules load ends with the same one line.
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt as exc:  # before a command was chosen (while parsing or importing)
+        return _interrupted("chladni", exc)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupted(prog: str, exc: KeyboardInterrupt) -> int:
+    """Say how the run was stopped, in one line; the exit code of Ctrl-C (130) or SIGTERM (143)."""
+    terminated = isinstance(exc, _Terminated)
+    print(f"{prog}: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+    return 143 if terminated else 130
+
+
+def _main(argv: list[str]) -> int:
     chosen = _chosen(argv)
     # Without a known command argparse only prints help or an error: no stage module is imported ("" names none).
     parser = build_parser(chosen or "")
@@ -148,7 +167,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Third-party chatter (trackpy prints a line per frame at INFO) drowns our own summaries.
         for noisy in ("trackpy", "matplotlib", "numba", "PIL"):
             logging.getLogger(noisy).setLevel(logging.WARNING)
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args._run(args) or 0)
     except InputError as exc:
@@ -159,16 +177,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.close()
         return 0
     except KeyboardInterrupt as exc:
-        print(f"chladni {args.command}: {'terminated' if isinstance(exc, _Terminated) else 'interrupted'}",
-              file=sys.stderr)
-        return 143 if isinstance(exc, _Terminated) else 130
+        return _interrupted(f"chladni {args.command}", exc)
     except OSError as exc:
         # The last resort for a fault the stage did not name (writes go through fileio, which names the file).
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"chladni {args.command}: error: {where}{' '.join(str(exc.strerror or exc).split())}", file=sys.stderr)
         return 2
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,14 +2,15 @@
 
 Per note: RMSE of the mean field (mm, RMS length of the vector error), relative RMSE (RMSE / RMS of the
 reference field), magnitude-weighted median angle error, and noise std ratio. The model is resampled onto the
-reference's grid when the grids differ. A model compared with itself gives exactly 0.
+reference's grid when the grids differ. A model compared with itself gives exactly 0. --out also writes the
+comparison, as --json prints it, to a file.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from ._common import print_json
+from ._common import print_json, write_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,20 +19,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--inner-fraction", type=float, default=1.0,
                         help="compare only the central fraction of the plate (default: 1, all; 0.8: inner 80%%)")
     parser.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    parser.add_argument("--out", metavar="COMPARISON.json", help="also write the comparison as JSON to this file")
 
 
 def run(args: argparse.Namespace) -> int:
     from chladni_models.compare import compare_models
     from chladni_models.errors import InputError
+    from chladni_models.fileio import check_output_file
     from chladni_models.plate_model import PlateModel
 
     if not 0 < args.inner_fraction <= 1:
         raise InputError(None, f"--inner-fraction must be in (0, 1], got {args.inner_fraction}")
+    if args.out:
+        check_output_file(args.out)
     model = PlateModel.read(args.model)
     reference = PlateModel.read(args.reference)
     if model.n_notes != reference.n_notes:
         raise InputError(args.model, f"has {model.n_notes} notes but {args.reference} has {reference.n_notes}")
     result = compare_models(model, reference, inner_fraction=args.inner_fraction)
+    if args.out:
+        write_json(args.out, result)
     if args.json:
         print_json(result)
         return 0

@@ -2,9 +2,11 @@
 
 Rolls the policy in RUN_DIR out --rollouts times from the task's start on a simulation of --model (the
 learner again sees only the environment), and the random, greedy and DP controllers (which know the model) on
-the same task. Prints success rate, plays to target (median and quartiles) and the return over the first 60
-plays; --json prints them as JSON (keys success_rate, median_plays, return_60, ... at the top level for the
-policy, and under "baselines" for the controllers), --out writes that JSON to a file. Same seed, same JSON.
+the same task. Prints success rate (with its 95 % Wilson interval), plays to target (median and quartiles) and
+the return over the first 60 plays; --json prints them as JSON (keys success_rate, success_rate_ci95,
+median_plays, return_60, ... at the top level for the policy, and under "baselines" for the controllers), --out
+writes that JSON to a file (chladni report --evaluation shows it, chladni export turns it into CSV). On a
+terminal a status line names the policy or controller being rolled out. Same seed, same JSON.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     rollouts = default_of(evaluate_run, "rollouts")
     max_plays = default_of(evaluate_run, "max_plays")
+    seed = default_of(evaluate_run, "seed")
     baselines = ",".join(default_of(evaluate_run, "baselines"))
     dp_grid = default_of(DPController, "grid")
     parser.add_argument("run_dir", metavar="RUN_DIR", help="output folder of chladni train")
@@ -48,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"reference controllers, comma-separated, or none (default: {baselines}; "
                              "dp only for one particle)")
     parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--seed", type=int, default=seed, help=f"random seed (default: {seed})")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--out", metavar="EVALUATION.json", help="also write the JSON figures to this file")
 
@@ -59,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     from chladni_models.errors import InputError
     from chladni_models.evaluation import evaluate_run
-    from chladni_models.fileio import atomic_path, json_safe
+    from chladni_models.fileio import atomic_path, check_output_file, json_safe
 
     from ._common import print_json
 
@@ -67,6 +70,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, f"--rollouts must be at least 1, got {args.rollouts}")
     if args.max_plays < 1:
         raise InputError(None, f"--max-plays must be at least 1, got {args.max_plays}")
+    if args.dp_grid < 3:
+        raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
+    if args.out:
+        check_output_file(args.out)  # before the rollouts: a folder or an unwritable place is refused at once
     evaluation = evaluate_run(args.run_dir, args.model, rollouts=args.rollouts, max_plays=args.max_plays,
                               seed=args.seed, baselines=args.baselines, dp_grid=args.dp_grid, progress=True)
     doc = evaluation.as_dict()
@@ -76,11 +83,13 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(doc)
         return 0
-    rows = [("policy (" + evaluation.algo + ")", evaluation.policy), *evaluation.baselines.items()]
+    rows = [("policy (" + evaluation.algo + ")", doc), *doc["baselines"].items()]
     print(f"{args.run_dir}: {evaluation.policy.rollouts} rollouts of at most {evaluation.max_plays} plays, start "
           f"{doc['start_mm']} -> target {doc['target_mm']} mm, tolerance {evaluation.tolerance_mm} mm")
     for name, s in rows:
-        plays = ("-" if not math.isfinite(s.median_plays)
-                 else f"{s.median_plays:.0f} ({s.plays_q25:.0f}-{s.plays_q75:.0f})")
-        print(f"  {name:<18} success {s.success_rate:6.1%}  plays {plays:<14} return_60 {s.return_60:6.2f} mm")
+        plays = ("-" if not math.isfinite(s["median_plays"])
+                 else f"{s['median_plays']:.0f} ({s['plays_q25']:.0f}-{s['plays_q75']:.0f})")
+        low, high = s["success_rate_ci95"]
+        success = f"{s['success_rate']:6.1%} (95 % CI {low:.0%}-{high:.0%})"
+        print(f"  {name:<18} success {success:<26} plays {plays:<14} return_60 {s['return_60']:6.2f} mm")
     return 0

@@ -28,9 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from chladni_models.fileio import check_output_file
     from chladni_models.samples import pool_samples
 
     fitter = fitter_from_args(args, args.plate_size_mm)
+    check_output_file(args.out)
     frame, meta, upstream = pool_samples(args.samples)
     start = time.perf_counter()
     fitter.fit(frame, meta, source=args.samples[0] if len(args.samples) == 1 else None,

@@ -2,8 +2,9 @@
 
 The lab's one command: `chladni track` + `chladni samples` + `chladni fit` in one go, with progress bars and
 a summary paragraph at the end (samples per note, notes with too little data, median fit error estimate).
---tracks-out and --samples-out keep the intermediate tables when wanted. Fit options as for `chladni fit`,
-except that --span defaults to auto: a recording's data budget varies, and balls gather on the nodal lines.
+--tracks-out and --samples-out keep the intermediate tables when wanted; the outputs are written all or none
+(after the fit; a failure leaves every pre-existing one as it was). Fit options as for `chladni fit`, except
+that --span defaults to auto: a recording's data budget varies, and balls gather on the nodal lines.
 """
 
 from __future__ import annotations
@@ -63,28 +64,46 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from chladni_models.fileio import provenance, write_parquet_table
+    from tqdm import tqdm
+
+    from chladni_models.fileio import atomic_paths, check_output_files, provenance, write_parquet_table
     from chladni_models.samples import extract_samples
     from chladni_models.tracking import track_recording
 
     start = time.perf_counter()
     fitter = fitter_from_args(args)
+    outputs = [args.out, args.tracks_out, args.samples_out]
+    check_output_files(outputs)
     progress = sys.stderr.isatty()
     recording = Path(args.recording)
-    tracks, tracks_meta = track_recording(recording, jobs=args.jobs, progress=progress)
-    if args.tracks_out:
-        write_parquet_table(tracks, args.tracks_out, tracks_meta)
-    samples, samples_meta = extract_samples(tracks, recording)
-    samples_meta = dict(samples_meta)
-    samples_meta.setdefault("provenance", provenance("chladni fit-video (samples)", {},
-                                                     upstream=[tracks_meta.get("provenance", {})]))
-    if args.samples_out:
-        write_parquet_table(samples, args.samples_out, samples_meta)
-    fitter.fit(samples, samples_meta, source=str(recording), upstream=[samples_meta["provenance"]],
-               producer="chladni fit-video")
-    fitter.model_.provenance["parameters"]["recording"] = str(recording)
-    model = fitter.to_model()
-    model.write(args.out)
+    # One line for the stages: sample extraction has no bar of its own and takes seconds on a full recording.
+    with tqdm(total=3, desc="fit-video", disable=None, leave=False,
+              bar_format="{desc}: {n_fmt}/{total_fmt} stages [{elapsed}{postfix}]") as stages:
+        stages.set_postfix_str("tracking")
+        tracks, tracks_meta = track_recording(recording, jobs=args.jobs, progress=progress)
+        stages.update()
+        stages.set_postfix_str(f"samples from {len(tracks)} track rows")
+        samples, samples_meta = extract_samples(tracks, recording)
+        if not args.tracks_out:
+            del tracks  # not kept: hundreds of MB on a full recording, not needed by the fit
+        stages.update()
+        samples_meta = dict(samples_meta)
+        samples_meta.setdefault("provenance", provenance("chladni fit-video (samples)", {},
+                                                         upstream=[tracks_meta.get("provenance", {})]))
+        stages.set_postfix_str(f"fitting {len(samples)} samples")
+        fitter.fit(samples, samples_meta, source=str(recording), upstream=[samples_meta["provenance"]],
+                   producer="chladni fit-video")
+        fitter.model_.provenance["parameters"]["recording"] = str(recording)
+        model = fitter.to_model()
+        stages.update()
+    # All or nothing: the three outputs are written at the end and renamed into place together, so a failure
+    # (a full disk, an interrupt) leaves each pre-existing one as it was and none of the new ones.
+    with atomic_paths(outputs) as (out_tmp, tracks_tmp, samples_tmp):
+        if tracks_tmp is not None:
+            write_parquet_table(tracks, tracks_tmp, tracks_meta)
+        if samples_tmp is not None:
+            write_parquet_table(samples, samples_tmp, samples_meta)
+        model.write(out_tmp)
     elapsed = time.perf_counter() - start
     print(fit_summary_line(args.out, fitter, elapsed))
     print(summary_paragraph(fitter, samples_meta.get("counts", {}), elapsed))

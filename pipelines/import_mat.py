@@ -28,8 +28,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from chladni_models.fileio import check_output_file
     from chladni_models.matlab import read_mat_maps
 
+    check_output_file(args.out)
     model = read_mat_maps(args.maps, plate_size_mm=args.plate_size_mm, mode_info=args.mode_info)
     model.write(args.out)
     s = model.summary()

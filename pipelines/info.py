@@ -1,6 +1,7 @@
 """Summarise a plate model: notes, plate size, grid, displacement and noise; optionally plot every field.
 
-With --plot, writes a quiver grid of all notes' mean-displacement fields (PNG).
+With --plot, writes a quiver grid of all notes' mean-displacement fields (the lab paper's Fig. 7: axes in mm,
+notes by name and frequency, one colour scale) in the format of the file's suffix: .png, .pdf or .svg.
 """
 
 from __future__ import annotations
@@ -13,20 +14,28 @@ from ._common import print_json
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("plate", metavar="PLATE.parquet", help="plate model")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-    parser.add_argument("--plot", metavar="FIELDS.png", help="write a quiver grid of all fields")
+    parser.add_argument("--plot", metavar="FIELDS.png|.pdf|.svg",
+                        help="write a quiver grid of all fields (format from the suffix: .png, .pdf or .svg)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from chladni_models.fileio import check_output_file
     from chladni_models.plate_model import PlateModel
     from chladni_models.realism import plate_statistics
 
+    if args.plot:
+        from chladni_models.plotting import check_figure_path
+
+        check_output_file(args.plot)  # as given: "fields.png/" names a folder (a Path would drop the slash)
+        check_figure_path(args.plot)  # before any work: an unsupported suffix or an unwritable place
     model = PlateModel.read(args.plate)
     summary = model.summary()
     summary["realism"] = plate_statistics(model)
     if args.plot:
         from chladni_models.plotting import plot_fields
 
-        plot_fields(model, args.plot, title=f"{args.plate}: mean displacement per play")
+        plot_fields(model, args.plot, title=f"{args.plate}: mean displacement per play of each of the "
+                                            f"{model.n_notes} notes")
         summary["plot"] = args.plot
     if args.json:
         print_json(summary)

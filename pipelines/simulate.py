@@ -13,23 +13,17 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import default_of, positions, positive_float
+from ._common import add_task_arguments, default_of
 
 logger = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
     from chladni_models.controllers import CONTROLLERS, DPController
-    from chladni_models.task import EVAL_MAX_PLAYS, START_MODES, TOLERANCE_MM
+    from chladni_models.task import EVAL_MAX_PLAYS, START_MODES
 
+    add_task_arguments(parser)
     parser.add_argument("--controller", choices=CONTROLLERS, default="greedy",
                         help="reference controller (default: greedy); dp moves one particle")
-    parser.add_argument("--start", type=positions, required=True, metavar="X,Y[;X,Y...]",
-                        help="start position of each particle, mm")
-    parser.add_argument("--target", type=positions, required=True, metavar="X,Y[;X,Y...]",
-                        help="target of each particle, mm")
-    parser.add_argument("--tolerance-mm", type=positive_float, default=TOLERANCE_MM,
-                        help=f"arrival radius, mm (default: {TOLERANCE_MM:g})")
     parser.add_argument("--rollouts", type=int, default=100, help="independent episodes (default: 100)")
     parser.add_argument("--max-plays", type=int, default=EVAL_MAX_PLAYS,
                         help=f"plays per episode at most (default: {EVAL_MAX_PLAYS})")
@@ -52,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
 
     from chladni_models.controllers import make_controller, rollout
     from chladni_models.errors import InputError
-    from chladni_models.fileio import provenance, write_parquet_table
+    from chladni_models.fileio import check_output_file, provenance, write_parquet_table
     from chladni_models.plate_model import PlateModel
     from chladni_models.simulator import Simulator
     from chladni_models.tables import TRAJECTORIES, table_metadata
@@ -72,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, "the dp controller moves one particle: give one --start and one --target")
     if args.controller == "dp" and args.dp_grid < 3:
         raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
+    if args.out:
+        check_output_file(args.out)
     model = PlateModel.read(args.model)
     try:
         Task(target, args.tolerance_mm, model.plate_size_mm, start).check()

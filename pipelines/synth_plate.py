@@ -32,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from chladni_models.errors import InputError
+    from chladni_models.fileio import check_output_file
     from chladni_models.realism import REAL_PLATE_RANGES, plate_statistics
     from chladni_models.reference_plate import reference_plate
 
@@ -39,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, f"--grid must be at least 2, got {args.grid}")
     if not 1 <= args.notes <= 128:
         raise InputError(None, f"--notes must be 1-128, got {args.notes}")
+    check_output_file(args.out)
     model = reference_plate(args.seed, grid=args.grid, plate_size_mm=args.plate_size_mm, n_notes=args.notes,
                             duration_ms=args.duration_ms)
     model.write(args.out)

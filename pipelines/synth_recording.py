@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--truth", required=True, metavar="PLATE.parquet", help="truth plate model")
     parser.add_argument("--out", required=True, metavar="DIR", help="recording folder to create "
-                                                                   "(e.g. raw_videos/NAME; must not exist)")
+                                                                   "(e.g. raw_videos/NAME; must not exist unless "
+                                                                   "--force)")
     parser.add_argument("--particles", type=int, default=default("n_particles"),
                         help=f"balls on the plate (default: {default('n_particles')})")
     parser.add_argument("--plays-per-note", type=int, default=default("plays_per_note"),
@@ -42,15 +43,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="sweep the plate and sprinkle fresh balls every this many plays (0: never; "
                              f"default: {default('reset_every')})")
     parser.add_argument("--fps", type=float, default=default("fps"), help=f"frame rate (default: {default('fps'):g})")
-    parser.add_argument("--force", action="store_true", help="replace --out if it exists")
+    parser.add_argument("--force", action="store_true",
+                        help="replace --out if it exists (only once the new recording is complete)")
 
 
 def run(args: argparse.Namespace) -> int:
-    import shutil
     import sys
-    from pathlib import Path
 
     from chladni_models.errors import InputError
+    from chladni_models.fileio import check_output_folder
     from chladni_models.plate_model import PlateModel
     from chladni_models.synth_recording import SynthRecordingParameters, synth_recording
 
@@ -64,16 +65,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, f"--reset-every must be 0 or more, got {args.reset_every}")
     if not 1 <= args.fps <= 10000:
         raise InputError(None, f"--fps must be 1-10000, got {args.fps}")
+    out = check_output_folder(args.out, force=args.force)
     truth = PlateModel.read(args.truth)
-    out = Path(args.out)
-    if out.exists():
-        if not args.force:
-            raise InputError(out, "already exists (use --force to replace it)")
-        shutil.rmtree(out)
     params = SynthRecordingParameters(n_particles=args.particles, plays_per_note=args.plays_per_note,
                                       size_px=args.size, layout=args.layout, seed=args.seed,
                                       reset_every=args.reset_every, fps=args.fps)
-    s = synth_recording(truth, out, params, progress=sys.stderr.isatty(), truth_source=args.truth)
+    s = synth_recording(truth, out, params, progress=sys.stderr.isatty(), truth_source=args.truth, force=args.force)
     print(f"{out}: {s['layout']} recording, {s['n_plays']} plays, {s['n_frames']} frames "
           f"{args.size}x{args.size} px ({s['px_per_mm']:.2f} px/mm), {s['n_particles_total']} balls sprinkled, "
           f"{s['n_fallen']} fell off, {s['n_collisions']} pushed apart; truth in {out / 'truth_tracks.parquet'}")

@@ -40,13 +40,14 @@ def run(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from chladni_models.errors import InputError
-    from chladni_models.fileio import provenance, write_parquet_table
+    from chladni_models.fileio import check_output_file, provenance, write_parquet_table
     from chladni_models.recording import open_recording
     from chladni_models.tables import TRACKS, table_metadata
     from chladni_models.tracking import track
 
     if args.jobs < 1:
         raise InputError(None, f"--jobs must be at least 1, got {args.jobs}")
+    check_output_file(args.out)
     recordings = [open_recording(r, corners_px=args.corners_px, plate_size_mm=args.plate_size_mm)
                   for r in args.recordings]
     names = [r.name for r in recordings]

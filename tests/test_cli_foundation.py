@@ -19,10 +19,13 @@ def run_cli(*args, cwd=None):
 def test_help_lists_the_commands():
     out = run_cli("--help")
     assert out.returncode == 0
-    for command in ("import-mat", "synth-plate", "info", "compare"):
+    for command in ("import-mat", "synth-plate", "info", "compare", "report", "export"):
         assert command in out.stdout
-    for command in ("import-mat", "synth-plate", "info", "compare"):
+    for command in ("import-mat", "synth-plate", "info", "compare", "export"):
         assert run_cli(command, "--help").returncode == 0
+    # export comes right after report, the last stage it exports from.
+    names = [c.name for c in __import__("pipelines.cli", fromlist=["COMMANDS"]).COMMANDS]
+    assert names.index("export") == names.index("report") + 1
 
 
 def test_synth_info_compare_round_trip(tmp_path, capsys):
@@ -80,6 +83,8 @@ def bad_files(tmp_path):
     (["info", "{d}/cut.parquet"], "cut.parquet: not a readable Parquet plate model"),
     (["info", "{d}/foreign.parquet"], "foreign.parquet: not a readable Parquet"),
     (["compare", "{d}/ok.parquet", "{d}/absent.parquet"], "absent.parquet: no such file"),
+    (["info", "{d}/ok.parquet", "--plot", "{d}/fields.jpg"], "fields.jpg: unsupported figure format ('.jpg')"),
+    (["info", "{d}/absent.parquet", "--plot", "{d}/fields"], "fields: unsupported figure format (no suffix)"),
 ])
 def test_bad_input_one_line_exit_2_no_output(bad_files, args, message):
     out = run_cli(*[a.format(d=bad_files) for a in args])
@@ -94,3 +99,10 @@ def test_non_positive_plate_size_is_rejected(bad_files):
     out = run_cli("import-mat", bad_files / "nogrid.mat", "--plate-size-mm", "-5", "--out", bad_files / "o.parquet")
     assert out.returncode == 2 and "must be positive" in out.stderr
     assert not (bad_files / "o.parquet").exists()
+
+
+@pytest.mark.parametrize("suffix, magic", [(".pdf", b"%PDF-"), (".svg", b"<?xml"), (".PNG", b"\x89PNG")])
+def test_info_plot_writes_the_format_of_its_suffix(bad_files, suffix, magic):
+    plot = bad_files / f"fields{suffix}"
+    assert main(["info", str(bad_files / "ok.parquet"), "--plot", str(plot)]) == 0
+    assert plot.read_bytes()[:len(magic)] == magic

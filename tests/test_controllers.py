@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
@@ -48,6 +49,42 @@ def test_dp_value_is_exact_on_a_known_plate():
     # Off the target's row the target is out of reach: the cheapest end is losing the particle.
     assert dp.value[0, 100] > dp.loss_cost
     np.testing.assert_array_equal(dp.act(np.array([[[5.0, 25.0]], [[48.0, 25.0]]])), [0, 1])
+
+
+class RecordingBar:
+    """Stands in for tqdm: records how each bar was made, what it counted and what it showed."""
+
+    made: ClassVar[list[RecordingBar]] = []
+
+    def __init__(self, iterable=None, **options) -> None:
+        self.iterable, self.options, self.counted, self.postfix, self.closed = iterable, options, 0, "", False
+        RecordingBar.made.append(self)
+
+    def __iter__(self):
+        for item in self.iterable:
+            self.counted += 1
+            yield item
+
+    def set_postfix_str(self, text, refresh=True) -> None:
+        self.postfix = text
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@pytest.mark.parametrize("progress", [True, False])
+def test_dp_shows_progress_while_it_solves(monkeypatch, progress):
+    import tqdm
+
+    monkeypatch.setattr(tqdm, "tqdm", RecordingBar)
+    RecordingBar.made = []
+    dp = DPController(line_model(), (40.0, 25.0), 1.5, grid=41, progress=progress)
+    bars = {bar.options["desc"]: bar for bar in RecordingBar.made}
+    assert set(bars) == {"dp transitions", "dp solve"}
+    solve = bars["dp solve"]
+    assert solve.options["disable"] is (None if progress else True)  # None: shown on a terminal only
+    assert solve.counted == dp.iterations >= 2 and solve.closed
+    assert solve.postfix == f"residual {dp.residual:.3g} plays (stops below 0.001)"
 
 
 def test_dp_value_decreases_along_its_own_policy(dp0, plates):

@@ -4,6 +4,7 @@ learners, env-only access, the interaction loop, learning, seeds."""
 from __future__ import annotations
 
 import ast
+import io
 import json
 from pathlib import Path
 
@@ -304,6 +305,63 @@ def test_same_seed_same_numbers_different_seed_different(algo):
           for r in (a, b)]
     np.testing.assert_equal(ev[0].as_dict(), ev[1].as_dict())                # NaN (no arrival) equals NaN
     assert [r.return_ for r in a.log] == [r.return_ for r in b.log]
+
+
+def _serialised(state) -> bytes:
+    """A training state as torch.save writes it: equal bytes for equal tensors, generator states and values."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize("algo", list(learning.ALGORITHMS))
+def test_a_learner_restored_from_its_training_state_continues_exactly(algo):
+    cfg = learning.config_from_dict(algo, FAST[algo])
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    first = learning.make_learner(task, 8, cfg, seed=3)
+    env = DriftEnv()
+    for episode in range(3):
+        batch, _ = learning.run_episode(env, lambda xy: first.act(xy, explore=True), task, 30,
+                                        seed=0 if episode == 0 else None)
+        first.add_episode(batch)
+    saved = _serialised(first.training_state())
+    second = learning.make_learner(task, 8, cfg, seed=3)
+    second.rng.random(5)                                    # its own draws so far are replaced by the state's
+    second.load_training_state(torch.load(io.BytesIO(saved), weights_only=True))
+    assert _serialised(second.training_state()) == saved and second.episode == first.episode == 3
+    assert len(second.data) == len(first.data) > 0
+    for learner in (first, second):                        # the same next plays, fits and draws
+        batch, _ = learning.run_episode(DriftEnv(), lambda xy, lr=learner: lr.act(xy, explore=True), task, 30,
+                                        seed=11)
+        learner.add_episode(batch)
+    assert _serialised(second.training_state()) == _serialised(first.training_state())
+    assert _serialised(second.state_dict()) == _serialised(first.state_dict())
+    # The training state is a copy: training on does not change one taken before.
+    assert _serialised(torch.load(io.BytesIO(saved), weights_only=True)) == saved
+
+
+def test_a_training_state_of_another_algorithm_or_task_is_refused():
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    other = Task(np.array([[40.0, 40.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))   # another RBF grid
+    state = learning.make_learner(task, 8, RBFConfig(), seed=0).training_state()
+    with pytest.raises(ValueError, match="training state of 'nfq', not of 'nfq-paper'"):
+        learning.make_learner(task, 8, learning.PaperConfig(), seed=0).load_training_state(state)
+    with pytest.raises(ValueError, match="training state: moment"):
+        learning.make_learner(other, 8, RBFConfig(), seed=0).load_training_state(state)
+    paper = learning.make_learner(task, 8, learning.PaperConfig(), seed=0).training_state()
+    with pytest.raises(ValueError, match="training state: params"):
+        learning.make_learner(task, 4, learning.PaperConfig(), seed=0).load_training_state(paper)
+    mlp = learning.make_learner(task, 8, MLPConfig(hidden=(4,)), seed=0).training_state()
+    with pytest.raises(ValueError, match="training state: "):
+        learning.make_learner(task, 8, MLPConfig(hidden=(5,)), seed=0).load_training_state(mlp)
+
+
+def test_eval_every_0_means_no_evaluation():
+    env = DriftEnv()
+    task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+    result = learning.train(env, task, RBFConfig(), 3, seed=0, max_plays=20, eval_env=DriftEnv(box=False),
+                            eval_every=0)
+    assert result.checkpoints == {} and len(result.log) == 3
 
 
 @pytest.mark.parametrize("algo", list(learning.ALGORITHMS))

@@ -1,9 +1,11 @@
-"""Policy files (chladni_models.policy): version 2 round trips, and version-1 run folders as the code before the
-learners were split wrote them (``algo "nfq"`` with ``config["network"]``)."""
+"""Policy files (chladni_models.policy): version 3 round trips, the plate model found from the run folder
+(``run_model_path``), version-2 run folders (the model as typed) and version-1 ones as the code before the
+learners were split wrote them (``algo "nfq"`` with ``config["network"]``), and broken run folders."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +14,15 @@ import torch
 from chladni_models import learning
 from chladni_models.errors import InputError
 from chladni_models.fileio import sha256_file
-from chladni_models.policy import POLICY_FILE, POLICY_VERSION, WEIGHTS_FILE, load_policy, save_policy
+from chladni_models.policy import (
+    POLICY_FILE,
+    POLICY_VERSION,
+    WEIGHTS_FILE,
+    load_policy,
+    model_record,
+    run_model_path,
+    save_policy,
+)
 from chladni_models.task import Task, progress_reward
 
 torch.set_num_threads(1)
@@ -66,16 +76,34 @@ def _write_v1(run_dir, algo: str, config: dict, learner: learning.Learner) -> No
     (run_dir / POLICY_FILE).write_text(json.dumps(doc, indent=2) + "\n")
 
 
+#: The training environment's arguments, as chladni train stores them (the model is added per test).
+ENV = {"start": [[10.0, 25.0]], "target": [[30.0, 25.0]], "tolerance_mm": 1.5, "max_episode_steps": 110,
+       "start_mode": "box"}
+
+
+def _write_v2(run_dir, learner: learning.Learner, model: str) -> None:
+    """A version-2 run folder as the code before the model record wrote it: env.model as typed on the command line
+    (relative to the folder chladni train ran in), its sha256 only in the provenance."""
+    run_dir.mkdir()
+    torch.save(learner.state_dict(), run_dir / WEIGHTS_FILE)
+    doc = {"format": "chladni-nfq-policy", "version": 2, "algo": learner.algo,
+           "config": learning.config_to_dict(learner.config), "task": TASK.to_dict(), "n_notes": N_NOTES, "seed": 0,
+           "episodes": 1, "env": {**ENV, "model": model},
+           "weights": {"file": WEIGHTS_FILE, "sha256": sha256_file(run_dir / WEIGHTS_FILE)}, "checkpoints": {},
+           "provenance": {"producer": "chladni train", "sources": [{"path": model, "sha256": sha256_file(model)}]}}
+    (run_dir / POLICY_FILE).write_text(json.dumps(doc, indent=2) + "\n")
+
+
 def _probe() -> np.ndarray:
     return np.random.default_rng(1).uniform(5, 45, (16, 1, 2))
 
 
 @pytest.mark.parametrize("algo", list(learning.ALGORITHMS))
-def test_version_2_round_trip_restores_the_learner(tmp_path, algo):
+def test_version_3_round_trip_restores_the_learner(tmp_path, algo):
     learner = _trained(algo)
-    save_policy(tmp_path / "run", learner, seed=0, episodes=1, env={}, provenance={})
+    save_policy(tmp_path / "run", learner, seed=0, episodes=1, env=ENV, provenance={})
     doc = json.loads((tmp_path / "run" / POLICY_FILE).read_text())
-    assert doc["version"] == POLICY_VERSION == 2 and doc["algo"] == algo
+    assert doc["version"] == POLICY_VERSION == 3 and doc["algo"] == algo
     assert set(doc["config"]) == set(learning.ALGORITHMS[algo].config_class.__dataclass_fields__)
     loaded, _ = load_policy(tmp_path / "run")
     assert type(loaded) is type(learner) and loaded.config == learner.config
@@ -123,12 +151,123 @@ def test_a_dropped_field_that_never_changed_the_rbf_is_ignored(tmp_path):
 
 def test_unknown_versions_and_settings_are_refused(tmp_path):
     learner = _trained("nfq")
-    save_policy(tmp_path / "run", learner, seed=0, episodes=1, env={}, provenance={})
+    save_policy(tmp_path / "run", learner, seed=0, episodes=1, env=ENV, provenance={})
     path = tmp_path / "run" / POLICY_FILE
     doc = json.loads(path.read_text())
-    path.write_text(json.dumps({**doc, "version": 3}))
-    with pytest.raises(InputError, match="unsupported policy version 3"):
+    path.write_text(json.dumps({**doc, "version": 4}))
+    with pytest.raises(InputError, match="unsupported policy version 4 .this version reads 1, 2, 3."):
         load_policy(tmp_path / "run")
     path.write_text(json.dumps({**doc, "config": {**doc["config"], "network": "rbf"}}))
     with pytest.raises(InputError, match="corrupt policy description.*network"):
         load_policy(tmp_path / "run")
+
+
+# ---------------------------------------------------------------------------------------------- the plate model
+def _run_with_model(tmp_path, learner=None):
+    """A version-3 run folder runs/run trained on models/plate.parquet (any bytes: only the path and sha matter)."""
+    model = tmp_path / "models" / "plate.parquet"
+    model.parent.mkdir()
+    model.write_bytes(b"plate model bytes")
+    run = tmp_path / "runs" / "run"
+    save_policy(run, learner or _trained("nfq"), seed=0, episodes=1, env={**ENV, "model": model}, provenance={})
+    return run, model
+
+
+def test_the_model_is_stored_relative_to_the_run_with_its_sha256_and_found_from_anywhere(tmp_path, monkeypatch):
+    run, model = _run_with_model(tmp_path)
+    stored = json.loads((run / POLICY_FILE).read_text())["env"]["model"]
+    assert stored == {"path": "../../models/plate.parquet", "absolute": str(model.resolve()),
+                      "sha256": sha256_file(model)}
+    monkeypatch.chdir(model.parent)                                   # any working directory
+    _, doc = load_policy(run)
+    assert run_model_path(run, doc) == run / "../../models/plate.parquet"
+    assert run_model_path(run, json.loads((run / POLICY_FILE).read_text())) == run / "../../models/plate.parquet"
+    # What the evaluation and the report read: a path usable from here, and where it came from.
+    assert doc["env"]["model"] == str(run / "../../models/plate.parquet") and doc["env"]["model_record"]["path"]
+    assert doc["env"]["start"] == ENV["start"]
+
+
+def test_a_run_moved_away_from_its_model_falls_back_to_the_absolute_path(tmp_path):
+    run, model = _run_with_model(tmp_path)
+    moved = tmp_path / "elsewhere" / "deeper" / "run"
+    moved.parent.mkdir(parents=True)
+    run.rename(moved)                                                  # ../../models is elsewhere/models now
+    assert run_model_path(moved, load_policy(moved)[1]) == model.resolve()
+    model.unlink()
+    with pytest.raises(InputError, match=f"which is missing .nor at {model.resolve()}.$"):
+        run_model_path(moved, load_policy(moved)[1])
+
+
+def test_a_missing_or_changed_model_is_named_with_the_run_it_came_from(tmp_path):
+    run, model = _run_with_model(tmp_path)
+    model.write_bytes(b"other bytes")
+    with pytest.raises(InputError, match="names the plate model ../../models/plate.parquet, which has changed "
+                                         "since training .sha256 [0-9a-f]{16}... then, [0-9a-f]{16}... now."):
+        run_model_path(run, load_policy(run)[1])
+    model.unlink()
+    with pytest.raises(InputError) as err:
+        run_model_path(run, load_policy(run)[1])
+    assert str(err.value) == f"{run / POLICY_FILE}: names the plate model ../../models/plate.parquet, which is missing"
+    # Loading the policy does not need the model (evaluate --model gives another one).
+    assert load_policy(run)[1]["env"]["model"] == str(run / "../../models/plate.parquet")
+
+
+def test_version_2_runs_keep_the_model_as_typed_relative_to_the_training_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "plate.parquet").write_bytes(b"plate model bytes")
+    learner = _trained("nfq")
+    _write_v2(tmp_path / "run", learner, "plate.parquet")
+    loaded, doc = load_policy(tmp_path / "run")
+    assert doc["version"] == POLICY_VERSION and doc["env"]["model"] == "plate.parquet"
+    assert np.array_equal(loaded.q_values(_probe()), learner.q_values(_probe()))
+    assert run_model_path(tmp_path / "run", doc) == Path("plate.parquet")
+    (tmp_path / "plate.parquet").write_bytes(b"changed")           # the provenance's sha256 is checked
+    with pytest.raises(InputError, match="has changed since training"):
+        run_model_path(tmp_path / "run", doc)
+    monkeypatch.chdir(tmp_path / "run")
+    with pytest.raises(InputError, match=r"run/policy.json: names the plate model plate.parquet \(relative to the "
+                                         r"folder chladni train ran in\), which is missing$"):
+        run_model_path(tmp_path / "run", doc)
+
+
+def test_model_record_relative_to_a_folder_not_yet_made(tmp_path):
+    (tmp_path / "plate.parquet").write_bytes(b"x")
+    record = model_record(tmp_path / "plate.parquet", tmp_path / "a" / "run", sha256="f" * 64)
+    assert record == {"path": "../../plate.parquet", "absolute": str((tmp_path / "plate.parquet").resolve()),
+                      "sha256": "f" * 64}
+
+
+# ---------------------------------------------------------------------------------------------- broken run folders
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda d: {k: v for k, v in d.items() if k != "env"}, "corrupt policy description (no 'env')"),
+    (lambda d: {**d, "env": {"target": [[1, 2]]}}, "corrupt policy description (env has no start, tolerance_mm)"),
+    (lambda d: {**d, "env": "plate.parquet"}, "corrupt policy description (env is not an object)"),
+    (lambda d: [d], "corrupt policy description (not a JSON object)"),
+    (lambda d: {k: v for k, v in d.items() if k != "task"}, "corrupt policy description (no 'task')"),
+])
+def test_a_corrupt_policy_description_is_one_line_naming_the_file(tmp_path, change, message):
+    save_policy(tmp_path / "run", _trained("nfq"), seed=0, episodes=1, env=ENV, provenance={})
+    path = tmp_path / "run" / POLICY_FILE
+    path.write_text(json.dumps(change(json.loads(path.read_text()))))
+    with pytest.raises(InputError) as err:
+        load_policy(tmp_path / "run")
+    assert str(err.value) == f"{path}: {message}"
+
+
+@pytest.mark.parametrize("weights", [b"garbage, not a torch file", "truncated", "another algorithm's"])
+def test_corrupt_weights_are_one_line_naming_the_file(tmp_path, weights):
+    save_policy(tmp_path / "run", _trained("nfq"), seed=0, episodes=1, env=ENV, provenance={})
+    pt = tmp_path / "run" / WEIGHTS_FILE
+    if weights == "truncated":
+        weights = pt.read_bytes()[:200]
+    elif weights == "another algorithm's":
+        torch.save(_trained("nfq-paper").state_dict(), pt)
+        weights = pt.read_bytes()
+    pt.write_bytes(weights)
+    path = tmp_path / "run" / POLICY_FILE
+    doc = json.loads(path.read_text())
+    path.write_text(json.dumps({**doc, "weights": {"file": WEIGHTS_FILE, "sha256": sha256_file(pt)}}))
+    with pytest.raises(InputError) as err:
+        load_policy(tmp_path / "run")
+    text = str(err.value)
+    assert text.startswith(f"{pt}: unreadable policy weights (") and "\n" not in text and len(text) < 400

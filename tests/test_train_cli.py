@@ -1,8 +1,11 @@
-"""`chladni train` and `chladni evaluate` on tiny runs: outputs, determinism, bad input."""
+"""`chladni train` and `chladni evaluate` on tiny runs: outputs, determinism, bad input, the run folder (refused
+when it exists, replaced only when complete, independent of the working directory). Checkpoints and resume are in
+tests/test_resume.py."""
 
 from __future__ import annotations
 
 import json
+import os
 
 import pandas as pd
 import pytest
@@ -35,8 +38,12 @@ def test_train_writes_policy_and_learning_log(plate, tmp_path, capsys, algo):
     assert _train(plate, tmp_path / "run", algo, extra=FAST[algo]) == 0
     assert "greedy evaluation" in capsys.readouterr().out
     doc = json.loads((tmp_path / "run" / "policy.json").read_text())
-    assert doc["algo"] == algo and doc["episodes"] == 2 and doc["n_notes"] == 52 and doc["version"] == 2
+    assert doc["algo"] == algo and doc["episodes"] == 2 and doc["n_notes"] == 52 and doc["version"] == 3
     assert doc["env"]["max_episode_steps"] == 20 and set(doc["checkpoints"]) == {"1", "2"}
+    # The plate model relative to the run folder (the run's parent's sibling here), with its sha256.
+    assert doc["env"]["model"]["path"] == os.path.relpath(plate, tmp_path / "run")
+    assert doc["env"]["model"]["absolute"] == str(plate.resolve()) and len(doc["env"]["model"]["sha256"]) == 64
+    assert not (tmp_path / "run.partial").exists()
     assert doc["checkpoints"]["2"]["max_plays"] == 20
     assert doc["task"]["target_mm"] == [[20.0, 10.0]]
     assert (tmp_path / "run" / "policy.pt").exists() and (tmp_path / "run" / "q_snapshots.pt").exists()
@@ -136,3 +143,147 @@ def test_train_options_take_their_defaults_from_where_they_are_defined(plate, tm
     capsys.readouterr()
     doc = json.loads((tmp_path / "run" / "policy.json").read_text())
     assert doc["episodes"] == ALGORITHMS["nfq"].default_episodes == 20
+
+
+def _tree(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_an_existing_run_folder_is_refused_and_replaced_only_with_force_once_complete(plate, tmp_path, capsys,
+                                                                                     monkeypatch):
+    run = tmp_path / "run"
+    assert _train(plate, run, seed=0) == 0
+    before = _tree(run)
+    assert _train(plate, run, seed=1) == 2
+    assert f"{run}: exists; use --force" in capsys.readouterr().err
+    assert _tree(run) == before
+    # A --force run that fails (here: interrupted) leaves the old run byte for byte, and its own progress aside.
+    from chladni_models.learning import RBFLearner
+
+    def interrupted(self, batch):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(RBFLearner, "add_episode", interrupted)
+        assert _train(plate, run, seed=1, extra=["--force"]) == 130
+    assert _tree(run) == before and (tmp_path / "run.partial").is_dir()
+    assert main(["train", "--resume", str(run)]) == 0     # the interrupted run's --force is kept
+    assert _tree(run) != before and json.loads((run / "policy.json").read_text())["seed"] == 1
+    assert not (tmp_path / "run.partial").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]     # no temporary folders left beside it
+
+
+def test_a_mistyped_out_fails_before_the_model_is_read_or_anything_trained(plate, tmp_path, capsys, monkeypatch):
+    import functools
+
+    import chladni_models.learning
+
+    @functools.wraps(chladni_models.learning.train)          # the options take their defaults from its signature
+    def never(*args, **kwargs):
+        raise AssertionError("trained despite a bad --out")
+
+    monkeypatch.setattr(chladni_models.learning, "train", never)
+    existing = tmp_path / "real.parquet"
+    existing.write_bytes(b"a plate model")
+    args = ["train", "--model", str(tmp_path / "missing.parquet"), "--start", "10,10", "--target", "20,10",
+            "--out", str(existing)]
+    assert main(args) == 2
+    assert f"{existing}: is a file; give a folder" in capsys.readouterr().err
+    assert existing.read_bytes() == b"a plate model" and sorted(p.name for p in tmp_path.iterdir()) == ["real.parquet"]
+    assert main([*args[:-1], str(tmp_path / "run")]) == 2        # a good --out: now the model is read
+    assert "missing.parquet: no such file" in capsys.readouterr().err
+    assert main(["train", "--start", "10,10", "--out", str(tmp_path / "run")]) == 2
+    assert "--model, --target required (or --resume RUN_DIR" in capsys.readouterr().err
+
+
+def test_eval_every_0_trains_without_evaluations(plate, tmp_path, capsys):
+    args = ["train", "--model", str(plate), "--start", "10,10", "--target", "20,10", "--episodes", "3",
+            "--max-plays", "20", "--eval-every", "0", "--out", str(tmp_path / "run")]
+    assert main(args) == 0
+    assert "no greedy evaluation (--eval-every 0)" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "run" / "policy.json").read_text())
+    log = pd.read_parquet(tmp_path / "run" / "learning_log.parquet")
+    assert doc["checkpoints"] == {} and len(log) == 3 and log["eval_success_rate"].isna().all()
+    assert main([*args[:-3], "-1", "--out", str(tmp_path / "r2")]) == 2
+    assert "--eval-every must be at least 0, got -1" in capsys.readouterr().err
+
+
+def test_same_seed_same_files(plate, tmp_path):
+    """policy.pt and q_snapshots.pt are the same bytes for the same seed (torch names its archive after the
+    file: they are serialised in memory first), so policy.json's weights checksum is reproducible too."""
+    assert _train(plate, tmp_path / "a") == 0 and _train(plate, tmp_path / "b") == 0
+    for name in ("policy.pt", "q_snapshots.pt"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+
+
+def test_a_run_folder_works_from_any_folder_and_names_its_model_when_it_is_missing(plate, tmp_path, capsys,
+                                                                                  monkeypatch):
+    work = tmp_path / "work"
+    (work / "models").mkdir(parents=True)
+    model = work / "models" / "plate.parquet"
+    model.write_bytes(plate.read_bytes())
+    monkeypatch.chdir(work)
+    assert main(["train", "--model", "models/plate.parquet", "--start", "10,10", "--target", "20,10",
+                 "--episodes", "2", "--max-plays", "20", "--eval-every", "1", "--eval-rollouts", "2",
+                 "--eval-max-plays", "20", "--out", "runs/run"]) == 0
+    doc = json.loads((work / "runs" / "run" / "policy.json").read_text())
+    assert doc["env"]["model"]["path"] == "../../models/plate.parquet"
+    # The report finds the model the run was trained on from another folder (policy.json's path is the run's).
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    capsys.readouterr()
+    assert main(["report", str(work / "runs" / "run"), "--rollouts", "1", "--dp-grid", "21", "--out", "rep"]) == 0
+    assert (elsewhere / "rep" / "index.html").is_file()
+    # Moved together, the run and its model still find each other (the absolute path is only the fallback).
+    os.replace(work, tmp_path / "moved")
+    from chladni_models.policy import load_policy, run_model_path
+
+    run = tmp_path / "moved" / "runs" / "run"
+    assert run_model_path(run, load_policy(run)[1]) == run / "../../models/plate.parquet"
+    (tmp_path / "moved" / "models" / "plate.parquet").unlink()
+    with pytest.raises(Exception, match="names the plate model ../../models/plate.parquet, which is missing"):
+        run_model_path(run, load_policy(run)[1])
+
+
+def test_a_policy_without_env_or_with_corrupt_weights_is_one_line_naming_the_file(plate, tmp_path, capsys):
+    import hashlib
+
+    run = tmp_path / "run"
+    assert _train(plate, run) == 0
+    capsys.readouterr()
+    path = run / "policy.json"
+    doc = json.loads(path.read_text())
+    path.write_text(json.dumps({k: v for k, v in doc.items() if k != "env"}))
+    assert main(["evaluate", str(run), "--model", str(plate)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"chladni evaluate: error: {path}: corrupt policy description (no 'env')"
+    garbage = b"not a torch file at all"
+    (run / "policy.pt").write_bytes(garbage)
+    checksum = hashlib.sha256(garbage).hexdigest()
+    path.write_text(json.dumps({**doc, "weights": {"file": "policy.pt", "sha256": checksum}}))
+    assert main(["evaluate", str(run), "--model", str(plate)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"chladni evaluate: error: {run / 'policy.pt'}: unreadable policy weights (")
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_training_runs_blas_on_one_thread(plate, tmp_path, monkeypatch):
+    """The learners' matrices are small: OpenBLAS's threads made 200 episodes 2.5-6 times slower (and changed
+    the last bits for several particles), so chladni train pins BLAS to one thread while it trains."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import functools
+
+    import chladni_models.learning
+
+    original = chladni_models.learning.train
+    seen = []
+
+    @functools.wraps(original)
+    def train(*args, **kwargs):
+        seen.extend(i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas")
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(chladni_models.learning, "train", train)
+    assert _train(plate, tmp_path / "run") == 0
+    assert seen and set(seen) == {1}

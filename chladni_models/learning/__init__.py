@@ -16,8 +16,8 @@ Three algorithms, by name (``chladni train --algo``, :data:`ALGORITHMS`):
 
 The other files: :mod:`.base` (what the learners share: :class:`Transitions`, :class:`EpisodeRecord`, input
 scaling, probe states, the :class:`Learner` protocol, the linear epsilon decay) and :mod:`.loop`
-(:func:`run_episode`, :func:`evaluate`, :func:`train`). This module holds the registry and the configuration
-helpers.
+(:func:`run_episode`, :func:`evaluate`, :func:`train`, and :class:`TrainingState`: the checkpoints that a
+run resumes from). This module holds the registry and the configuration helpers.
 
 The learners see only the environment: observations (particle positions in mm), Discrete actions (notes),
 the paper's progress reward and the episode ends, through ``env.reset`` and ``env.step``. They import nothing
@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 
 from ..task import Task
 from .base import EpisodeRecord, Learner, LinearEpsilonConfig, Transitions, probe_states, scale_inputs
-from .loop import EvaluationResult, TrainingResult, evaluate, run_episode, train
+from .loop import EvaluationResult, TrainingResult, TrainingState, evaluate, run_episode, train
 from .mlp import EnsembleMLP, MLPConfig, MLPLearner
 from .paper import PaperConfig, PaperLearner, PaperNetworks, levenberg_marquardt, q_targets_paper
 from .rbf import RBFConfig, RBFLearner, RBFNetwork
@@ -58,6 +58,7 @@ __all__ = [
     "RBFLearner",
     "RBFNetwork",
     "TrainingResult",
+    "TrainingState",
     "Transitions",
     "algorithm_of",
     "config_from_dict",

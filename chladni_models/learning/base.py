@@ -1,5 +1,6 @@
 """What the learners share: transition batches, the learning-log record, input scaling, probe states, the
-:class:`Learner` protocol and the linear epsilon decay of the ``nfq`` and ``nfq-mlp`` configurations.
+:class:`Learner` protocol, the linear epsilon decay of the ``nfq`` and ``nfq-mlp`` configurations, and the
+conversions of training state (numpy arrays and generators) to what ``torch.load(weights_only=True)`` reads back.
 
 Positions are mm (origin at the plate's top-left corner, x right, y down); a batch of ``n`` states of ``P``
 particles is an array (n, P, 2).
@@ -7,6 +8,7 @@ particles is an array (n, P, 2).
 
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol, runtime_checkable
@@ -21,9 +23,15 @@ __all__ = [
     "Learner",
     "LinearEpsilonConfig",
     "Transitions",
+    "array_like",
+    "check_training_state",
+    "from_tensor",
+    "generator_state",
     "probe_states",
     "scale_inputs",
+    "set_generator_state",
     "task_goals",
+    "to_tensor",
 ]
 
 logger = logging.getLogger(__name__)
@@ -69,6 +77,15 @@ class Transitions(NamedTuple):
         """This batch followed by ``other``."""
         return Transitions(*(np.concatenate([a, b]) for a, b in zip(self, other, strict=True)))
 
+    def to_tensors(self) -> dict[str, torch.Tensor]:
+        """The batch as tensors (copies, same dtypes and values), by field name: for a checkpoint."""
+        return {name: to_tensor(value) for name, value in zip(self._fields, self, strict=True)}
+
+    @classmethod
+    def from_tensors(cls, state: dict[str, torch.Tensor]) -> Transitions:
+        """The batch saved by :meth:`to_tensors`."""
+        return cls(*(from_tensor(state[name]) for name in cls._fields))
+
 
 class EpisodeRecord(NamedTuple):
     """One row of the learning log.
@@ -98,6 +115,56 @@ class EpisodeRecord(NamedTuple):
     n_transitions: int
     delta_q: float
     epsilon: float
+
+
+def to_tensor(array: np.ndarray) -> torch.Tensor:
+    """A copy of ``array`` as a CPU tensor of the same dtype, values and memory layout (checkpoints hold tensors,
+    not numpy arrays, because ``torch.load(weights_only=True)`` reads only tensors and plain Python values)."""
+    return torch.from_numpy(np.array(array, copy=True, order="K"))
+
+
+def from_tensor(tensor: torch.Tensor) -> np.ndarray:
+    """A numpy copy (own, writable memory) of a tensor saved by :func:`to_tensor`, in the memory layout it was
+    saved in: numpy sums an array in memory order, so a row-major copy of a column-major array (the paper
+    learner's Q) would round its mean differently and a resumed run would drift from an uninterrupted one."""
+    return tensor.detach().cpu().numpy().copy(order="K")
+
+
+def generator_state(rng: np.random.Generator) -> dict[str, Any]:
+    """The state of a numpy Generator (its bit generator's ``state``: plain ints and strings), a copy."""
+    return copy.deepcopy(rng.bit_generator.state)
+
+
+def set_generator_state(rng: np.random.Generator, state: dict[str, Any]) -> None:
+    """Put ``rng`` in the state saved by :func:`generator_state`; its next draws are those that followed then."""
+    rng.bit_generator.state = copy.deepcopy(state)
+
+
+def check_training_state(learner: Any, state: dict[str, Any]) -> None:
+    """Refuse a training state saved by another algorithm or for other shapes than ``learner``'s.
+
+    Raises
+    ------
+    ValueError
+        ``state`` is not a dict of ``learner``'s algorithm.
+    """
+    if not isinstance(state, dict) or state.get("algo") != learner.algo:
+        got = state.get("algo") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(f"training state of {got!r}, not of {learner.algo!r}")
+
+
+def array_like(tensor: torch.Tensor, like: np.ndarray, name: str) -> np.ndarray:
+    """A numpy copy of ``tensor`` that must have the shape and dtype of ``like`` (the array it restores).
+
+    Raises
+    ------
+    ValueError
+        Another shape or dtype: the state of a learner with another task, notes or configuration.
+    """
+    array = from_tensor(tensor)
+    if array.shape != like.shape or array.dtype != like.dtype:
+        raise ValueError(f"training state: {name} is {array.dtype} {array.shape}, expected {like.dtype} {like.shape}")
+    return array
 
 
 def scale_inputs(xy_mm: np.ndarray, task: Task) -> np.ndarray:
@@ -180,9 +247,21 @@ class Learner(Protocol):
         ...
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Weights to save (tensors)."""
+        """Weights to save (tensors): what the greedy policy needs (``policy.pt``, the Q snapshots)."""
         ...
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Restore weights saved by :meth:`state_dict`."""
+        ...
+
+    def training_state(self) -> dict[str, Any]:
+        """Everything that training continues from, a copy: the weights and what the learner learns from (its
+        transitions or sufficient statistics, optimiser state), its random generators' states, its exploration
+        state and episode count. Tensors and plain Python values only (``torch.load(weights_only=True)``)."""
+        ...
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`training_state` of a learner built with the same task, notes, configuration
+        and seed: the next plays and fits are exactly those that followed then. Raises ValueError for the state
+        of another algorithm or other shapes."""
         ...

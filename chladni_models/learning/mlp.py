@@ -20,13 +20,21 @@ import itertools
 import logging
 import math
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
 from ..task import Task, progress_reward, reached
-from .base import LinearEpsilonConfig, Transitions, scale_inputs, task_goals
+from .base import (
+    LinearEpsilonConfig,
+    Transitions,
+    check_training_state,
+    generator_state,
+    scale_inputs,
+    set_generator_state,
+    task_goals,
+)
 
 __all__ = ["EnsembleMLP", "MLPConfig", "MLPLearner"]
 
@@ -311,3 +319,30 @@ class MLPLearner:
         scale = state.pop("q_scale")
         self.net.load_state_dict(state)
         self.scale = (float(scale[0]), float(scale[1]))
+
+    def training_state(self) -> dict[str, Any]:
+        """What training continues from: the ensemble's weights, the optimiser's state (Adam's moments and step
+        counts), the target scale, the transitions as observed and the replay with its relabelled copies, the
+        numpy and mini-batch generators' states (see :meth:`Learner.training_state`). The generator of the
+        initial weights is used up when the learner is built and is not kept."""
+        return {"algo": self.algo, "episode": self.episode, "rng": generator_state(self.rng),
+                "generator": self.generator.get_state(),
+                "net": {k: v.detach().clone() for k, v in self.net.state_dict().items()},
+                "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+                "scale": [float(self.scale[0]), float(self.scale[1])],
+                "data": self.data.to_tensors(), "replay": self.replay.to_tensors()}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`training_state` (see :meth:`Learner.load_training_state`)."""
+        check_training_state(self, state)
+        try:
+            self.net.load_state_dict(state["net"])
+        except RuntimeError as exc:
+            raise ValueError(f"training state: {exc}") from None
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scale = (float(state["scale"][0]), float(state["scale"][1]))
+        self.data = Transitions.from_tensors(state["data"])
+        self.replay = Transitions.from_tensors(state["replay"])
+        self.episode = int(state["episode"])
+        self.generator.set_state(state["generator"])
+        set_generator_state(self.rng, state["rng"])

@@ -15,13 +15,13 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
 from ..task import Task
-from .base import Transitions, scale_inputs
+from .base import Transitions, check_training_state, generator_state, scale_inputs, set_generator_state
 
 __all__ = ["PaperConfig", "PaperLearner", "PaperNetworks", "levenberg_marquardt", "q_targets_paper"]
 
@@ -296,3 +296,23 @@ class PaperLearner:
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Restore weights saved by :meth:`state_dict`."""
         self.nets.params = state["params"].to(torch.float64).clone()
+
+    def training_state(self) -> dict[str, Any]:
+        """What training continues from: the networks' weights, every transition (each refit uses all of them),
+        the numpy generator's and the weight generator's states (see :meth:`Learner.training_state`)."""
+        return {"algo": self.algo, "episode": self.episode, "rng": generator_state(self.rng),
+                "generator": self.generator.get_state(), "params": self.nets.params.clone(),
+                "data": self.data.to_tensors()}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`training_state` (see :meth:`Learner.load_training_state`)."""
+        check_training_state(self, state)
+        params = state["params"]
+        if tuple(params.shape) != tuple(self.nets.params.shape) or params.dtype != torch.float64:
+            raise ValueError(f"training state: params {params.dtype} {tuple(params.shape)}, expected "
+                             f"{self.nets.params.dtype} {tuple(self.nets.params.shape)}")
+        self.nets.params = params.clone()
+        self.data = Transitions.from_tensors(state["data"])
+        self.episode = int(state["episode"])
+        self.generator.set_state(state["generator"])
+        set_generator_state(self.rng, state["rng"])

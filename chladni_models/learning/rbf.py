@@ -17,13 +17,23 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
 from ..task import Task, reached
-from .base import LinearEpsilonConfig, Transitions, task_goals
+from .base import (
+    LinearEpsilonConfig,
+    Transitions,
+    array_like,
+    check_training_state,
+    from_tensor,
+    generator_state,
+    set_generator_state,
+    task_goals,
+    to_tensor,
+)
 
 __all__ = ["RBFConfig", "RBFLearner", "RBFNetwork"]
 
@@ -324,3 +334,35 @@ class RBFLearner:
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Restore weights saved by :meth:`state_dict`."""
         self.rbf.set_weights(state["rbf_weights"])
+
+    def training_state(self) -> dict[str, Any]:
+        """What training continues from: the normal equations as updated so far (the Woodbury inverses are kept,
+        not recomputed, since a fresh inverse would differ in the last bits), the weights, the transitions, the
+        generator's state and the current exploration stretch (see :meth:`Learner.training_state`)."""
+        rbf = self.rbf
+        return {"algo": self.algo, "episode": self.episode, "rng": generator_state(self.rng),
+                "data": self.data.to_tensors(),
+                "explore_goal": None if self._explore_goal is None else to_tensor(self._explore_goal),
+                "stretch_left": int(self._stretch_left),
+                "moment": to_tensor(rbf.moment), "plays": to_tensor(rbf.plays), "updates": to_tensor(rbf._updates),
+                "inverse": to_tensor(rbf.inverse), "weights": rbf.weights.clone()}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`training_state` (see :meth:`Learner.load_training_state`)."""
+        check_training_state(self, state)
+        rbf = self.rbf
+        moment = array_like(state["moment"], rbf.moment, "moment")
+        plays = array_like(state["plays"], rbf.plays, "plays")
+        updates = array_like(state["updates"], rbf._updates, "updates")
+        inverse = array_like(state["inverse"], rbf.inverse, "inverse")
+        weights = state["weights"]
+        if tuple(weights.shape) != tuple(rbf.weights.shape):
+            raise ValueError(f"training state: weights {tuple(weights.shape)}, expected {tuple(rbf.weights.shape)}")
+        rbf.moment, rbf.plays, rbf._updates, rbf.inverse = moment, plays, updates, inverse
+        rbf.set_weights(weights)
+        self.data = Transitions.from_tensors(state["data"])
+        self.episode = int(state["episode"])
+        goal = state["explore_goal"]
+        self._explore_goal = None if goal is None else from_tensor(goal)
+        self._stretch_left = int(state["stretch_left"])
+        set_generator_state(self.rng, state["rng"])

@@ -428,7 +428,7 @@ def detect_frames(recording: Recording, params: DetectionParameters, *, frames: 
     tasks = [(recording, params, a, b) for a, b in ranges]
     results = []
     bar = tqdm(total=sum(b - a for a, b in ranges), desc=f"track {recording.name}", unit="frame",
-               disable=not progress, leave=False)
+               disable=None if progress else True, leave=False)
     if jobs > 1 and len(tasks) > 1:
         from ..workers import process_pool
 
