@@ -6,6 +6,7 @@ import argparse
 import inspect
 import json
 import math
+import os
 import sys
 from typing import Any
 
@@ -85,9 +86,15 @@ def span_value(text: str) -> float | str:
     return value
 
 
-#: Worker processes of `chladni fit` and `chladni fit-video` unless --jobs says otherwise (the library's
-#: default is one; a lab machine has at least two cores).
-FIT_JOBS = 2
+#: Worker processes of every command that takes --jobs (track, fit, fit-video) unless it says otherwise: the
+#: machine's cores (the library's own default is one process). Results do not depend on it: seeds decide.
+JOBS = os.cpu_count() or 1
+
+
+def add_jobs_argument(parser: argparse.ArgumentParser) -> None:
+    """``--jobs N``: worker processes, default :data:`JOBS` (the machine's cores); the library checks the value."""
+    parser.add_argument("--jobs", type=int, default=JOBS,
+                        help=f"worker processes (default: {JOBS}, the cores of this machine)")
 
 
 def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str | None = None) -> None:
@@ -109,7 +116,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str
                         help=f"robustness (bisquare) iterations, 0 for least squares (default: {iterations})")
     parser.add_argument("--min-samples", type=int, default=min_samples,
                         help=f"notes with fewer usable samples are left unsupported (default: {min_samples})")
-    parser.add_argument("--jobs", type=int, default=FIT_JOBS, help=f"worker processes (default: {FIT_JOBS})")
+    add_jobs_argument(parser)
 
 
 def fitter_from_args(args: argparse.Namespace, plate_size_mm: tuple[float, float] | None = None) -> Any:

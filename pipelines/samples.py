@@ -30,7 +30,8 @@ def run(args: argparse.Namespace) -> int:
     # The true positions of a synthetic recording give its true samples.
     tracks, tmeta = read_table(args.tracks, TRACKS, also=(TRUTH_TRACKS,))
     recording = open_recording(args.recording, require_corners=False)
-    samples, meta = samples_from_recording(tracks, recording, average_rest=not args.no_rest_average)
+    samples, meta = samples_from_recording(tracks, recording, average_rest=not args.no_rest_average,
+                                           tracks_source=args.tracks)
     upstream = [tmeta["provenance"]] if "provenance" in tmeta else None
     meta["provenance"] = provenance("chladni samples", {"tracks": args.tracks, "recording": args.recording,
                                                         "average_rest": not args.no_rest_average},

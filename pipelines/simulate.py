@@ -19,12 +19,14 @@ logger = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from chladni_models.controllers import CONTROLLERS, DPController
+    from chladni_models.evaluation import evaluate_run
     from chladni_models.task import EVAL_MAX_PLAYS, START_MODES
 
     add_task_arguments(parser)
     parser.add_argument("--controller", choices=CONTROLLERS, default="greedy",
                         help="reference controller (default: greedy); dp moves one particle")
-    parser.add_argument("--rollouts", type=int, default=100, help="independent episodes (default: 100)")
+    rollouts = default_of(evaluate_run, "rollouts")  # one default for "rollouts", that of chladni evaluate
+    parser.add_argument("--rollouts", type=int, default=rollouts, help=f"independent episodes (default: {rollouts})")
     parser.add_argument("--max-plays", type=int, default=EVAL_MAX_PLAYS,
                         help=f"plays per episode at most (default: {EVAL_MAX_PLAYS})")
     parser.add_argument("--start-mode", choices=START_MODES, default="fixed",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import plate_size
+from ._common import add_jobs_argument, plate_size
 
 
 def _corners(text: str) -> list[float]:
@@ -26,7 +26,7 @@ def _corners(text: str) -> list[float]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recordings", nargs="+", metavar="RECORDING_DIR", help="recording folder(s)")
     parser.add_argument("--out", required=True, metavar="TRACKS.parquet", help="output tracks table")
-    parser.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1)")
+    add_jobs_argument(parser)
     parser.add_argument("--corners-px", type=_corners, metavar="X0,Y0,X1,Y1,X2,Y2,X3,Y3",
                         help="plate corners TL,TR,BR,BL in pixels (overrides recording.json; needed for image "
                              "pairs without one)")
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.tracking import track
 
     if args.jobs < 1:
-        raise InputError(None, f"--jobs must be at least 1, got {args.jobs}")
+        raise InputError(None, f"--jobs: must be a positive integer, got {args.jobs}")
     check_output_file(args.out)
     recordings = [open_recording(r, corners_px=args.corners_px, plate_size_mm=args.plate_size_mm)
                   for r in args.recordings]

@@ -217,6 +217,12 @@ def _limit_file_size(limit_bytes: int = FULL_DISK_BYTES) -> Callable[[], None]:
     return limit
 
 
+def _default_sigint() -> None:
+    """In a child before it starts: SIGINT back to the default, so Python installs its handler even when this
+    suite runs in the background (where a non-interactive shell starts jobs with SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _run(argv: list, cwd: Path, capsys, caplog, limit_bytes: int | None = None) -> tuple[int, list[str]]:
     """Run ``chladni ARGV``: in this process, or with ``limit_bytes`` as a subprocess on a "full disk"; returns
     the exit code and the lines of stderr (log records included)."""
@@ -319,12 +325,17 @@ def test_interrupts_deferred_delivers_a_signal_when_the_block_ends():
     from chladni_models.fileio import interrupts_deferred
 
     reached = []
-    with pytest.raises(KeyboardInterrupt):
-        with interrupts_deferred():
-            signal.raise_signal(signal.SIGINT)
-            reached.append("the rest of the block")
+    # A run started in the background (CI) may have SIGINT ignored: give it Python's handler for this test.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts_deferred():
+                signal.raise_signal(signal.SIGINT)
+                reached.append("the rest of the block")
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert reached == ["the rest of the block"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="making a device node needs root")
@@ -411,7 +422,8 @@ def _kill_while_working(argv: list, cwd: Path, signum: int,
     stderr_path = cwd / "stderr.txt"
     with open(stderr_path, "w") as stderr:  # a file: orphans holding a pipe would block reading it
         proc = subprocess.Popen([sys.executable, "-m", "pipelines", *map(str, argv)], cwd=cwd,
-                                stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
+                                stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True,
+                                preexec_fn=_default_sigint)
     tree: set[int] = set()
     try:
         deadline = time.monotonic() + 60
@@ -552,7 +564,7 @@ def test_workers_busy_or_idle_die_with_a_killed_parent(tmp_path, method):
 
     with open(tmp_path / "out.txt", "w") as out, open(tmp_path / "stderr.txt", "w") as err:
         proc = subprocess.Popen([sys.executable, "-c", POOL_PARENT, method], cwd=tmp_path, stdout=out, stderr=err,
-                                start_new_session=True)
+                                start_new_session=True, preexec_fn=_default_sigint)
     tree: set[int] = set()
     try:
         deadline = time.monotonic() + 60
@@ -596,7 +608,7 @@ def test_interrupted_synth_recording_force_keeps_the_old_recording(inputs, tmp_p
     with open(tmp_path / "stderr.txt", "w") as stderr:
         proc = subprocess.Popen([sys.executable, "-m", "pipelines", "synth-recording", "--truth", str(inputs["plate"]),
                                  "--plays-per-note", "40", "--size", "384", "--force", "--out", str(old)],
-                                cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=stderr)
+                                cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=stderr, preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 60
         # Frames are being drawn (past the lazy imports: CPython reports an interrupt that lands in an import's

@@ -150,6 +150,12 @@ def test_bad_tracks(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "lacks column(s) y_mm" in err[0]
     assert not out.exists()
+    # NaN positions through the command: the message names the tracks file and the column.
+    write_parquet_table(bad, path, {"table": "tracks"})
+    assert main(["samples", str(path), "--recording", str(folder), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"chladni samples: error: {path}:") and "x_mm" in err[0]
+    assert not out.exists()
     (folder / "plays.csv").write_text("play,note,start_frame,end_frame\n0,Q9,2,10\n")
     write_parquet_table(tracks, path, {"table": "tracks"})
     assert main(["samples", str(path), "--recording", str(folder), "--out", str(out)]) == 2
