@@ -308,75 +308,83 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(partial, "is being created by another chladni train") from None
         except OSError as exc:
             raise InputError(partial, f"cannot write ({exc.strerror or exc})") from None
-    with training_lock(partial):
-        state = load_checkpoint(partial, options) if args.resume is not None else None
-        if args.resume is not None:
-            job["resumed"].append(0 if state is None else state.episode)
-        write_training(partial, {"run": out.name, "model": model_record(model_path, partial, options["model_sha256"]),
-                                 "options": options, "force": job["force"],
-                                 "checkpoint_every": args.checkpoint_every,
-                                 "resumed_after_episodes": job["resumed"]})
-        if args.resume is not None:
-            done = "no checkpoint yet: training from the first episode" if state is None else (
-                f"continuing after episode {state.episode} of {options['episodes']}")
-            print(f"{out}: resuming {partial} ({done})", file=sys.stderr)
-        algo, episodes, seed = options["algo"], options["episodes"], options["seed"]
-        env_kwargs = {"start": options["start"], "target": options["target"], "tolerance_mm": options["tolerance_mm"]}
-        config = config_from_dict(algo, options["config"])
-        torch.set_num_threads(1)  # tiny networks: threads only add overhead and make timings erratic
-        env = gymnasium.make("chladni/PlateManipulation-v0", model=model, max_episode_steps=options["max_plays"],
-                             start_mode=options["start_mode"], **env_kwargs)
-        eval_env = gymnasium.make("chladni/PlateManipulation-v0", model=model,
-                                  max_episode_steps=options["eval_max_plays"], start_mode="fixed", **env_kwargs)
-        task = Task.from_env(env, options["target"], options["tolerance_mm"], start_mm=options["start"])
-        saved = [0 if state is None else state.episode]
+    try:
+        with training_lock(partial):
+            state = load_checkpoint(partial, options) if args.resume is not None else None
+            if args.resume is not None:
+                job["resumed"].append(0 if state is None else state.episode)
+            record = model_record(model_path, partial, options["model_sha256"])
+            write_training(partial, {"run": out.name, "model": record, "options": options, "force": job["force"],
+                                     "checkpoint_every": args.checkpoint_every,
+                                     "resumed_after_episodes": job["resumed"]})
+            if args.resume is not None:
+                done = "no checkpoint yet: training from the first episode" if state is None else (
+                    f"continuing after episode {state.episode} of {options['episodes']}")
+                print(f"{out}: resuming {partial} ({done})", file=sys.stderr)
+            algo, episodes, seed = options["algo"], options["episodes"], options["seed"]
+            env_kwargs = {"start": options["start"], "target": options["target"],
+                          "tolerance_mm": options["tolerance_mm"]}
+            config = config_from_dict(algo, options["config"])
+            torch.set_num_threads(1)  # tiny networks: threads only add overhead and make timings erratic
+            env = gymnasium.make("chladni/PlateManipulation-v0", model=model, max_episode_steps=options["max_plays"],
+                                 start_mode=options["start_mode"], **env_kwargs)
+            eval_env = gymnasium.make("chladni/PlateManipulation-v0", model=model,
+                                      max_episode_steps=options["eval_max_plays"], start_mode="fixed", **env_kwargs)
+            task = Task.from_env(env, options["target"], options["tolerance_mm"], start_mm=options["start"])
+            saved = [0 if state is None else state.episode]
 
-        def checkpoint(st: TrainingState) -> None:
-            save_checkpoint(partial, st, options)
-            saved[0] = st.episode
+            def checkpoint(st: TrainingState) -> None:
+                save_checkpoint(partial, st, options)
+                saved[0] = st.episode
 
-        try:
-            with _blas_threads(1):
-                result = train(env, task, config, episodes, seed, max_plays=options["max_plays"], eval_env=eval_env,
-                               eval_every=options["eval_every"], eval_rollouts=options["eval_rollouts"],
-                               eval_max_plays=options["eval_max_plays"], snapshot_episodes=SNAPSHOT_EPISODES,
-                               progress=True, checkpoint_every=args.checkpoint_every, on_checkpoint=checkpoint,
-                               resume=state)
-        except KeyboardInterrupt:
-            kept = f"the run up to episode {saved[0]}" if saved[0] else "the run's options (no checkpoint yet)"
-            print(f"{out}: stopped; {partial} keeps {kept}: continue with chladni train --resume {out}",
-                  file=sys.stderr)
-            raise
-        except ValueError as exc:  # a checkpoint that does not fit this learner or task
-            raise InputError(partial / CHECKPOINT_FILE, f"cannot resume from it ({exc})") from None
+            try:
+                with _blas_threads(1):
+                    result = train(env, task, config, episodes, seed, max_plays=options["max_plays"], eval_env=eval_env,
+                                   eval_every=options["eval_every"], eval_rollouts=options["eval_rollouts"],
+                                   eval_max_plays=options["eval_max_plays"], snapshot_episodes=SNAPSHOT_EPISODES,
+                                   progress=True, checkpoint_every=args.checkpoint_every, on_checkpoint=checkpoint,
+                                   resume=state)
+            except KeyboardInterrupt:
+                kept = f"the run up to episode {saved[0]}" if saved[0] else "the run's options (no checkpoint yet)"
+                print(f"{out}: stopped; {partial} keeps {kept}: continue with chladni train --resume {out}",
+                      file=sys.stderr)
+                raise
+            except ValueError as exc:  # a checkpoint that does not fit this learner or task
+                raise InputError(partial / CHECKPOINT_FILE, f"cannot resume from it ({exc})") from None
 
-        rows = []
-        for rec in result.log:
-            cp = result.checkpoints.get(rec.episode)
-            rows.append({"episode": rec.episode, "return_mm": rec.return_, "plays": rec.plays,
-                         "success": rec.success, "n_transitions": rec.n_transitions, "delta_q": rec.delta_q,
-                         "epsilon": rec.epsilon,
-                         "eval_success_rate": np.nan if cp is None else cp.success_rate,
-                         "eval_return_60": np.nan if cp is None else cp.return_60,
-                         "eval_median_plays": np.nan if cp is None else cp.median_plays})
-        frame = pd.DataFrame(rows, columns=list(LOG_COLUMNS))
-        model_abs = str(Path(model_path).resolve())
-        parameters = {"model": model_abs, "algo": algo, "config": options["config"], "episodes": episodes,
-                      "max_plays": options["max_plays"], "start_mode": options["start_mode"],
-                      "eval_every": options["eval_every"], "eval_rollouts": options["eval_rollouts"],
-                      "eval_max_plays": options["eval_max_plays"], "seed": seed, **env_kwargs}
-        if job["resumed"]:
-            parameters["resumed_after_episodes"] = job["resumed"]
-        prov = provenance("chladni train", parameters, [model_abs], [model.provenance])
-        env_doc = {**env_kwargs, "model": model_record(model_path, out, options["model_sha256"]),
-                   "max_episode_steps": options["max_plays"], "start_mode": options["start_mode"]}
-        with atomic_folder(out, force=job["force"]) as tmp:
-            write_parquet_table(frame, tmp / "learning_log.parquet",
-                                {"table": "learning_log", "columns": list(LOG_COLUMNS), "provenance": prov})
-            save_snapshots(tmp, result.q_snapshots)
-            save_policy(tmp, result.learner, seed=seed, episodes=episodes, env=env_doc, provenance=prov,
-                        extra={"checkpoints": {str(k): v.as_dict() for k, v in result.checkpoints.items()}}, home=out)
-        shutil.rmtree(partial, ignore_errors=True)
+            rows = []
+            for rec in result.log:
+                cp = result.checkpoints.get(rec.episode)
+                rows.append({"episode": rec.episode, "return_mm": rec.return_, "plays": rec.plays,
+                             "success": rec.success, "n_transitions": rec.n_transitions, "delta_q": rec.delta_q,
+                             "epsilon": rec.epsilon,
+                             "eval_success_rate": np.nan if cp is None else cp.success_rate,
+                             "eval_return_60": np.nan if cp is None else cp.return_60,
+                             "eval_median_plays": np.nan if cp is None else cp.median_plays})
+            frame = pd.DataFrame(rows, columns=list(LOG_COLUMNS))
+            model_abs = str(Path(model_path).resolve())
+            parameters = {"model": model_abs, "algo": algo, "config": options["config"], "episodes": episodes,
+                          "max_plays": options["max_plays"], "start_mode": options["start_mode"],
+                          "eval_every": options["eval_every"], "eval_rollouts": options["eval_rollouts"],
+                          "eval_max_plays": options["eval_max_plays"], "seed": seed, **env_kwargs}
+            if job["resumed"]:
+                parameters["resumed_after_episodes"] = job["resumed"]
+            prov = provenance("chladni train", parameters, [model_abs], [model.provenance])
+            env_doc = {**env_kwargs, "model": model_record(model_path, out, options["model_sha256"]),
+                       "max_episode_steps": options["max_plays"], "start_mode": options["start_mode"]}
+            with atomic_folder(out, force=job["force"]) as tmp:
+                write_parquet_table(frame, tmp / "learning_log.parquet",
+                                    {"table": "learning_log", "columns": list(LOG_COLUMNS), "provenance": prov})
+                save_snapshots(tmp, result.q_snapshots)
+                checkpoints = {str(k): v.as_dict() for k, v in result.checkpoints.items()}
+                save_policy(tmp, result.learner, seed=seed, episodes=episodes, env=env_doc, provenance=prov,
+                            extra={"checkpoints": checkpoints}, home=out)
+            shutil.rmtree(partial, ignore_errors=True)
+    except InputError:
+        # A fresh run that failed (a full disk, say) before its first checkpoint has nothing worth resuming.
+        if args.resume is None and not (partial / CHECKPOINT_FILE).exists():
+            shutil.rmtree(partial, ignore_errors=True)
+        raise
     summary = f"{out}: {algo}, {episodes} episodes, {len(result.learner.data)} transitions"
     if result.checkpoints:
         last = result.checkpoints[max(result.checkpoints)]

@@ -106,3 +106,34 @@ def test_info_plot_writes_the_format_of_its_suffix(bad_files, suffix, magic):
     plot = bad_files / f"fields{suffix}"
     assert main(["info", str(bad_files / "ok.parquet"), "--plot", str(plot)]) == 0
     assert plot.read_bytes()[:len(magic)] == magic
+
+
+def test_a_mistyped_option_is_one_line_with_a_suggestion(capsys):
+    # Unknown beside the required options, and in place of a required one: both name the option meant.
+    assert main_exit(["simulate", "--model", "x", "--start", "1,1", "--target", "2,2", "--rolouts", "3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown option --rolouts: did you mean --rollouts?" in err[0]
+    assert main_exit(["simulate", "--mdoel", "x", "--start", "1,1", "--target", "2,2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "did you mean --model?" in err[0] and err[0].startswith("chladni simulate: error:")
+
+
+def test_quiet_and_verbose_work_after_the_command_too():
+    from pipelines.cli import build_parser
+
+    words = ["synth-plate", "--out", "x.parquet"]
+    parse = build_parser("synth-plate").parse_args
+    after = parse([*words, "-q"])
+    assert after.quiet and not after.verbose
+    before = parse(["-q", *words])          # a global one is kept (the command's own default does not reset it)
+    assert before.quiet
+    assert parse([*words, "-vv"]).verbose == 2 and parse(["-v", *words]).verbose == 1
+    assert not parse(words).quiet and not parse(words).verbose
+
+
+def main_exit(argv):
+    """``main(argv)``'s exit code, also when argparse exits (bad options)."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return exc.code

@@ -262,11 +262,9 @@ def test_output_fault(inputs, tmp_path, capsys, caplog, command, fault):
     assert fault.message in lines[0], lines[0]
     # The message names the output (or, for a folder output, the file in it that failed).
     assert out.rstrip(os.sep) in lines[0], lines[0]
-    after = _tree(case)
-    if command.name == "train":
-        # A run stopped by a fault keeps RUN_DIR.partial (its options, for --resume), by design.
-        after = {k: v for k, v in after.items() if not k.startswith(f"{command.output}.partial")}
-    assert after == before
+    # Nothing is left, RUN_DIR.partial included: a fresh run that failed before its first checkpoint has nothing
+    # to resume (an interrupted one keeps it, tested in tests/test_resume.py).
+    assert _tree(case) == before
     assert not _leftovers(tmp_path)
 
 
