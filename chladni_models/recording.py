@@ -54,9 +54,12 @@ __all__ = [
     "Recording",
     "corner_list",
     "homography",
+    "load_json",
     "mm_to_px",
+    "notes_from_info",
     "open_recording",
     "pair_filename",
+    "plate_size_from_info",
     "px_to_mm",
     "read_plays",
 ]
@@ -380,7 +383,8 @@ class Recording:
         return info
 
 
-def _load_json(path: Path) -> dict[str, Any]:
+def load_json(path: Path) -> dict[str, Any]:
+    """A JSON object read from ``path`` (``recording.json``, ``rig.json``); one-line InputError otherwise."""
     try:
         text = path.read_text()
     except OSError as exc:
@@ -409,7 +413,10 @@ def _number(info: Mapping[str, Any], key: str, path: Path, default: float | None
     return value
 
 
-def _plate_size(info: Mapping[str, Any], path: Path, default: tuple[float, float] | None) -> tuple[float, float]:
+def plate_size_from_info(info: Mapping[str, Any], path: Path,
+                         default: tuple[float, float] | None) -> tuple[float, float]:
+    """``info["plate_size_mm"]`` (W or [W, H], mm, positive) as ``(W, H)``; ``default`` when absent (None: required).
+    """
     value = info.get("plate_size_mm")
     if value is None:
         if default is None:
@@ -424,7 +431,7 @@ def _plate_size(info: Mapping[str, Any], path: Path, default: tuple[float, float
     return (parts[0], parts[1])
 
 
-def _notes_from_info(info: Mapping[str, Any], path: Path) -> pd.DataFrame:
+def notes_from_info(info: Mapping[str, Any], path: Path) -> pd.DataFrame:
     """The note table of ``recording.json``: its ``notes`` in order (amplitude unknown and 500 ms plays where an
     entry does not give them), else the chromatic scale."""
     if "notes" not in info or info["notes"] is None:
@@ -607,13 +614,13 @@ def open_recording(path: str | os.PathLike[str], *, corners_px: Any = None,
         raise InputError(folder, "a recording is a folder (with a video or image pairs, plays.csv and "
                                  "recording.json)")
     info_path = folder / "recording.json"
-    info = _load_json(info_path) if info_path.exists() else None
+    info = load_json(info_path) if info_path.exists() else None
     pairs = _pairs(folder)
     sources: list[Path] = []
     if pairs:
         layout = "pairs"
         info = dict(info or {})
-        plate = plate_size_mm or _plate_size(info, info_path, (50.0, 50.0))
+        plate = plate_size_mm or plate_size_from_info(info, info_path, (50.0, 50.0))
         corners_value = corners_px if corners_px is not None else info.get("corners_px")
         if corners_value is None and not require_corners:
             h0, w0 = FrameSource("images", folder, [pairs[0][2]]).shape
@@ -622,7 +629,7 @@ def open_recording(path: str | os.PathLike[str], *, corners_px: Any = None,
             raise InputError(folder, "image pairs need the plate's corners: give --corners-px or a "
                                      "recording.json with 'corners_px'")
         corners = corner_list(corners_value, None if corners_px is not None else info_path)
-        notes = _notes_from_info(info, info_path)
+        notes = notes_from_info(info, info_path)
         diameter = _number(info, "particle_diameter_mm", info_path, DEFAULT_PARTICLE_DIAMETER_MM)
         rows = []
         files: list[Path] = []
@@ -653,12 +660,12 @@ def open_recording(path: str | os.PathLike[str], *, corners_px: Any = None,
             raise InputError(info_path, f"unknown format_version {version!r} (this package reads "
                                         f"{RECORDING_FORMAT_VERSION})")
         fps = _number(info, "fps", info_path)
-        plate = plate_size_mm or _plate_size(info, info_path, None)
+        plate = plate_size_mm or plate_size_from_info(info, info_path, None)
         if corners_px is None and "corners_px" not in info:
             raise InputError(info_path, "lacks 'corners_px' (the plate's four corners in pixels)")
         corners = corner_list(corners_px if corners_px is not None else info["corners_px"], info_path)
         diameter = _number(info, "particle_diameter_mm", info_path, DEFAULT_PARTICLE_DIAMETER_MM)
-        notes = _notes_from_info(info, info_path)
+        notes = notes_from_info(info, info_path)
         frames = _find_frames(folder, info, info_path)
         frames.probe()
         plays = read_plays(folder / "plays.csv", notes, frames.n_frames)

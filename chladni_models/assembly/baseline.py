@@ -1,0 +1,239 @@
+"""The published programmable-assembly controller (Kopitca, Latifi and Zhou, Science Advances 2021) and a rollout.
+
+:class:`AcoShapeController` (``--controller acoshape``, to come) chooses each play as the paper describes: place the
+target points on the particles from 16 starting rotations (:func:`.alignment.feasible_rotations`), keep those
+within 5 % of the best cost, predict every note's outcome with the mean field, re-align each kept placement to the
+predicted positions by Kabsch, and play the note with the lowest predicted sum of squared distances (a random note
+when none lowers it). Particles farther from their targets than ``drop_factor`` times the mean distance are dropped
+from the shape (:func:`drop_strays`) and the targets are re-placed for those that remain.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..plate_model import PlateModel
+from ..simulator import Simulator
+from .alignment import Placement, feasible_rotations, kabsch_fit
+from .shapes import target_points
+
+__all__ = ["AcoShapeController", "AssemblyResult", "drop_strays", "rollout_assembly"]
+
+logger = logging.getLogger(__name__)
+
+#: Relative margin by which a predicted cost must undercut the current one to count as lowering it: the fields'
+#: rounding would otherwise make a note that does nothing look like a (tiny) improvement.
+_IMPROVEMENT_RTOL = 1e-9
+#: Absolute margin of the same, mm^2 (a nanometre-scale misfit): on a perfect fit the relative margin vanishes.
+_IMPROVEMENT_ATOL_MM2 = 1e-12
+
+
+def drop_strays(particles_mm: np.ndarray, placed_mm: np.ndarray, drop_factor: float = 6.0) -> np.ndarray:
+    """Which particles are strays: farther from their placed target than ``drop_factor`` times the mean distance.
+
+    Parameters
+    ----------
+    particles_mm, placed_mm : array (n, 2)
+        Particle positions and each particle's placed target, mm.
+    drop_factor : float
+        The multiple of the mean distance beyond which a particle leaves the shape (the paper: 5 to 7).
+
+    Returns
+    -------
+    bool array (n,)
+        True for a stray.
+    """
+    p, t = np.asarray(particles_mm, dtype=float), np.asarray(placed_mm, dtype=float)
+    if p.shape != t.shape or p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"particles_mm and placed_mm must both be (n, 2), got {p.shape} and {t.shape}")
+    if not drop_factor > 0:
+        raise ValueError(f"drop_factor must be positive, got {drop_factor}")
+    distance = np.hypot(*(p - t).T)
+    return distance > drop_factor * distance.mean()
+
+
+class AcoShapeController:
+    """Plays the note that best assembles the particles into a shape, after the published method.
+
+    Parameters
+    ----------
+    model : PlateModel, path or Simulator
+        The plate model; only its mean field is used (a Simulator is used as is, through ``expected_positions``).
+    targets_mm : array (m, 2)
+        Target points of the shape, mm (e.g. :func:`.shapes.target_points`), at least as many as particles.
+    shape : optional
+        The shape the targets came from (anything :func:`.shapes.target_points` takes) and ``size_mm`` its size:
+        when given, dropping particles re-places the targets for those that remain at the same density (the size
+        shrinks by the square root of the particle fraction); without it the remaining particles keep the targets.
+    size_mm : float, optional
+        See ``shape``.
+    n_rotations : int
+        Starting rotations of the placement search (16: every 22.5 degrees).
+    keep_within : float
+        Keep the placements within this fraction of the best cost (0.05: 5 %).
+    drop_factor : float
+        Drop particles farther than this many mean distances from their targets (the paper: 5 to 7); ``inf``
+        never drops.
+    seed : int
+        Seed of the target re-placement.
+
+    Attributes
+    ----------
+    dropped : bool array (P,) or None
+        Particles no longer in the shape (set on the first :meth:`act`, or by :meth:`exclude`).
+    last_cost_mm2 : float
+        Cost of the best placement at the last :meth:`act`, mm^2.
+    last_placements : list of Placement
+        The kept placements at the last :meth:`act` (indices among the particles still in the shape).
+    """
+
+    def __init__(self, *, model: PlateModel | str | os.PathLike[str] | Simulator, targets_mm: Any,
+                 shape: Any = None, size_mm: float | None = None, n_rotations: int = 16, keep_within: float = 0.05,
+                 drop_factor: float = 6.0, seed: int = 0) -> None:
+        self.simulator = model if isinstance(model, Simulator) else Simulator(model, noise="none", dtype=np.float64)
+        self.n_notes = self.simulator.n_notes
+        self.targets_mm = np.asarray(targets_mm, dtype=float).reshape(-1, 2)
+        self.shape = shape
+        self.size_mm = size_mm
+        if shape is not None and size_mm is None:
+            raise ValueError("shape needs size_mm, the size its targets were placed at")
+        self.n_rotations = int(n_rotations)
+        self.keep_within = float(keep_within)
+        self.drop_factor = float(drop_factor)
+        self.seed = int(seed)
+        self.dropped: np.ndarray | None = None
+        self.last_cost_mm2 = float("nan")
+        self.last_placements: list[Placement] = []
+        self._initial_targets = self.targets_mm.shape[0]
+
+    def exclude(self, mask: np.ndarray) -> None:
+        """Take the particles where ``mask`` (P,) holds out of the shape (e.g. those that left the plate)."""
+        mask = np.asarray(mask, dtype=bool)
+        self.dropped = mask.copy() if self.dropped is None else self.dropped | mask
+
+    def _replace_targets(self, n_kept: int) -> None:
+        if self.shape is None:
+            return
+        size = self.size_mm * np.sqrt(n_kept / self._initial_targets)  # the same particles per area
+        self.targets_mm = target_points(self.shape, n_kept, size, np.random.default_rng(self.seed))
+        logger.info("re-placed %d targets at %.3g mm after dropping strays", n_kept, size)
+
+    def place(self, xy_mm: np.ndarray) -> list[Placement]:
+        """The kept placements for the particles still in the shape, after dropping strays (updates :attr:`dropped`).
+
+        Parameters
+        ----------
+        xy_mm : array (P, 2)
+            Positions of every particle, mm (non-finite ones are dropped).
+        """
+        xy = np.asarray(xy_mm, dtype=float)
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise ValueError(f"xy_mm must be (P, 2), got {xy.shape}")
+        if self.dropped is None or self.dropped.shape != (xy.shape[0],):
+            self.dropped = np.zeros(xy.shape[0], dtype=bool)
+        self.dropped |= ~np.isfinite(xy).all(1)
+        kept = feasible_rotations(xy[~self.dropped], self.targets_mm, self.n_rotations, self.keep_within)
+        strays = drop_strays(xy[~self.dropped], kept[0].placed_mm, self.drop_factor)
+        if strays.any():
+            self.dropped[np.flatnonzero(~self.dropped)[strays]] = True
+            logger.info("dropped %d stray particle(s) from the shape", int(strays.sum()))
+            self._replace_targets(int((~self.dropped).sum()))
+            kept = feasible_rotations(xy[~self.dropped], self.targets_mm, self.n_rotations, self.keep_within)
+        self.last_placements = kept
+        self.last_cost_mm2 = kept[0].cost_mm2
+        return kept
+
+    def predicted_costs(self, xy_mm: np.ndarray, placements: list[Placement]) -> np.ndarray:
+        """Predicted cost of every kept placement after every note, array (len(placements), n_notes) in mm^2.
+
+        Each placement's assigned targets are Kabsch-aligned to the mean-field positions after the note (the
+        assignment is kept); a note that takes a particle off the plate costs ``inf``.
+        """
+        xy = np.asarray(xy_mm, dtype=float)[~self.dropped]
+        k = self.n_notes
+        predicted, off = self.simulator.expected_positions(np.broadcast_to(xy, (k, *xy.shape)), np.arange(k))
+        predicted = np.asarray(predicted, dtype=float)
+        sources = np.stack([self.targets_mm[pl.assignment] for pl in placements])  # (J, n, 2)
+        _, cost, _ = kabsch_fit(np.broadcast_to(sources[:, None], (len(placements), k, *xy.shape)),
+                               np.broadcast_to(predicted[None], (len(placements), k, *xy.shape)))
+        bad = off.any(-1) | ~np.isfinite(predicted).all((-1, -2))
+        return np.where(bad[None, :] | ~np.isfinite(cost), np.inf, cost)
+
+    def act(self, xy_mm: np.ndarray, rng: np.random.Generator) -> int:
+        """The note to play for particles at ``xy_mm`` (P, 2) mm: the lowest predicted cost, or a random one
+        (drawn from ``rng``) when no note lowers the current cost."""
+        placements = self.place(xy_mm)
+        cost = self.predicted_costs(xy_mm, placements)
+        best = float(cost.min())
+        if best < self.last_cost_mm2 * (1.0 - _IMPROVEMENT_RTOL) - _IMPROVEMENT_ATOL_MM2:
+            return int(np.unravel_index(np.argmin(cost), cost.shape)[1])
+        return int(rng.integers(self.n_notes))
+
+
+@dataclass
+class AssemblyResult:
+    """Outcome of :func:`rollout_assembly` over T plays of P particles.
+
+    Attributes
+    ----------
+    positions_mm : array (T + 1, P, 2)
+        Positions before each play (row 0: the start) and after the last, mm.
+    notes : int array (T,)
+        Note of each play.
+    cost_mm2 : array (T + 1,)
+        Cost of the best placement of the particles in the shape before each play and after the last, mm^2.
+    dropped : bool array (P,)
+        Particles dropped from the shape by the end (strays, and those that left the plate).
+    off_plate : bool array (P,)
+        Particles that left the plate.
+    """
+
+    positions_mm: np.ndarray
+    notes: np.ndarray
+    cost_mm2: np.ndarray
+    dropped: np.ndarray
+    off_plate: np.ndarray
+
+
+def rollout_assembly(simulator: Simulator, controller: AcoShapeController, start_xy: Any, max_plays: int,
+                     rng: np.random.Generator) -> AssemblyResult:
+    """Run ``controller`` for ``max_plays`` plays on one simulated plate.
+
+    Parameters
+    ----------
+    simulator : Simulator
+        The transition model (its own random stream draws the noise).
+    controller : AcoShapeController
+        Picks the notes; it keeps its drop state, so use a fresh one per rollout.
+    start_xy : array (P, 2)
+        Start positions, mm.
+    max_plays : int
+        Number of plays.
+    rng : numpy Generator
+        Randomness of the controller (its random notes).
+    """
+    xy = np.array(start_xy, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ValueError(f"start_xy must be (P, 2), got {xy.shape}")
+    positions = np.empty((int(max_plays) + 1, *xy.shape))
+    positions[0] = xy
+    notes = np.empty(int(max_plays), dtype=np.int64)
+    costs = np.empty(int(max_plays) + 1)
+    off_plate = np.zeros(xy.shape[0], dtype=bool)
+    for t in range(int(max_plays)):
+        notes[t] = controller.act(xy, rng)
+        costs[t] = controller.last_cost_mm2
+        new, off = simulator.step(xy[None], np.array([notes[t]]))
+        off_plate |= off[0]
+        # A particle off the plate is gone: it keeps its last position on the plate and leaves the shape.
+        xy = np.where(off_plate[:, None], xy, np.asarray(new[0], dtype=float))
+        controller.exclude(off_plate)
+        positions[t + 1] = xy
+    controller.place(xy)
+    costs[-1] = controller.last_cost_mm2
+    return AssemblyResult(positions, notes, costs, controller.dropped.copy(), off_plate)
