@@ -168,12 +168,11 @@ def add_task_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"arrival radius, mm (default: {TOLERANCE_MM:g})")
 
 
-def positive_int(text: str) -> int:
-    """argparse type: a whole number >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return value
+def check_minimums(*options: tuple[str, int | None, int]) -> None:
+    """Each ``(name, value, least)``: a value below its least is a one-line error naming the option (None: not
+    given, not checked). The one check of the stages' whole-number options."""
+    from chladni_models.errors import InputError
+
+    for name, value, least in options:
+        if value is not None and value < least:
+            raise InputError(None, f"{name} must be at least {least}, got {value}")

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import default_of
+from ._common import check_minimums, default_of
 
 logger = logging.getLogger(__name__)
 
@@ -66,10 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ._common import print_json
 
-    if args.rollouts < 1:
-        raise InputError(None, f"--rollouts must be at least 1, got {args.rollouts}")
-    if args.max_plays < 1:
-        raise InputError(None, f"--max-plays must be at least 1, got {args.max_plays}")
+    check_minimums(("--rollouts", args.rollouts, 1), ("--max-plays", args.max_plays, 1))
     if args.dp_grid < 3:
         raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
     if args.out:

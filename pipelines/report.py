@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import shlex
 
-from ._common import default_of
+from ._common import check_minimums, default_of
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,10 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.report import write_report
 
     check_output_folder(args.out, force=args.force)
-    for name, value, low in (("--rollouts", args.rollouts, 1), ("--max-plays", args.max_plays, 1),
-                             ("--dp-grid", args.dp_grid, 3)):
-        if value is not None and value < low:
-            raise InputError(None, f"{name} must be at least {low}, got {value}")
+    check_minimums(("--rollouts", args.rollouts, 1), ("--max-plays", args.max_plays, 1), ("--dp-grid", args.dp_grid, 3))
     common = {"model": args.model, "truth": args.truth, "note": args.note, "dp_grid": args.dp_grid,
               "force": args.force, "progress": True, "command": _command(args)}
     if args.evaluation is None:

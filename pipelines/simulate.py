@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import add_task_arguments, default_of
+from ._common import add_task_arguments, check_minimums, default_of
 
 logger = logging.getLogger(__name__)
 
@@ -56,10 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ._common import print_json
 
-    if args.rollouts < 1:
-        raise InputError(None, f"--rollouts must be at least 1, got {args.rollouts}")
-    if args.max_plays < 1:
-        raise InputError(None, f"--max-plays must be at least 1, got {args.max_plays}")
+    check_minimums(("--rollouts", args.rollouts, 1), ("--max-plays", args.max_plays, 1))
     start = np.asarray(args.start, dtype=float)
     target = np.asarray(args.target, dtype=float)
     if start.shape != target.shape:

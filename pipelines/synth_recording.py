@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import default_of
+from ._common import check_minimums, default_of
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,10 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.plate_model import PlateModel
     from chladni_models.synth_recording import SynthRecordingParameters, synth_recording
 
-    if args.particles < 1:
-        raise InputError(None, f"--particles must be at least 1, got {args.particles}")
-    if args.plays_per_note < 1:
-        raise InputError(None, f"--plays-per-note must be at least 1, got {args.plays_per_note}")
+    check_minimums(("--particles", args.particles, 1), ("--plays-per-note", args.plays_per_note, 1))
     if not 64 <= args.size <= 8192:
         raise InputError(None, f"--size must be 64-8192 px, got {args.size}")
     if args.reset_every < 0:

@@ -21,7 +21,7 @@ import json
 import logging
 from typing import Any
 
-from ._common import default_of, positions, positive_float
+from ._common import check_minimums, default_of, positions, positive_float
 
 logger = logging.getLogger(__name__)
 
@@ -172,11 +172,9 @@ def _fresh(args: argparse.Namespace) -> dict[str, Any]:
         raise InputError(partial, f"holds an interrupted run of {out}: continue it with chladni train --resume "
                                   f"{out}, or delete it to start over")
     episodes = args.episodes if args.episodes is not None else ALGORITHMS[args.algo].default_episodes
-    for name, value, least in (("--episodes", episodes, 1), ("--max-plays", args.max_plays, 1),
-                               ("--eval-every", args.eval_every, 0), ("--eval-rollouts", args.eval_rollouts, 1),
-                               ("--eval-max-plays", args.eval_max_plays, 1)):
-        if value < least:
-            raise InputError(None, f"{name} must be at least {least}, got {value}")
+    check_minimums(("--episodes", episodes, 1), ("--max-plays", args.max_plays, 1),
+                   ("--eval-every", args.eval_every, 0), ("--eval-rollouts", args.eval_rollouts, 1),
+                   ("--eval-max-plays", args.eval_max_plays, 1))
     if len(args.start) != len(args.target):
         raise InputError(None, f"--start has {len(args.start)} positions but --target has {len(args.target)}")
     try:
