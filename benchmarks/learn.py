@@ -12,6 +12,10 @@ greedy and DP controllers (which know the model) on the same plate, and the trai
     .venv/bin/python benchmarks/learn.py --task two --episodes 500 --checkpoints 100 --plates real,ref0 --seeds 0,1,2
     .venv/bin/python benchmarks/learn.py --task three --episodes 5000 --checkpoints 500 --plates real,ref0 --seeds 0,1,2
     .venv/bin/python benchmarks/learn.py --speed --plates real,ref0   # learning.train beside `chladni train`
+    .venv/bin/python benchmarks/learn.py --algo plan --episodes 100 --rollouts 50 \
+        --target-success 0.9 --target-ratio 1.2     # the planning learner's acceptance on every plate
+    .venv/bin/python benchmarks/learn.py --algo plan --episodes 20 --plates real --rollouts 50 \
+        --target-success 1 --target-ratio 1.1
 
 Tasks: "one" (above), "two" ((15,15)->(35,15) and (15,35)->(35,35), tolerance 2 mm) and "three" (a third
 particle (15,25)->(35,25)); one note moves every particle. DP is a one-particle controller (shown as nan for
@@ -90,13 +94,13 @@ def _train_one(job: tuple) -> dict:
     ev = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=EVAL_MAX_PLAYS, start_mode="fixed", **kw)
     task = Task.from_env(env, TARGET, TOL, start_mm=START)
     cfg = learning.config_from_dict(algo, overrides)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = learning.train(env, task, cfg, episodes, seed, eval_env=ev, eval_every=checkpoints, eval_rollouts=10)
-    train_s = time.perf_counter() - t0
+    train_s, train_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     final = learning.evaluate(ev, lambda xy: res.learner.act(xy, explore=False), task, rollouts, EVAL_MAX_PLAYS,
                               seed=10_000 + seed).summary().as_dict()
     return {"plate": name, "algo": algo, "seed": seed, "episodes": episodes, "train_s": train_s,
-            "transitions": len(res.learner.data), "final": final,
+            "train_cpu_s": train_cpu_s, "transitions": len(res.learner.data), "final": final,
             "curve": {k: v.success_rate for k, v in res.checkpoints.items()}}
 
 
@@ -212,6 +216,8 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="ref0 only, seeds 0,1, 30 rollouts")
     parser.add_argument("--json", metavar="FILE", help="also write every result as JSON")
+    parser.add_argument("--target-success", type=float, help="acceptance: success rate every seed must reach")
+    parser.add_argument("--target-ratio", type=float, help="acceptance: largest median plays / DP of a plate")
     parser.add_argument("--speed", action="store_true", help="only time --episodes (default 200 here) episodes "
                                                                 "of learning.train and chladni train on each plate")
     args = parser.parse_args()
@@ -235,22 +241,34 @@ def main() -> int:
         results = list(pool.map(_train_one, jobs))
         refs = dict(zip(plates, pool.map(_controllers, [paths[p] for p in plates], [args.rollouts] * len(plates),
                                          [args.task] * len(plates)), strict=True))
+    print(f"load average at the end: {', '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores "
+          f"(a shared machine: the wall times are pessimistic, the CPU times less so)")
     print(f"{args.algo}, task {args.task} {TASKS[args.task]}, {args.episodes} episodes, overrides "
           f"{overrides or 'none'}; greedy evaluation over {args.rollouts} rollouts of at most {EVAL_MAX_PLAYS} plays "
           f"(success rate, median plays)")
     print("| plate | " + " | ".join(f"seed {s}" for s in seeds)
-          + " | min success | median plays / DP | greedy | DP | train s (mean) |")
-    print("|" + " --- |" * (len(seeds) + 6))
+          + " | min success | median plays / DP | worst seed / DP | greedy | DP | train s (mean wall, CPU) |")
+    print("|" + " --- |" * (len(seeds) + 7))
+    verdicts = []
     for p in plates:
         rows = [r for r in results if r["plate"] == p]
         cells = [f"{r['final']['success_rate']:.0%}, {r['final']['median_plays']:.0f}" for r in rows]
         steps = [r["final"]["median_plays"] for r in rows if r["final"]["success_rate"] > 0]
         med = float(np.median(steps)) if steps else float("nan")
+        worst = float(np.max(steps)) if steps else float("nan")
         dp, gr = refs[p]["dp"], refs[p]["greedy"]
-        print(f"| {p} | " + " | ".join(cells) + f" | {min(r['final']['success_rate'] for r in rows):.0%} | "
-              f"{med / dp['median_plays']:.2f} | {gr['success_rate']:.0%}, {gr['median_plays']:.0f} | "
+        low = min(r["final"]["success_rate"] for r in rows)
+        print(f"| {p} | " + " | ".join(cells) + f" | {low:.0%} | "
+              f"{med / dp['median_plays']:.2f} | {worst / dp['median_plays']:.2f} | "
+              f"{gr['success_rate']:.0%}, {gr['median_plays']:.0f} | "
               f"{dp['success_rate']:.0%}, {dp['median_plays']:.0f} | "
-              f"{np.mean([r['train_s'] for r in rows]):.1f} |")
+              f"{np.mean([r['train_s'] for r in rows]):.1f}, {np.mean([r['train_cpu_s'] for r in rows]):.1f} |")
+        if args.target_success is not None and low < args.target_success:
+            verdicts.append(f"{p}: a seed at {low:.0%} success (target {args.target_success:.0%})")
+        if args.target_ratio is not None and not med / dp["median_plays"] <= args.target_ratio:
+            verdicts.append(f"{p}: median plays {med / dp['median_plays']:.2f}x DP (target {args.target_ratio:g}x)")
+    if args.target_success is not None or args.target_ratio is not None:
+        print("\nacceptance: " + ("met on every plate" if not verdicts else "NOT met: " + "; ".join(verdicts)))
     print("\nsuccess against episodes (10 greedy rollouts per checkpoint, mean over seeds):")
     for p in plates:
         rows = [r for r in results if r["plate"] == p]

@@ -69,7 +69,7 @@ def main() -> None:
     from chladni_models.samples import displacement_errors, samples_from_recording
     from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
     from chladni_models.tracking import calibrate, detection_parameters, link_video, track
-    from chladni_models.tracking.detection import _Detector, _plate_mask
+    from chladni_models.tracking.detection import _plate_mask, make_detector
 
     trackpy.quiet()
     cv2.setNumThreads(1)
@@ -99,7 +99,7 @@ def main() -> None:
         mask, roi = _plate_mask(rec, p)
         t0 = time.perf_counter()
         p = calibrate([images[0]], p, mask, roi)
-        det = _Detector(p, mask, roi)
+        det = make_detector(p, mask, roi)
         rows = []
         for k, img in enumerate(images):
             x, y, mass, size, _ = det.detect(img)

@@ -272,3 +272,6 @@ class PlateEnv(gymnasium.Env):
 
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="chladni_models.envs:PlateEnv", max_episode_steps=TRAIN_MAX_PLAYS)
+if "chladni/ShapeAssembly-v0" not in gymnasium.registry:
+    gymnasium.register(id="chladni/ShapeAssembly-v0", entry_point="chladni_models.assembly.env:ShapeAssemblyEnv",
+                       max_episode_steps=1500)

@@ -9,6 +9,10 @@ there is one image on each side.
 
 Plays touched by a damaged frame (a frame between ``start_frame`` and ``end_frame`` without any detection,
 e.g. one that did not decode) are dropped and counted.
+
+A track that sits still through many plays of different notes is not a ball that the plate moves: a dust speck
+the detector took for a ball, or a ball stuck to the plate. Either would add a false zero displacement to every
+note's field, so its samples are dropped, and the tracks are counted (``stuck_particles``) and logged.
 """
 
 from __future__ import annotations
@@ -26,13 +30,43 @@ from .errors import InputError
 from .recording import Recording, open_recording
 from .tables import SAMPLES, TRACKS, normalise_notes, read_table, table_metadata
 
-__all__ = ["SAMPLE_COLUMNS", "displacement_errors", "extract_samples", "pool_samples", "samples_from_recording"]
+__all__ = ["SAMPLE_COLUMNS", "STILL_MM", "STILL_PLAYS", "displacement_errors", "extract_samples", "pool_samples",
+           "samples_from_recording", "stuck_particles"]
 
 logger = logging.getLogger(__name__)
 
 #: Columns of the samples table, in order (an alias of ``chladni_models.tables.SAMPLES.columns``, kept for old
 #: imports).
 SAMPLE_COLUMNS = list(SAMPLES.columns)
+
+#: A track is stuck (dust, or a ball stuck to the plate) when it moves less than this in every play, mm ...
+STILL_MM = 0.02
+#: ... over at least this many plays of at least this many distinct notes.
+STILL_PLAYS = 6
+
+
+def stuck_particles(samples: pd.DataFrame, *, still_mm: float = STILL_MM, min_plays: int = STILL_PLAYS) -> np.ndarray:
+    """Particles that never move: at most ``still_mm`` in every one of at least ``min_plays`` plays of at least
+    ``min_plays`` distinct notes (a free ball is moved by most notes; localisation noise is a few um).
+
+    Parameters
+    ----------
+    samples : DataFrame
+        Samples table (``particle, note, dx_mm, dy_mm``).
+
+    Returns
+    -------
+    array of int
+        The stuck particles' ids, sorted.
+    """
+    if samples.empty:
+        return np.empty(0, np.int64)
+    step = np.hypot(samples["dx_mm"].to_numpy(float), samples["dy_mm"].to_numpy(float))
+    g = pd.DataFrame({"particle": samples["particle"].to_numpy(), "note": samples["note"].to_numpy(),
+                      "step": step}).groupby("particle")
+    per = pd.DataFrame({"plays": g.size(), "notes": g["note"].nunique(), "largest": g["step"].max()})
+    stuck = per[(per["plays"] >= min_plays) & (per["notes"] >= min_plays) & (per["largest"] <= still_mm)]
+    return np.sort(stuck.index.to_numpy(np.int64))
 
 
 def _rest_means(tracks: pd.DataFrame, anchor: int, window: tuple[int, int], tol_px: float) -> pd.DataFrame:
@@ -69,7 +103,8 @@ def _check_positions(tracks: pd.DataFrame, source: str | os.PathLike[str] | None
 
 
 def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, average_rest: bool = True,
-                           rest_tolerance_px: float = 0.5, tracks_source: str | os.PathLike[str] | None = None
+                           rest_tolerance_px: float = 0.5, tracks_source: str | os.PathLike[str] | None = None,
+                           still_mm: float = STILL_MM, still_plays: int = STILL_PLAYS
                            ) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Build the samples table from tracks of an opened recording.
 
@@ -88,6 +123,9 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
         is averaged.
     tracks_source : path-like, optional
         The file ``tracks`` was read from, named in the messages about them.
+    still_mm, still_plays : float, int
+        A track that moves at most ``still_mm`` in each of ``still_plays`` or more plays (of as many notes) is
+        dust or a stuck ball (:func:`stuck_particles`): its samples are dropped; ``still_plays=0`` keeps all.
 
     Returns
     -------
@@ -96,7 +134,8 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
     metadata : dict
         ``table, plate, notes, counts`` (``plays``, ``plays_damaged``, ``plays_kept``, ``before``: balls seen at
         the start of a kept play, ``lost``: seen before but not after (left the plate or lost by the tracker),
-        ``appeared``: seen after but not before, ``kept``: samples), ``recording``.
+        ``appeared``: seen after but not before, ``stuck_particles`` and ``stuck_samples``: tracks that never
+        moved and their dropped samples, ``kept``: samples), ``recording``, ``stillness``.
     """
     required = list(TRACKS.required)
     missing = [c for c in required if c not in tracks.columns]
@@ -159,6 +198,16 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
         samples = pd.concat(parts, ignore_index=True)
     else:
         samples = pd.DataFrame({c: np.empty(0) for c in SAMPLE_COLUMNS if c != "recording"})
+    stuck = stuck_particles(samples, still_mm=still_mm, min_plays=still_plays) if still_plays else np.empty(0)
+    counts["stuck_particles"] = len(stuck)
+    counts["stuck_samples"] = 0
+    if len(stuck):
+        drop = samples["particle"].isin(stuck).to_numpy()
+        counts["stuck_samples"] = int(drop.sum())
+        samples = samples[~drop]
+        logger.warning("%s: %d track(s) never moved in %d or more plays (dust or stuck balls): their %d samples "
+                       "dropped (particles %s)", recording.name, len(stuck), still_plays, counts["stuck_samples"],
+                       stuck[:20].tolist())
     samples["recording"] = recording.name
     samples = samples[SAMPLE_COLUMNS].sort_values(["play", "particle"], kind="stable").reset_index(drop=True)
     counts["kept"] = len(samples)
@@ -167,7 +216,9 @@ def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, averag
                        len(damaged_plays), damaged_plays[:20])
     metadata = table_metadata(SAMPLES, plate_size_mm=recording.plate_size_mm, notes=_played_notes(recording),
                               counts=counts, damaged_plays=damaged_plays, recording=recording.name,
-                              averaging={"average_rest": average_rest, "rest_tolerance_px": rest_tolerance_px})
+                              averaging={"average_rest": average_rest, "rest_tolerance_px": rest_tolerance_px},
+                              stillness={"still_mm": still_mm, "still_plays": still_plays,
+                                         "stuck_particles": stuck.tolist()})
     return samples, metadata
 
 

@@ -1,16 +1,24 @@
 """Synthetic recordings with known truth: what the lab's camera would see while a truth plate is played.
 
-The plate is seen from above with a slight perspective tilt, under an uneven LED ring light, with a faint
-surface texture. Solder balls are anti-aliased, sphere-shaded discs at sub-pixel positions with a spread of
-sizes and brightness. Frames get shot and read noise, motion blur while a note plays (particles hop along
-their path during the exposure) and lossy compression (MPEG-4 video or JPEG images).
+The frames are drawn by :class:`~chladni_models.synth_camera.SyntheticCamera`: the plate from above with a
+slight perspective tilt; in the ``clean`` look sphere-shaded filled discs on a grey plate under an uneven LED
+ring light, in the ``realistic`` look rings with an uneven side that turns as the balls roll, shadows in
+clusters, dust specks and a dark textured plate (calibrated to real footage, ``docs/recording-format.md``).
+Frames get shot and read noise, motion blur while a note plays (particles hop along their path during the
+exposure) and lossy compression (MPEG-4 video or JPEG images).
 
 Particles follow the truth plate: during a play a particle moves from its start position by the truth mean
 displacement plus Gaussian noise with the truth's per-axis standard deviation (sampled at the start
 position), along a jittered path; it rests between plays. Balls that come closer than
-``min_separation_diameters`` diameters are pushed apart (they collide on the real plate); a ball whose end
+``min_separation_diameters`` diameters are pushed apart (they collide on the real plate), except the
+``touching_fraction`` of them kept in touching pairs that move as one; a ball whose end
 position is off the plate falls off and is gone. Fresh balls are sprinkled between plays to keep ``n`` on
-the plate. The true positions of every frame go to ``truth_tracks.parquet`` in the recording folder.
+the plate. The true positions of every frame go to ``truth_tracks.parquet`` in the recording folder (with
+``touching`` and ``shadowed`` flags), the dust specks to ``truth_dust.csv``.
+
+Why this module is long (a little longer than 550 lines): the balls' bookkeeping through plays, falls,
+sprinkles and sweeps now also keeps touching pairs together; the writer and its check that a video is whole
+sit here too, the first seam to split along.
 """
 
 from __future__ import annotations
@@ -33,19 +41,32 @@ from .plate_model import PlateModel
 from .recording import (
     DEFAULT_PARTICLE_DIAMETER_MM,
     RECORDING_FORMAT_VERSION,
-    homography,
     mm_to_px,
     pair_filename,
     write_recording_json,
 )
+from .synth_camera import (
+    DEFAULT_LOOK,
+    LOOKS,
+    REALISTIC_NOISE,
+    SHADOWED_LIGHT,
+    SyntheticCamera,
+    separate_balls,
+    touching_mask,
+)
 from .tables import PLAYS, TRUTH_TRACKS, table_metadata
 
-__all__ = ["TRUTH_FILE", "SynthRecordingParameters", "synth_recording"]
+__all__ = ["DUST_FILE", "TRUTH_FILE", "SynthRecordingParameters", "camera_options", "frame_size_px",
+           "synth_recording"]
 
 logger = logging.getLogger(__name__)
 
 #: Name of the ground-truth table written into the recording folder.
 TRUTH_FILE = "truth_tracks.parquet"
+#: Name of the dust specks' table written into the recording folder (no rows in the clean look).
+DUST_FILE = "truth_dust.csv"
+#: Dust specks on the plate in the realistic look unless told (the shared real footage shows about this many).
+DEFAULT_DUST = 12
 
 
 @dataclass(frozen=True)
@@ -85,113 +106,36 @@ class SynthRecordingParameters:
     """Shot-noise variance per grey level, DN."""
     quality: int = 92
     """JPEG quality for images and pairs."""
+    look: str = DEFAULT_LOOK
+    """``realistic`` (rings with an uneven side that turns as they roll, dust, shadows in clusters) or
+    ``clean`` (the original filled discs); see :mod:`chladni_models.synth_camera`."""
+    polarity: str = "bright"
+    """Realistic look: ``bright`` balls on a dark plate or ``dark`` balls on a bright plate."""
+    dust: int | None = None
+    """Realistic look: dust specks on the plate (None: :data:`DEFAULT_DUST`)."""
+    touching_fraction: float = 0.0
+    """Share of the balls kept in contact with a neighbour (pairs that move together)."""
+    camera: tuple[tuple[str, Any], ...] = ()
+    """Further :class:`~chladni_models.synth_camera.CameraLook` options as (name, value) pairs."""
 
 
-def _corners(size: int, params: SynthRecordingParameters, rng: np.random.Generator) -> np.ndarray:
-    half = params.plate_fill * size / 2
-    c = (size - 1) / 2
-    base = np.array([[c - half, c - half], [c + half, c - half], [c + half, c + half], [c - half, c + half]])
-    return base + rng.uniform(-1, 1, (4, 2)) * params.tilt * size
+def frame_size_px(px_per_mm: float, plate_size_mm: tuple[float, float], plate_fill: float = 0.86) -> int:
+    """The square frame side (px) that puts ``px_per_mm`` on the plate when it spans ``plate_fill`` of the frame."""
+    return math.ceil(px_per_mm * max(plate_size_mm) / plate_fill)
 
 
-def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> np.ndarray:
-    import cv2
-
-    noise = rng.standard_normal(shape).astype(np.float32)
-    out = cv2.GaussianBlur(noise, (0, 0), sigma)
-    return out / (out.std() + 1e-12)
-
-
-def _background(size: int, corners: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Reflectance (0-1) of the scene without balls, and the illumination map, both (size, size) float32."""
-    import cv2
-
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
-    mask = np.zeros((size, size), np.uint8)
-    cv2.fillConvexPoly(mask, np.round(corners * 16).astype(np.int32), 255, lineType=cv2.LINE_AA, shift=4)
-    inside = mask.astype(np.float32) / 255.0
-    texture = 0.012 * _smooth_noise(rng, (size, size), 1.2) + 0.010 * _smooth_noise(rng, (size, size), 6.0)
-    # A few faint polishing scratches on the plate.
-    scratches = np.zeros((size, size), np.float32)
-    for _ in range(6):
-        p0 = rng.uniform(0, size, 2)
-        p1 = p0 + rng.normal(0, size / 4, 2)
-        cv2.line(scratches, tuple(int(v) for v in p0), tuple(int(v) for v in p1), 1.0, 1, cv2.LINE_AA)
-    plate = 0.34 + texture + 0.015 * cv2.GaussianBlur(scratches, (0, 0), 0.7)
-    mount = 0.12 + 0.02 * _smooth_noise(rng, (size, size), 3.0)
-    reflectance = inside * plate + (1 - inside) * mount
-    # Ring light: bright rim, falling off towards the corners, with a slight tilt of the light.
-    c = (size - 1) / 2
-    r = np.hypot(xx - c, yy - c) / (size / 2)
-    g = rng.normal(0, 1, 2)
-    illum = (1.0 - 0.22 * r**2 + 0.06 * (g[0] * (xx - c) + g[1] * (yy - c)) / size
-             + 0.05 * np.exp(-((r - 0.75) ** 2) / 0.02))
-    return reflectance.astype(np.float32), illum.astype(np.float32)
-
-
-class _Renderer:
-    """Draws anti-aliased, sphere-shaded balls (with motion blur) onto the background."""
-
-    def __init__(self, size: int, reflectance: np.ndarray, illum: np.ndarray, params: SynthRecordingParameters,
-                 rng: np.random.Generator, max_radius_px: float) -> None:
-        self.size = size
-        self.reflectance = reflectance
-        self.illum = illum * 255.0
-        self.params = params
-        self.rng = rng
-        self.max_radius_px = max_radius_px
-        self.bank = rng.standard_normal((6, size, size)).astype(np.float32)
-
-    def frame(self, xy_px: np.ndarray, radius_px: np.ndarray, bright: np.ndarray) -> np.ndarray:
-        """One frame, uint8 (size, size).
-
-        ``xy_px`` is (n, s, 2): ``s`` sub-exposure positions of each ball (one when at rest).
-        """
-        size = self.size
-        image = self.reflectance.copy()
-        if len(xy_px):
-            centre = xy_px.mean(axis=1)
-            spread = float(np.abs(xy_px - centre[:, None, :]).max()) if xy_px.shape[1] > 1 else 0.0
-            half = math.ceil(self.max_radius_px + spread + 1.5)
-            k = np.arange(-half, half + 1, dtype=np.int32)
-            ic = np.round(centre).astype(np.int32)
-            px = ic[:, 0, None, None] + k[None, None, :]
-            py = ic[:, 1, None, None] + k[None, :, None]
-            cover = np.zeros((len(ic), k.size, k.size), np.float32)
-            shade = np.zeros_like(cover)
-            r = radius_px[:, None, None].astype(np.float32)
-            inv_r2 = 1.0 / (r * r)
-            pxf, pyf = px.astype(np.float32), py.astype(np.float32)
-            for s in range(xy_px.shape[1]):
-                dx = pxf - xy_px[:, s, 0, None, None].astype(np.float32)
-                dy = pyf - xy_px[:, s, 1, None, None].astype(np.float32)
-                d2 = dx * dx + dy * dy
-                c = np.clip(r - np.sqrt(d2) + 0.5, 0.0, 1.0)
-                rho2 = np.minimum(d2 * inv_r2, 1.0)
-                # Sphere shading plus the ring light's highlight at the top of the ball.
-                value = 0.55 + 0.25 * np.sqrt(1.0 - rho2) + 0.35 * np.exp(rho2 * -12.5)
-                cover += c
-                shade += c * value
-            n_sub = xy_px.shape[1]
-            if n_sub > 1:
-                cover /= n_sub
-                shade /= n_sub
-            px_b = np.broadcast_to(px, cover.shape)
-            py_b = np.broadcast_to(py, cover.shape)
-            ok = (px_b >= 0) & (px_b < size) & (py_b >= 0) & (py_b < size) & (cover > 0)
-            flat = (py_b * size + px_b)[ok]
-            base = image.ravel()[flat]
-            delta = (shade * bright[:, None, None].astype(np.float32))[ok] - cover[ok] * base
-            image += np.bincount(flat, weights=delta, minlength=size * size).reshape(size, size).astype(
-                np.float32)
-        signal = image * self.illum
-        sigma = np.sqrt(self.params.read_noise_dn**2 + self.params.shot_noise_gain * signal)
-        noise = self.bank[self.rng.integers(len(self.bank))]
-        if self.rng.random() < 0.5:
-            noise = noise[::-1]
-        if self.rng.random() < 0.5:
-            noise = noise[:, ::-1]
-        return np.clip(signal + sigma * noise + 0.5, 0, 255).astype(np.uint8)
+def camera_options(p: SynthRecordingParameters) -> dict[str, Any]:
+    """The :class:`~chladni_models.synth_camera.SyntheticCamera` options of a recording's parameters."""
+    out: dict[str, Any] = {"plate_fill": p.plate_fill, "tilt": p.tilt, "exposure": p.exposure,
+                           "diameter_spread": p.diameter_spread, "read_noise_dn": p.read_noise_dn,
+                           "shot_noise_gain": p.shot_noise_gain}
+    if p.look != "clean":
+        out["polarity"] = p.polarity
+        out["dust"] = DEFAULT_DUST if p.dust is None else int(p.dust)
+        # The real footage is quieter than the clean look's sensor (measured: docs/recording-format.md).
+        out.update(REALISTIC_NOISE)
+    out.update(dict(p.camera))
+    return out
 
 
 class _Writer:
@@ -312,27 +256,53 @@ def _sprinkle(rng: np.random.Generator, xy: np.ndarray, n_new: int, size_mm: tup
     return np.asarray(out, float).reshape(-1, 2)
 
 
-def _separate(xy: np.ndarray, sep_mm: float, iterations: int = 8) -> np.ndarray:
-    """Push balls closer than ``sep_mm`` apart (each moves half the overlap)."""
+def _pair_up(rng: np.random.Generator, xy: np.ndarray, diam: np.ndarray, mates: np.ndarray, pool: np.ndarray,
+             n_pairs: int, sep_mm: float, size_mm: tuple[float, float], margin_mm: float) -> int:
+    """Make ``n_pairs`` touching pairs out of the unpaired balls ``pool`` (indices), in place; returns the number made.
+
+    The second ball of a pair is moved to touch the first at a random angle, clear (``sep_mm``) of every other
+    ball and of the plate's edge; a pair that finds no such place in 16 tries is not made.
+    """
     from scipy.spatial import cKDTree
 
-    xy = xy.copy()
-    for _ in range(iterations):
-        if len(xy) < 2:
+    pool = [int(v) for v in rng.permutation(pool) if mates[v] < 0]
+    made = 0
+    tree = cKDTree(xy)
+    while made < n_pairs and len(pool) >= 2:
+        i, j = pool.pop(), pool.pop()
+        contact = (diam[i] + diam[j]) / 2
+        for angle in rng.uniform(0, 2 * np.pi, 16):
+            q = xy[i] + contact * np.array([np.cos(angle), np.sin(angle)])
+            if not (margin_mm <= q[0] <= size_mm[0] - margin_mm and margin_mm <= q[1] <= size_mm[1] - margin_mm):
+                continue
+            near = [k for k in tree.query_ball_point(q, sep_mm) if k not in (i, j)]
+            if near:
+                continue
+            xy[j] = q
+            mates[i], mates[j] = j, i
+            tree = cKDTree(xy)
+            made += 1
             break
-        pairs = cKDTree(xy).query_pairs(sep_mm, output_type="ndarray")
-        if not len(pairs):
-            break
-        i, j = pairs[:, 0], pairs[:, 1]
-        d = xy[j] - xy[i]
-        dist = np.hypot(d[:, 0], d[:, 1])
-        dist = np.where(dist < 1e-9, 1e-9, dist)
-        push = ((sep_mm * 1.001 - dist) / 2 / dist)[:, None] * d
-        moves = np.zeros_like(xy)
-        np.add.at(moves, i, -push)
-        np.add.at(moves, j, push)
-        xy += moves
-    return xy
+    return made
+
+
+def _follow_mates(path: np.ndarray, mates: np.ndarray, offset_start: np.ndarray, offset_end: np.ndarray,
+                  ease: np.ndarray) -> None:
+    """Make the second ball of each touching pair ride along with the first, in place.
+
+    ``path`` (n, m, 2): positions over the play; ``offset_start``/``offset_end`` (n, 2): the second ball's place
+    relative to the first before and after the play (the pair turns about its contact as it goes).
+    """
+    lead = np.nonzero(mates > np.arange(len(mates)))[0]
+    if not len(lead):
+        return
+    follow = mates[lead]
+    a0 = np.arctan2(offset_start[follow, 1], offset_start[follow, 0])
+    a1 = np.arctan2(offset_end[follow, 1], offset_end[follow, 0])
+    turn = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
+    length = np.hypot(*offset_start[follow].T)
+    angle = a0[:, None] + turn[:, None] * ease[None, :]
+    path[follow] = path[lead] + length[:, None, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
 
 
 def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
@@ -374,18 +344,24 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
     p = params or SynthRecordingParameters()
     if p.layout not in ("video", "images", "pairs"):
         raise ValueError(f"layout must be video, images or pairs, got {p.layout!r}")
+    if p.look not in LOOKS:
+        raise ValueError(f"look must be one of {', '.join(LOOKS)}, got {p.look!r}")
+    if not 0 <= p.touching_fraction <= 0.5:
+        raise ValueError(f"touching_fraction must be 0-0.5, got {p.touching_fraction!r}")
     out = check_output_folder(out, force=force)
+    touching = p.touching_fraction > 0
     rng = np.random.default_rng(p.seed)
     size = int(p.size_px)
     width_mm, height_mm = truth.plate_size_mm
-    corners = _corners(size, p, rng)
-    h = homography(corners, (width_mm, height_mm))
-    px_per_mm = float(np.mean([np.linalg.norm(corners[1] - corners[0]) / width_mm,
-                               np.linalg.norm(corners[3] - corners[0]) / height_mm]))
-    reflectance, illum = _background(size, corners, rng)
+    # The camera draws its static scene from the same generator as the balls, so that a clean recording of a
+    # seed is the one the project's original renderer made.
+    camera = SyntheticCamera(plate_size_mm=(width_mm, height_mm), frame_px=size,
+                             particle_diameter_mm=p.particle_diameter_mm, look=p.look, seed=p.seed, rng=rng,
+                             **camera_options(p))
+    corners = camera.corners_px
+    h = camera.homography_px_to_mm
+    px_per_mm = camera.px_per_mm
     n_play_frames = max(1, round(truth.notes["duration_ms"].iloc[0] / 1000.0 * p.fps))
-    max_radius = p.particle_diameter_mm * (1 + 4 * p.diameter_spread) / 2 * px_per_mm * 1.1
-    renderer = _Renderer(size, reflectance, illum, p, rng, max_radius)
     sep = p.min_separation_diameters * p.particle_diameter_mm
     margin = p.particle_diameter_mm
 
@@ -402,6 +378,13 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
         next_id = len(xy)
         diam = p.particle_diameter_mm * np.exp(rng.normal(0, p.diameter_spread, len(xy)))
         bright = rng.uniform(0.85, 1.0, len(xy))
+        # Touching pairs: each ball's partner (an index into the state arrays, -1: none). Without touching the
+        # generator is not drawn from, so a recording of a seed stays what it was.
+        mates = np.full(len(xy), -1, np.int64)
+        if touching:
+            _pair_up(rng, xy, diam, mates, np.arange(len(xy)), round(p.touching_fraction * len(xy) / 2), sep,
+                     (width_mm, height_mm), margin)
+        prev_xy = xy.copy()
         truth_rows: list[pd.DataFrame] = []
         plays_rows = []
         frame_no = 0
@@ -411,20 +394,25 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
 
         def emit(positions_mm: np.ndarray, moving: bool, play: int, filename: str | None = None,
                  truth_mm: np.ndarray | None = None) -> None:
-            """Render and write one frame; positions (n, s, 2) in mm of the visible balls."""
+            """Render and write one frame; positions (n, s, 2) in mm of the balls (s sub-exposures)."""
             nonlocal frame_no
             vis = np.all((positions_mm[..., 0] >= 0) & (positions_mm[..., 0] <= width_mm)
                          & (positions_mm[..., 1] >= 0) & (positions_mm[..., 1] <= height_mm), axis=1)
-            pos_px = mm_to_px(h, positions_mm[vis])
-            image = renderer.frame(pos_px, diam[vis] / 2 * px_per_mm, bright[vis])
+            image = camera.render(positions_mm[vis, -1], rng=rng, exposure_xy_mm=positions_mm[vis],
+                                  previous_xy_mm=prev_xy[vis], diameter_mm=diam[vis], brightness=bright[vis],
+                                  ids=ids[vis])
+            prev_xy[vis] = positions_mm[vis, -1]
             writer.write(image, filename)
             centre_mm = positions_mm[vis].mean(axis=1) if truth_mm is None else truth_mm[vis]
             centre_px = mm_to_px(h, centre_mm)
+            n_vis = int(vis.sum())
+            shadowed = (camera.light(centre_mm, diam[vis]).mean(axis=1) < SHADOWED_LIGHT if camera.look != "clean"
+                        else np.zeros(n_vis, bool))
             truth_rows.append(pd.DataFrame({
-                "frame": np.full(int(vis.sum()), frame_no, np.int64), "particle": ids[vis].astype(np.int64),
+                "frame": np.full(n_vis, frame_no, np.int64), "particle": ids[vis].astype(np.int64),
                 "x_px": centre_px[:, 0], "y_px": centre_px[:, 1], "x_mm": centre_mm[:, 0], "y_mm": centre_mm[:, 1],
-                "diameter_mm": diam[vis], "moving": np.full(int(vis.sum()), moving), "play": np.full(
-                    int(vis.sum()), play, np.int64)}))
+                "diameter_mm": diam[vis], "moving": np.full(n_vis, moving), "play": np.full(n_vis, play, np.int64),
+                "touching": touching_mask(centre_mm, diam[vis]), "shadowed": shadowed}))
             frame_no += 1
 
         rest_before = p.rest_frames
@@ -448,10 +436,29 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
             mean = np.nan_to_num(mean)
             std = np.nan_to_num(std)
             end_xy = xy + mean + std * rng.standard_normal(xy.shape)
+            if touching:
+                # A touching pair moves as one (its first ball leads) and turns about its contact a little.
+                lead = np.nonzero(mates > np.arange(len(mates)))[0]
+                offset_start = np.zeros_like(xy)
+                offset_start[mates[lead]] = xy[mates[lead]] - xy[lead]
+                turn = rng.normal(0, 0.3, len(lead))
+                c, s_ = np.cos(turn), np.sin(turn)
+                o = offset_start[mates[lead]]
+                end_xy[mates[lead]] = end_xy[lead] + np.column_stack([c * o[:, 0] - s_ * o[:, 1],
+                                                                      s_ * o[:, 0] + c * o[:, 1]])
             on_plate = ((end_xy[:, 0] >= 0) & (end_xy[:, 0] <= width_mm) & (end_xy[:, 1] >= 0)
                         & (end_xy[:, 1] <= height_mm))
             if on_plate.sum() > 1:
-                separated = _separate(end_xy[on_plate], sep)
+                if touching:
+                    index = np.cumsum(on_plate) - 1
+                    sub_mates = np.where((mates >= 0) & on_plate[np.maximum(mates, 0)],
+                                         index[np.maximum(mates, 0)], -1)[on_plate]
+                    contact = np.zeros(len(xy))
+                    has = mates >= 0
+                    contact[has] = (diam[has] + diam[mates[has]]) / 2
+                    separated = separate_balls(end_xy[on_plate], sep, mates=sub_mates, contact_mm=contact[on_plate])
+                else:
+                    separated = separate_balls(end_xy[on_plate], sep)
                 moved = np.hypot(*(separated - end_xy[on_plate]).T) > 1e-9
                 n_collisions += int(moved.sum())
                 end_xy[on_plate] = separated
@@ -465,6 +472,11 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
                 bridge = walk - t_grid[None, :, None] * walk[:, -1:, :]
                 ease = 0.5 - 0.5 * np.cos(np.pi * t_grid)
                 path = xy[:, None, :] + ease[None, :, None] * (end_xy - xy)[:, None, :] + bridge
+                if touching:
+                    offset_end = np.zeros_like(xy)
+                    offset_end[mates[lead]] = end_xy[mates[lead]] - end_xy[lead]
+                    _follow_mates(path, mates, offset_start, offset_end, ease)
+                    path[:, -1] = end_xy
                 for f in range(n_play_frames):
                     # Sub-exposure samples around the frame's mid-exposure time.
                     centre = (f + 0.5) * exp_sub
@@ -489,16 +501,28 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
                                "start_frame": start, "end_frame": end})
             if p.reset_every and (k + 1) % p.reset_every == 0:
                 gone[:] = True
-            xy, ids, diam, bright = xy[~gone], ids[~gone], diam[~gone], bright[~gone]
+            keep = ~gone
+            # A ball whose partner is gone is alone; the partners of the rest are renumbered.
+            new_index = np.cumsum(keep) - 1
+            mates = np.where((mates >= 0) & keep[np.maximum(mates, 0)], new_index[np.maximum(mates, 0)], -1)[keep]
+            xy, ids, diam, bright, prev_xy = xy[keep], ids[keep], diam[keep], bright[keep], prev_xy[keep]
             # Sprinkle fresh balls to top the plate up.
             new = _sprinkle(rng, xy, p.n_particles - len(xy), (width_mm, height_mm), margin, sep)
             if len(new):
+                first_new = len(xy)
                 xy = np.vstack([xy, new])
                 ids = np.concatenate([ids, np.arange(next_id, next_id + len(new))])
                 next_id += len(new)
                 diam = np.concatenate([diam, p.particle_diameter_mm * np.exp(rng.normal(0, p.diameter_spread,
                                                                                         len(new)))])
                 bright = np.concatenate([bright, rng.uniform(0.85, 1.0, len(new))])
+                mates = np.concatenate([mates, np.full(len(new), -1, np.int64)])
+                if touching:
+                    # Top the touching balls up to their share of the plate from the fresh ones.
+                    wanted = round((p.touching_fraction * len(xy) - int((mates >= 0).sum())) / 2)
+                    _pair_up(rng, xy, diam, mates, np.arange(first_new, len(xy)), max(0, wanted), sep,
+                             (width_mm, height_mm), margin)
+                prev_xy = np.vstack([prev_xy, xy[first_new:]])
             rest_before = p.rest_frames - 1
             bar.update()
         if p.layout != "pairs":
@@ -512,7 +536,7 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
             "corners_px": {"top_left": corners[0].tolist(), "top_right": corners[1].tolist(),
                            "bottom_right": corners[2].tolist(), "bottom_left": corners[3].tolist()},
             "particle_diameter_mm": p.particle_diameter_mm,
-            "particle_polarity": "bright",
+            "particle_polarity": p.polarity if p.look != "clean" else "bright",
             "camera": f"synthetic {size}x{size} 8-bit grayscale, {p.fps:g} frames/s, exposure "
                       f"{p.exposure:g} of the frame interval",
             "material": "synthetic plate; solder balls (Sn/Pb) on silicon",
@@ -523,6 +547,11 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
             info["frames"] = "video.mp4" if p.layout == "video" else "frames"
             pd.DataFrame(plays_rows, columns=list(PLAYS.columns)).to_csv(tmp / "plays.csv", index=False)
         write_recording_json(tmp / "recording.json", info)
+        dust_px = camera.dust_xy_px
+        pd.DataFrame({"dust": np.arange(len(dust_px), dtype=np.int64), "x_mm": camera.dust_xy_mm[:, 0],
+                      "y_mm": camera.dust_xy_mm[:, 1], "x_px": dust_px[:, 0], "y_px": dust_px[:, 1],
+                      "diameter_px": camera.dust_diameter_px, "brightness": camera.dust_level}).to_csv(
+            tmp / DUST_FILE, index=False)
         truth_tracks = pd.concat(truth_rows, ignore_index=True)
         truth_tracks["recording"] = name
         prov = provenance("chladni synth-recording", asdict(p),
@@ -531,7 +560,10 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
                             table_metadata(TRUTH_TRACKS, plate_size_mm=(width_mm, height_mm), recording=info,
                                            provenance=prov))
     summary = {"n_frames": frame_no, "n_plays": len(order), "n_particles_total": int(next_id),
-               "n_fallen": n_fallen, "n_collisions": n_collisions, "layout": p.layout, "px_per_mm": px_per_mm}
+               "n_fallen": n_fallen, "n_collisions": n_collisions, "layout": p.layout, "px_per_mm": px_per_mm,
+               "touching_share": float(truth_tracks["touching"].mean()) if len(truth_tracks) else 0.0,
+               "shadowed_share": float(truth_tracks["shadowed"].mean()) if len(truth_tracks) else 0.0,
+               "n_dust": len(camera.dust_xy_mm), "look": p.look}
     logger.info("synthetic recording %s: %s", out, summary)
     return summary
 

@@ -34,6 +34,7 @@ from .fileio import json_safe, read_parquet_table
 from .notes import NOTE_COLUMNS
 
 __all__ = [
+    "ASSEMBLY_TRAJECTORIES",
     "KINDS",
     "LEARNING_LOG",
     "NOTES",
@@ -94,8 +95,10 @@ TRACKS = TableKind("tracks", ("frame", "particle", "x_px", "y_px", "x_mm", "y_mm
                    "tracks table")
 #: True ball positions of a synthetic recording (``truth_tracks.parquet`` beside its frames).
 #: Its columns are those of :data:`TRACKS` that the samples stage needs, then the ball's diameter, whether it
-#: is moving in that frame (a note plays) and the play index (-1 between plays), and the recording's name.
-TRUTH_TRACKS = TableKind("truth_tracks", TRACKS.required, ("diameter_mm", "moving", "play", "recording"),
+#: is moving in that frame (a note plays) and the play index (-1 between plays), the recording's name, whether
+#: the ball touches another in that frame and whether its neighbours shadow it (a dim, partial ring).
+TRUTH_TRACKS = TableKind("truth_tracks", TRACKS.required,
+                         ("diameter_mm", "moving", "play", "recording", "touching", "shadowed"),
                          "truth tracks table")
 #: Displacement samples (``chladni samples``): one row per (play, particle), position before the play and
 #: displacement after minus before, mm; ``note`` the 0-based note index.
@@ -121,9 +124,15 @@ LEARNING_LOG = TableKind("learning_log", ("episode", "return_mm", "plays", "succ
                                           "epsilon", "eval_success_rate", "eval_return_60", "eval_median_plays"),
                          (), "learning log")
 
+#: The trajectories of an assembly run (``chladni assemble``: ``RUN/trajectories.parquet``): one row per (play,
+#: particle), the positions before play ``play + 1`` (the last rows: after the last play, note -1), whether the
+#: particle is in the shape then, whether it has left the plate, its target, and the aligned cost (mm^2).
+ASSEMBLY_TRAJECTORIES = TableKind("assembly_trajectories", ("play", "particle", "x_mm", "y_mm", "note", "in_shape",
+                                                            "off_plate", "target_x_mm", "target_y_mm", "cost_mm2"),
+                                  (), "assembly trajectories table")
 #: Every kind by name.
 KINDS: dict[str, TableKind] = {k.name: k for k in (TRACKS, TRUTH_TRACKS, SAMPLES, PLAYS, NOTES, PLATE_MODEL,
-                                                    TRAJECTORIES, LEARNING_LOG)}
+                                                    TRAJECTORIES, LEARNING_LOG, ASSEMBLY_TRAJECTORIES)}
 #: Columns of a trajectories table (:data:`TRAJECTORIES`).
 TRAJECTORY_COLUMNS = TRAJECTORIES.columns
 

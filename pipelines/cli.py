@@ -53,6 +53,10 @@ COMMANDS: tuple[Command, ...] = (
     Command("evaluate", "pipelines.evaluate", "evaluate a trained policy beside the reference controllers"),
     Command("report", "pipelines.report", "write the HTML report of a training run, its figures and metrics"),
     Command("export", "pipelines.export", "export a plate model as the lab's MATLAB maps, or results as CSV"),
+    Command("assemble", "pipelines.assemble", "assemble many particles into a shape on a simulated plate (or a rig)"),
+    Command("rig", "pipelines.rig", "check a rig (camera, plate outline, signal output): frames, detections, latency"),
+    Command("control", "pipelines.control", "closed-loop control of particles on a rig with a policy or a controller"),
+    Command("sweep", "pipelines.sweep", "run a sweep of training cells (plates x tasks x algorithms x seeds) on Dask"),
 )
 
 _BY_NAME = {c.name: c for c in COMMANDS}

@@ -57,12 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
     import math
 
     from chladni_models.errors import InputError
-    from chladni_models.evaluation import evaluate_run
-    from chladni_models.fileio import atomic_path, check_output_file, json_safe
+    from chladni_models.fileio import check_output_file
+    from chladni_models.runs import evaluate_into
 
     from ._common import print_json
 
@@ -71,12 +70,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
     if args.out:
         check_output_file(args.out)  # before the rollouts: a folder or an unwritable place is refused at once
-    evaluation = evaluate_run(args.run_dir, args.model, rollouts=args.rollouts, max_plays=args.max_plays,
-                              seed=args.seed, baselines=args.baselines, dp_grid=args.dp_grid, progress=True)
+    evaluation = evaluate_into(args.run_dir, args.model, args.out, rollouts=args.rollouts, max_plays=args.max_plays,
+                               seed=args.seed, baselines=args.baselines, dp_grid=args.dp_grid, progress=True)
     doc = evaluation.as_dict()
-    if args.out:
-        with atomic_path(args.out) as tmp:
-            tmp.write_text(json.dumps(json_safe(doc), indent=2) + "\n")
     if args.json:
         print_json(doc)
         return 0

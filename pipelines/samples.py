@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{args.out}: {c['kept']} samples from {c['plays_kept']} of {c['plays']} plays "
           f"({c['plays_damaged']} dropped: damaged frames); dropped balls: {c['lost']} seen only before "
           f"(left the plate or lost), {c['appeared']} seen only after; "
+          f"{c['stuck_particles']} track(s) that never moved (dust or stuck balls) dropped; "
           f"{per_note.min() if len(per_note) else 0}-{per_note.max() if len(per_note) else 0} samples per note "
           f"over {len(per_note)} notes")
     return 0

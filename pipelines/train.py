@@ -25,14 +25,6 @@ from ._common import check_minimums, default_of, positions, positive_float
 
 logger = logging.getLogger(__name__)
 
-#: Columns of RUN_DIR/learning_log.parquet.
-LOG_COLUMNS = ("episode", "return_mm", "plays", "success", "n_transitions", "delta_q", "epsilon",
-               "eval_success_rate", "eval_return_60", "eval_median_plays")
-#: Episodes after which the weights are kept in q_snapshots.pt (the paper's Fig. 4a and 5).
-SNAPSHOT_EPISODES = (1, 5, 10, 20, 50, 100, 150, 200, 500, 1000, 2000, 5000)
-#: Keys of the options a run keeps in RUN_DIR.partial/training.json (everything that decides its numbers).
-_OPTION_KEYS = ("model_sha256", "algo", "config", "episodes", "seed", "start", "target", "tolerance_mm", "max_plays",
-                "start_mode", "eval_every", "eval_rollouts", "eval_max_plays")
 #: Options (argparse dests) that decide a run's numbers: a resumed run keeps its own and refuses others.
 RUN_OPTIONS = ("model", "start", "target", "tolerance_mm", "episodes", "algo", "max_plays", "start_mode",
                "eval_every", "eval_rollouts", "eval_max_plays", "set", "seed")
@@ -109,6 +101,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=CHECKPOINT_EVERY, metavar="N",
                         help=f"save a checkpoint in RUN_DIR.partial every N episodes and after the last (0: none; "
                              f"default: {CHECKPOINT_EVERY})")
+    parser.add_argument("--rig", metavar="RIG.json",
+                        help="learn on the rig of RIG.json (docs/rig.md: a real plate through its camera and signal "
+                             "output, or a virtual rig) instead of a simulation of --model; --model is still the "
+                             "plate model of the run's record and of chladni evaluate. Give it again with --resume")
+    parser.add_argument("--session", metavar="SESSION_DIR",
+                        help="with --rig: record the rig session into this new folder (default: "
+                             "rig-sessions/train-<run>-<UTC time>); chladni fit-video refits the plate from it")
     parser.add_argument("--resume", metavar="RUN_DIR",
                         help="continue the interrupted run RUN_DIR from the last checkpoint in RUN_DIR.partial, "
                              "with its own options (options given as well must agree with them)")
@@ -149,246 +148,112 @@ def _conflicts(args: argparse.Namespace, options: dict[str, Any], where: Any) ->
                                 f"new run")
 
 
-def _fresh(args: argparse.Namespace) -> dict[str, Any]:
-    """Check and gather a new run's options before any work; returns the job (see :func:`run`)."""
-    from pathlib import Path
-
-    import numpy as np
-
+def _fresh(args: argparse.Namespace) -> Any:
+    """Check a new run's options before any work; returns the :class:`~chladni_models.runs.TrainingRun`."""
     from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_folder, sha256_file
-    from chladni_models.learning import ALGORITHMS, config_from_dict, config_to_dict
+    from chladni_models.fileio import check_output_folder
+    from chladni_models.learning import ALGORITHMS, config_from_dict
     from chladni_models.plate_model import PlateModel
-    from chladni_models.policy import partial_path
+    from chladni_models.runs import check_positions, new_run
 
     missing = [f"--{n}" for n in ("model", "start", "target", "out") if getattr(args, n) is None]
     if missing:
         raise InputError(None, f"{', '.join(missing)} required (or --resume RUN_DIR to continue an interrupted run)")
-    out = check_output_folder(args.out, force=args.force)  # a mistyped --out fails now, not after the training
-    partial = partial_path(out)
-    if partial.exists() and not partial.is_dir():
-        raise InputError(partial, f"is a file where chladni train builds {out}: move it away")
-    if partial.exists():
-        raise InputError(partial, f"holds an interrupted run of {out}: continue it with chladni train --resume "
-                                  f"{out}, or delete it to start over")
+    check_output_folder(args.out, force=args.force)  # a mistyped --out fails now, not after the training
     episodes = args.episodes if args.episodes is not None else ALGORITHMS[args.algo].default_episodes
     check_minimums(("--episodes", episodes, 1), ("--max-plays", args.max_plays, 1),
                    ("--eval-every", args.eval_every, 0), ("--eval-rollouts", args.eval_rollouts, 1),
                    ("--eval-max-plays", args.eval_max_plays, 1))
-    if len(args.start) != len(args.target):
-        raise InputError(None, f"--start has {len(args.start)} positions but --target has {len(args.target)}")
+    check_positions(args.start, args.target, names=("--start", "--target"))
     try:
-        config = config_from_dict(args.algo, dict(args.set))
+        config_from_dict(args.algo, dict(args.set))
     except (ValueError, TypeError) as exc:
         raise InputError(None, f"--set: {exc}") from None
-    model_path = Path(args.model)
-    model = PlateModel.read(model_path)  # only to build the simulator (and to fail early on a bad file)
-    width, height = model.plate_size_mm
-    for name, pts in (("--start", args.start), ("--target", args.target)):
-        if not np.all((np.asarray(pts) >= 0) & (np.asarray(pts) <= (width, height))):
-            raise InputError(None, f"{name} positions must lie on the {width:g}x{height:g} mm plate")
-    options = {"model_sha256": sha256_file(model_path), "algo": args.algo, "config": config_to_dict(config),
-               "episodes": episodes, "seed": args.seed, "start": args.start, "target": args.target,
-               "tolerance_mm": args.tolerance_mm, "max_plays": args.max_plays, "start_mode": args.start_mode,
-               "eval_every": args.eval_every, "eval_rollouts": args.eval_rollouts,
-               "eval_max_plays": args.eval_max_plays}
-    # As JSON gives it back: a resumed run compares its checkpoint's options with those read from training.json.
-    options = json.loads(json.dumps(options))
-    return {"out": out, "partial": partial, "force": args.force, "model": model, "model_path": model_path,
-            "options": options, "resumed": []}
+    model = PlateModel.read(args.model)  # only to build the simulator (and to fail early on a bad file)
+    check_positions(args.start, args.target, model, names=("--start", "--target"))
+    return new_run(args.out, args.model, args.start, args.target, algo=args.algo, settings=dict(args.set),
+                   episodes=episodes, seed=args.seed, tolerance_mm=args.tolerance_mm, max_plays=args.max_plays,
+                   start_mode=args.start_mode, eval_every=args.eval_every, eval_rollouts=args.eval_rollouts,
+                   eval_max_plays=args.eval_max_plays, force=args.force, checkpoint_every=args.checkpoint_every,
+                   model=model)
 
 
-def _resumed(args: argparse.Namespace) -> dict[str, Any]:
-    """Check and gather an interrupted run's options (from RUN_DIR.partial/training.json) before any work."""
+def _resumed(args: argparse.Namespace) -> Any:
+    """Check an interrupted run's options (from RUN_DIR.partial/training.json) before any work."""
     from pathlib import Path
 
     from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_folder, sha256_file
-    from chladni_models.learning import config_from_dict
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.policy import POLICY_FILE, TRAINING_FILE, locate_model, partial_path, read_training
+    from chladni_models.runs import interrupted_run
 
-    out = Path(args.resume)
-    if args.out is not None and Path(args.out) != out:
+    if args.out is not None and Path(args.out) != Path(args.resume):
         raise InputError(None, f"--out {args.out} and --resume {args.resume}: a resumed run is built where it was "
                                f"started; give only --resume")
-    partial = partial_path(out)
-    if not partial.is_dir():
-        if partial.exists():
-            raise InputError(partial, "is a file, not an interrupted run")
-        finished = f" ({out} is a finished run)" if (out / POLICY_FILE).is_file() else ""
-        raise InputError(out, f"nothing to resume: no interrupted run at {partial}{finished}")
-    doc = read_training(partial)
-    where = partial / TRAINING_FILE
-    options = doc["options"]
-    missing = [k for k in _OPTION_KEYS if k not in options]
-    if missing:
-        raise InputError(where, f"corrupt run options (no {', '.join(missing)})")
-    try:
-        config_from_dict(options["algo"], options["config"])
-        _conflicts(args, options, where)
-        if args.model is not None:
-            model_path = Path(args.model)
-            if not model_path.is_file():
-                raise InputError(model_path, "no such file")
-            if sha256_file(model_path) != options["model_sha256"]:
-                raise InputError(where, f"a resumed run keeps its own options: --model {args.model} is not the "
-                                        f"plate model the run was trained on (another sha256)")
-        else:
-            model_path = locate_model(doc["model"], partial, where)
-        force = bool(doc.get("force")) or args.force
-        resumed = [int(e) for e in doc.get("resumed_after_episodes", [])]
-    except InputError:
-        raise
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(where, f"corrupt run options ({type(exc).__name__}: {exc})") from None
-    if (out / POLICY_FILE).is_file() and not force:
-        raise InputError(partial, f"is left over beside the finished run {out}: delete it, or give --force to "
-                                  f"rebuild {out} from it")
-    check_output_folder(out, force=force)  # still writable? (RUN_DIR may have appeared since the run started)
-    return {"out": out, "partial": partial, "force": force, "model": PlateModel.read(model_path),
-            "model_path": model_path, "options": options, "resumed": resumed}
+    return interrupted_run(args.resume, model_path=args.model, force=args.force,
+                           checkpoint_every=args.checkpoint_every,
+                           check=lambda options, where: _conflicts(args, options, where))
 
 
-def _blas_threads(limit: int) -> Any:
-    """A context that runs BLAS on ``limit`` threads (threadpoolctl's), or does nothing without threadpoolctl.
+def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
+    """The environments of a run on ``--rig`` (None without it): the rig is opened when training first asks for an
+    environment (after every check), and closed by ``stack``."""
+    import datetime
+    from pathlib import Path
 
-    The learners' matrices are small (an RBF update is a few 200x200 products per note): OpenBLAS's threads only
-    add hand-overs, and on the 2-core machine they made 200 episodes 2.5-6 times slower. One thread also makes
-    the numbers independent of the core count: for several particles two threads sum in another order and the
-    last bits differ (docs/benchmarks.md).
-    """
-    import contextlib
+    from chladni_models.errors import InputError
+    from chladni_models.fileio import check_output_folder
+    from chladni_models.rig import open_rig, read_rig_config
+    from chladni_models.runs import rig_envs
 
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        logger.info("threadpoolctl is not installed: BLAS keeps its own thread count (training is slower)")
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=limit, user_api="blas")
+    if args.rig is None:
+        if args.session is not None:
+            raise InputError(None, "--session is for a run on a rig: give --rig RIG.json too")
+        return None
+    config = read_rig_config(args.rig)
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
+    session = Path(args.session or f"rig-sessions/train-{Path(job.out).name}-{stamp}")
+    if session.is_dir():
+        raise InputError(session, "exists; a session is recorded into a new folder (give another --session)")
+    check_output_folder(session)
+    factory = None
+
+    def make_env(*, start_mode: str, max_plays: int) -> Any:
+        nonlocal factory
+        if factory is None:
+            rig = stack.enter_context(open_rig(config, session=session, home_model=job.model))
+            factory = rig_envs(rig, job.options)
+        return factory(start_mode=start_mode, max_plays=max_plays)
+
+    return make_env
 
 
 def run(args: argparse.Namespace) -> int:
-    import shutil
-    import sys
-    from pathlib import Path
+    import contextlib
 
-    import gymnasium
-    import numpy as np
-    import pandas as pd
-    import torch
-
-    import chladni_models.envs  # noqa: F401  (registers the environment)
     from chladni_models.errors import InputError
-    from chladni_models.fileio import atomic_folder, provenance, write_parquet_table
-    from chladni_models.learning import TrainingState, config_from_dict, train
-    from chladni_models.policy import (
-        CHECKPOINT_FILE,
-        load_checkpoint,
-        model_record,
-        save_checkpoint,
-        save_policy,
-        save_snapshots,
-        training_lock,
-        write_training,
-    )
-    from chladni_models.task import Task
 
     if args.checkpoint_every < 0:
         raise InputError(None, f"--checkpoint-every must be 0 (none) or more, got {args.checkpoint_every}")
     job = _resumed(args) if args.resume is not None else _fresh(args)
-    out, partial, options, model, model_path = (job[k] for k in ("out", "partial", "options", "model", "model_path"))
-    if args.resume is None:
-        partial.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            partial.mkdir()
-        except FileExistsError:
-            raise InputError(partial, "is being created by another chladni train") from None
-        except OSError as exc:
-            raise InputError(partial, f"cannot write ({exc.strerror or exc})") from None
+    with contextlib.ExitStack() as stack:
+        make_env = _rig_envs(args, job, stack)
+        return _train(job, make_env)
+
+
+def _train(job: Any, make_env: Any) -> int:
+    import sys
+
+    from chladni_models.runs import run_summary, train_run
+
     try:
-        with training_lock(partial):
-            state = load_checkpoint(partial, options) if args.resume is not None else None
-            if args.resume is not None:
-                job["resumed"].append(0 if state is None else state.episode)
-            record = model_record(model_path, partial, options["model_sha256"])
-            write_training(partial, {"run": out.name, "model": record, "options": options, "force": job["force"],
-                                     "checkpoint_every": args.checkpoint_every,
-                                     "resumed_after_episodes": job["resumed"]})
-            if args.resume is not None:
-                done = "no checkpoint yet: training from the first episode" if state is None else (
-                    f"continuing after episode {state.episode} of {options['episodes']}")
-                print(f"{out}: resuming {partial} ({done})", file=sys.stderr)
-            algo, episodes, seed = options["algo"], options["episodes"], options["seed"]
-            env_kwargs = {"start": options["start"], "target": options["target"],
-                          "tolerance_mm": options["tolerance_mm"]}
-            config = config_from_dict(algo, options["config"])
-            torch.set_num_threads(1)  # tiny networks: threads only add overhead and make timings erratic
-            env = gymnasium.make("chladni/PlateManipulation-v0", model=model, max_episode_steps=options["max_plays"],
-                                 start_mode=options["start_mode"], **env_kwargs)
-            eval_env = gymnasium.make("chladni/PlateManipulation-v0", model=model,
-                                      max_episode_steps=options["eval_max_plays"], start_mode="fixed", **env_kwargs)
-            task = Task.from_env(env, options["target"], options["tolerance_mm"], start_mm=options["start"])
-            saved = [0 if state is None else state.episode]
-
-            def checkpoint(st: TrainingState) -> None:
-                save_checkpoint(partial, st, options)
-                saved[0] = st.episode
-
-            try:
-                with _blas_threads(1):
-                    result = train(env, task, config, episodes, seed, max_plays=options["max_plays"], eval_env=eval_env,
-                                   eval_every=options["eval_every"], eval_rollouts=options["eval_rollouts"],
-                                   eval_max_plays=options["eval_max_plays"], snapshot_episodes=SNAPSHOT_EPISODES,
-                                   progress=True, checkpoint_every=args.checkpoint_every, on_checkpoint=checkpoint,
-                                   resume=state)
-            except KeyboardInterrupt:
-                kept = f"the run up to episode {saved[0]}" if saved[0] else "the run's options (no checkpoint yet)"
-                print(f"{out}: stopped; {partial} keeps {kept}: continue with chladni train --resume {out}",
-                      file=sys.stderr)
-                raise
-            except ValueError as exc:  # a checkpoint that does not fit this learner or task
-                raise InputError(partial / CHECKPOINT_FILE, f"cannot resume from it ({exc})") from None
-
-            rows = []
-            for rec in result.log:
-                cp = result.checkpoints.get(rec.episode)
-                rows.append({"episode": rec.episode, "return_mm": rec.return_, "plays": rec.plays,
-                             "success": rec.success, "n_transitions": rec.n_transitions, "delta_q": rec.delta_q,
-                             "epsilon": rec.epsilon,
-                             "eval_success_rate": np.nan if cp is None else cp.success_rate,
-                             "eval_return_60": np.nan if cp is None else cp.return_60,
-                             "eval_median_plays": np.nan if cp is None else cp.median_plays})
-            frame = pd.DataFrame(rows, columns=list(LOG_COLUMNS))
-            model_abs = str(Path(model_path).resolve())
-            parameters = {"model": model_abs, "algo": algo, "config": options["config"], "episodes": episodes,
-                          "max_plays": options["max_plays"], "start_mode": options["start_mode"],
-                          "eval_every": options["eval_every"], "eval_rollouts": options["eval_rollouts"],
-                          "eval_max_plays": options["eval_max_plays"], "seed": seed, **env_kwargs}
-            if job["resumed"]:
-                parameters["resumed_after_episodes"] = job["resumed"]
-            prov = provenance("chladni train", parameters, [model_abs], [model.provenance])
-            env_doc = {**env_kwargs, "model": model_record(model_path, out, options["model_sha256"]),
-                       "max_episode_steps": options["max_plays"], "start_mode": options["start_mode"]}
-            with atomic_folder(out, force=job["force"]) as tmp:
-                write_parquet_table(frame, tmp / "learning_log.parquet",
-                                    {"table": "learning_log", "columns": list(LOG_COLUMNS), "provenance": prov})
-                save_snapshots(tmp, result.q_snapshots)
-                checkpoints = {str(k): v.as_dict() for k, v in result.checkpoints.items()}
-                save_policy(tmp, result.learner, seed=seed, episodes=episodes, env=env_doc, provenance=prov,
-                            extra={"checkpoints": checkpoints}, home=out)
-            shutil.rmtree(partial, ignore_errors=True)
-    except InputError:
-        # A fresh run that failed (a full disk, say) before its first checkpoint has nothing worth resuming.
-        if args.resume is None and not (partial / CHECKPOINT_FILE).exists():
-            shutil.rmtree(partial, ignore_errors=True)
+        result = train_run(job, make_env=make_env, progress=True,
+                           announce=lambda line: print(line, file=sys.stderr))
+    except KeyboardInterrupt:
+        if not job.stopped:
+            raise
+        kept = (f"the run up to episode {job.saved_episode}" if job.saved_episode
+                else "the run's options (no checkpoint yet)")
+        print(f"{job.out}: stopped; {job.partial} keeps {kept}: continue with chladni train --resume {job.out}",
+              file=sys.stderr)
         raise
-    summary = f"{out}: {algo}, {episodes} episodes, {len(result.learner.data)} transitions"
-    if result.checkpoints:
-        last = result.checkpoints[max(result.checkpoints)]
-        summary += (f"; greedy evaluation ({options['eval_rollouts']} rollouts): success {last.success_rate:.0%}, "
-                    f"median plays {last.median_plays:.0f}, return over 60 plays {last.return_60:.1f} mm")
-    else:
-        summary += "; no greedy evaluation (--eval-every 0)"
-    print(summary)
+    print(run_summary(job, result))
     return 0

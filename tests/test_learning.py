@@ -75,7 +75,8 @@ class OnlyGymAPI:
 FAST = {"nfq": {"epsilon_decay_episodes": 3},
         "nfq-mlp": {"iterations": 3, "steps_per_iteration": 40, "batch_size": 256, "hidden": [32, 32],
                     "epsilon_decay_episodes": 3},
-        "nfq-paper": {"lm_iterations": 5}}
+        "nfq-paper": {"lm_iterations": 5},
+        "plan": {"lattice_mm": 1.0, "plan_max_updates": 50}}
 
 
 def _train_toy(config, episodes=6, seed=0, env=None):
@@ -155,10 +156,11 @@ def test_levenberg_marquardt_fits_a_smooth_function_per_note():
 
 
 # ---------------------------------------------------------------- the registry and the configurations
-def test_registry_names_the_three_algorithms_in_order_with_their_classes_and_defaults():
-    assert list(learning.ALGORITHMS) == ["nfq", "nfq-mlp", "nfq-paper"] and learning.DEFAULT_ALGORITHM == "nfq"
+def test_registry_names_the_four_algorithms_in_order_with_their_classes_and_defaults():
+    assert list(learning.ALGORITHMS) == ["nfq", "nfq-mlp", "nfq-paper", "plan"] and learning.DEFAULT_ALGORITHM == "nfq"
     expected = {"nfq": (RBFConfig, RBFLearner, 20), "nfq-mlp": (MLPConfig, MLPLearner, 20),
-                "nfq-paper": (learning.PaperConfig, learning.PaperLearner, 200)}
+                "nfq-paper": (learning.PaperConfig, learning.PaperLearner, 200),
+                "plan": (learning.PlanConfig, learning.PlanLearner, 100)}
     task = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
     for name, algorithm in learning.ALGORITHMS.items():
         assert (algorithm.config_class, algorithm.learner_class, algorithm.default_episodes) == expected[name]
@@ -195,7 +197,8 @@ def test_config_from_dict_names_unknown_keys_and_round_trips_through_json():
 # ---------------------------------------------------------------- the learner sees only the environment
 def test_learner_modules_do_not_import_the_plate_model_or_simulator():
     files = sorted((REPO / "chladni_models" / "learning").glob("*.py"))
-    assert {p.name for p in files} >= {"__init__.py", "base.py", "loop.py", "mlp.py", "paper.py", "rbf.py"}
+    assert {p.name for p in files} >= {"__init__.py", "base.py", "lattice.py", "loop.py", "mlp.py", "paper.py",
+                                       "plan.py", "rbf.py"}
     for path in files:
         imported = set()
         for node in ast.walk(ast.parse(path.read_text())):
@@ -266,7 +269,7 @@ def test_evaluate_summarises_with_the_task_rules():
 # ---------------------------------------------------------------- learning
 @pytest.mark.parametrize(("algo", "overrides", "episodes"),
                          [("nfq", FAST["nfq"], 8), ("nfq-mlp", FAST["nfq-mlp"], 8),
-                          ("nfq-paper", {"lm_iterations": 30}, 12)])
+                          ("nfq-paper", {"lm_iterations": 30}, 12), ("plan", FAST["plan"], 8)])
 def test_learner_beats_random_controller_on_toy_task(algo, overrides, episodes):
     result, task = _train_toy(learning.config_from_dict(algo, overrides), episodes=episodes)
     env = DriftEnv(box=False)

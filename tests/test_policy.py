@@ -30,7 +30,7 @@ torch.set_num_threads(1)
 TASK = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
 N_NOTES = 4
 SMALL = {"nfq": {}, "nfq-mlp": {"hidden": [8, 8], "iterations": 1, "steps_per_iteration": 5, "batch_size": 32},
-         "nfq-paper": {"lm_iterations": 3}}
+         "nfq-paper": {"lm_iterations": 3}, "plan": {"lattice_mm": 2.0, "plan_every": 2, "plan_dense_episodes": 2}}
 
 #: ``config`` of a version-1 ``algo "nfq"`` policy.json, as the old code wrote it (every field of its NFQConfig,
 #: defaults; copied from a run of that code).

@@ -32,7 +32,8 @@ START, TARGET = [(10.0, 10.0)], [(22.0, 10.0)]
 FAST = {"nfq": {"epsilon_decay_episodes": 3},
         "nfq-mlp": {"iterations": 2, "steps_per_iteration": 10, "batch_size": 64, "hidden": [8, 8],
                     "epsilon_decay_episodes": 3},
-        "nfq-paper": {"lm_iterations": 4}}
+        "nfq-paper": {"lm_iterations": 4},
+        "plan": {"lattice_mm": 2.0, "plan_every": 2, "plan_dense_episodes": 2}}
 #: The same as --set options.
 FAST_CLI = {algo: [w for k, v in values.items() for w in ("--set", f"{k}={json.dumps(v)}")]
             for algo, values in FAST.items()}

@@ -143,7 +143,7 @@ BAD_CASES = [
     ({"safety.stop_on_particle_off_plate": "yes"}, r"key 'safety.stop_on_particle_off_plate' must be true or "
                                                    r"false"),
     ({"camera.fps": 0}, r"key 'camera.fps' must be a positive number, got 0"),
-    ({"camera.backend": "webcam"}, r"key 'camera.backend' must be one of opencv, virtual, got 'webcam'"),
+    ({"camera.backend": "webcam"}, r"key 'camera.backend' must be one of opencv, replay, virtual, got 'webcam'"),
     ({"camera.plate_model": "p.parquet"}, r"unknown key 'camera.plate_model' \(known: backend, device, fps, "
                                           r"exposure_ms\)"),
     ({"camera.device": -1}, r"key 'camera.device' must be a camera index"),

@@ -17,6 +17,7 @@ untouched. One small one (SIGTERM to ``chladni fit``) runs by default; the rest 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import resource
 import signal
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.io
+from test_rig_support import rig_doc
 
 from pipelines.cli import COMMANDS, main
 
@@ -66,9 +68,38 @@ def inputs(tmp_path_factory) -> dict[str, Path]:
     ]
     for step in steps:
         assert main([str(a) for a in step]) == 0, step
+    reference_plate(0).write(d / "rig_plate.parquet")
+    (d / "rig.json").write_text(json.dumps(SMALL_VIRTUAL_RIG))
+    (d / "sweep.toml").write_text(SMALL_SWEEP.format(plate=d / "plate.parquet"))
     return {"plate": d / "plate.parquet", "maps": d / "maps.mat", "recording": d / "rec",
             "tracks": d / "tracks.parquet", "samples": d / "samples.parquet", "run": d / "run",
-            "evaluation": d / "evaluation.json"}
+            "evaluation": d / "evaluation.json", "rig": d / "rig.json", "rig_plate": d / "rig_plate.parquet",
+            "sweep": d / "sweep.toml"}
+
+
+#: A sweep of one small cell on the inputs' plate model.
+SMALL_SWEEP = """
+name = "tiny"
+algorithms = ["nfq"]
+episodes = [2]
+seeds = [0]
+[plates]
+p = {{ model = "{plate}" }}
+[tasks.one]
+start = [[10, 10]]
+target = [[20, 10]]
+[training]
+eval_every = 1
+max_plays = 20
+[evaluation]
+rollouts = 2
+max_plays = 20
+baselines = ["random"]
+"""
+
+#: A virtual rig small enough for the matrix: 256 x 256 px in the clean look, plays of 100 ms.
+SMALL_VIRTUAL_RIG = rig_doc(**{"camera.frame_px": 256, "camera.look": "clean", "signal.duration_ms": 100,
+                               "settle_ms": 1})
 
 
 def _write_maps(path: Path) -> None:
@@ -96,6 +127,10 @@ class Command:
     quiet: bool = False
     """Run with -q: the command logs warnings about the tiny inputs (a fit of 30 samples a note) that would be
     lines on stderr before the one of the fault."""
+    exists: str | None = None
+    """For a folder output that --force cannot replace, the words refusing an existing folder. A rig session is
+    written play by play into a new folder (a crash keeps every play) and a sweep's folder is resumed, not
+    replaced, so neither has --force: a foreign folder is refused, and the full disk hits a new folder."""
 
 
 COMMANDS_UNDER_TEST = (
@@ -124,6 +159,15 @@ COMMANDS_UNDER_TEST = (
     Command("report", "report", lambda i, out: [i["run"], "--evaluation", i["evaluation"], "--dp-grid", "6", "--out",
                                                 out], folder=True, quiet=True),
     Command("export", "plate.mat", lambda i, out: [i["plate"], "--out", out]),
+    Command("assemble", "run", lambda i, out: ["--model", i["plate"], "--shape", "ring", "--particles", "4",
+                                               "--plays", "3", "--frames", "2", "--out", out], folder=True),
+    Command("rig", "check.png", lambda i, out: ["check", i["rig"], "--frames", "2", "--no-tone", "--out", out]),
+    Command("control", "session", lambda i, out: ["--rig", i["rig"], "--controller", "greedy", "--model",
+                                                  i["rig_plate"], "--start", "10,10", "--target", "12,10",
+                                                  "--max-plays", "3", "--session", out],
+            folder=True, exists="exists; a session is recorded into a new folder"),
+    Command("sweep", "sweep", lambda i, out: [i["sweep"], "--workers", "1", "--out", out], folder=True,
+            exists="exists and is not the output of chladni sweep"),
 )
 
 
@@ -186,9 +230,25 @@ FAULTS = (
 )
 
 
+def _new_folder(d: Path, name: str, folder: bool) -> str:
+    return str(d / name)
+
+
+def _for_command(command: Command, fault: Fault) -> Fault:
+    """``fault`` as it applies to ``command``: an output that --force cannot replace is refused when it exists,
+    and its full disk hits a new folder."""
+    if command.exists is None:
+        return fault
+    if fault.name == "exists-without-force":
+        return Fault(fault.name, fault.setup, command.exists, for_files=False)
+    if fault.force:
+        return Fault(fault.name, _new_folder, fault.message, subprocess=fault.subprocess)
+    return fault
+
+
 def _cases():
     for command in COMMANDS_UNDER_TEST:
-        for fault in FAULTS:
+        for fault in (_for_command(command, f) for f in FAULTS):
             if fault.for_folders if command.folder else fault.for_files:
                 marks = []
                 if fault.name == "read-only-folder" and os.geteuid() == 0:

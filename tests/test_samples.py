@@ -228,3 +228,43 @@ def test_balls_pushed_off_the_plate_are_gone(tmp_path):
     assert meta["counts"]["lost"] == summary["n_fallen"]
     np.testing.assert_allclose(samples["dx_mm"], 8.0, atol=0.1)
     assert (samples["x_mm"] <= 42.1).all()
+
+
+def _plays_recording(folder, n_plays, frames_per_play=6):
+    """A blank image recording with ``n_plays`` plays of distinct notes, back to back."""
+    n_frames = n_plays * frames_per_play + 2
+    (folder / "frames").mkdir(parents=True)
+    for k in range(n_frames):
+        cv2.imwrite(str(folder / "frames" / f"{k:04d}.png"), np.full((256, 256), 80, np.uint8))
+    starts = 1 + frames_per_play * np.arange(n_plays)
+    pd.DataFrame({"play": np.arange(n_plays), "note": np.arange(n_plays), "start_frame": starts,
+                  "end_frame": starts + frames_per_play - 2}).to_csv(folder / "plays.csv", index=False)
+    (folder / "recording.json").write_text(json.dumps({
+        "fps": 42, "plate_size_mm": [50, 50], "corners_px": [[0, 0], [255, 0], [255, 255], [0, 255]],
+        "particle_diameter_mm": 0.6}))
+    return folder, n_frames
+
+
+def test_a_track_that_never_moves_is_dropped_and_counted(tmp_path, caplog):
+    folder, n_frames = _plays_recording(tmp_path / "r", n_plays=8)
+    rec = open_recording(folder)
+    plays = rec.plays
+    # Particle 0 is moved 0.3 mm by every play; particle 1 (a dust speck) sits still through all 8 notes;
+    # particle 2 moves in only one play and is kept.
+    def shift(f, p):
+        done = int((plays["end_frame"] <= f).sum())
+        return {0: (0.3 * done, 0.0), 1: (0.0, 0.0), 2: (0.5 if done >= 4 else 0.0, 0.0)}[p]
+
+    tracks = _tracks(range(n_frames), lambda f: [0, 1, 2], move=shift)
+    tracks["recording"] = rec.name
+    with caplog.at_level("WARNING"):
+        samples, meta = samples_from_recording(tracks, rec)
+    assert set(samples["particle"]) == {0, 2}
+    assert meta["counts"]["stuck_particles"] == 1 and meta["counts"]["stuck_samples"] == 8
+    assert meta["stillness"]["stuck_particles"] == [1]
+    assert "never moved" in caplog.text
+    kept, meta = samples_from_recording(tracks, rec, still_plays=0)
+    assert set(kept["particle"]) == {0, 1, 2} and meta["counts"]["stuck_particles"] == 0
+    # Fewer plays than still_plays: a still track is not judged.
+    few, meta = samples_from_recording(tracks, rec, still_plays=9)
+    assert 1 in set(few["particle"]) and meta["counts"]["stuck_particles"] == 0

@@ -46,7 +46,7 @@ def test_old_names_are_aliases_of_the_kinds():
     assert COLUMNS == PLATE_MODEL.columns and FIELDS == PLATE_FIELDS
     assert TRUTH_TRACKS.required == TRACKS.required
     assert set(KINDS) == {"tracks", "truth_tracks", "samples", "plays", "notes", "plate_model", "trajectories",
-                          "learning_log"}
+                          "learning_log", "assembly_trajectories"}
 
 
 def test_writers_follow_the_contracts(tmp_path):

@@ -287,3 +287,32 @@ def test_training_runs_blas_on_one_thread(plate, tmp_path, monkeypatch):
     monkeypatch.setattr(chladni_models.learning, "train", train)
     assert _train(plate, tmp_path / "run") == 0
     assert seen and set(seen) == {1}
+
+
+def test_the_library_trains_the_cli_run_on_an_injected_environment(plate, tmp_path, capsys):
+    """chladni_models.runs is what chladni train does: the same run folder from the library, also when the
+    environments are built by the caller (here a PlateEnv over a simulated rig, as a real rig would be passed)."""
+    from chladni_models.envs import SimulatedRig
+    from chladni_models.plate_model import PlateModel
+    from chladni_models.runs import new_run, rig_envs, run_summary, train_run
+    from chladni_models.simulator import Simulator
+
+    assert _train(plate, tmp_path / "cli", seed=3) == 0
+    line = capsys.readouterr().out.strip()
+    options = {"episodes": 2, "max_plays": 20, "eval_every": 1, "eval_rollouts": 2, "eval_max_plays": 20, "seed": 3}
+    run = new_run(tmp_path / "lib", plate, [(10, 10)], [(20, 10)], **options)
+    made = []
+
+    def make_env(**kwargs):
+        made.append(kwargs)
+        return rig_envs(SimulatedRig(Simulator(PlateModel.read(plate))), run.options)(**kwargs)
+
+    result = train_run(run, make_env=make_env)
+    assert made == [{"start_mode": "box", "max_plays": 20}, {"start_mode": "fixed", "max_plays": 20}]
+    assert run_summary(run, result) == line.replace(str(tmp_path / "cli"), str(tmp_path / "lib"))
+    for name in ("policy.pt", "q_snapshots.pt"):
+        assert (tmp_path / "lib" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes()
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "lib" / "learning_log.parquet"),
+                                  pd.read_parquet(tmp_path / "cli" / "learning_log.parquet"), check_exact=True)
+    with pytest.raises(Exception, match="exists; use --force"):
+        new_run(tmp_path / "lib", plate, [(10, 10)], [(20, 10)])

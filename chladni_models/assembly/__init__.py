@@ -1,48 +1,99 @@
-"""Programmable assembly: moving 50-100 particles into a shape by playing notes (a first step; more to come).
+"""Programmable assembly: moving 10-100 particles into a shape by playing notes (issue 15; docs/assembly.md).
 
 The baseline is the published method (Kopitca, Latifi and Zhou, "Programmable assembly of particles on a Chladni
-plate", Science Advances 2021), written from its description:
+plate", Science Advances 2021), written from its description; the planner is the project's own:
 
 :mod:`.shapes`
     Target points from a shape: a binary mask (array or PNG), a CSV of ``x_mm,y_mm`` points or a built-in shape
     (:data:`BUILTIN_SHAPES`), spread at uniform density and centred at the origin (:func:`target_points`).
 :mod:`.alignment`
     Placing the targets on the particles: the Hungarian assignment (:func:`assign`), the 2-D Kabsch alignment
-    (:func:`kabsch`), one placement from a starting rotation (:func:`aligned_cost`, :class:`Placement`) and the
-    16-rotation rule (:func:`feasible_rotations`).
+    (:func:`kabsch`, the closed-form :func:`kabsch_cost`), one placement from a starting rotation
+    (:func:`aligned_cost`, :class:`Placement`), the 16-rotation rule (:func:`feasible_rotations`), the ICP
+    refinement (:func:`refine_placement`) and the measure of a configuration (:func:`best_placement`).
 :mod:`.baseline`
     :class:`AcoShapeController` (the note choice by the mean field over the kept placements), the drop rule
-    (:func:`drop_strays`) and :func:`rollout_assembly` (:class:`AssemblyResult`).
+    (:func:`drop_strays`) and :func:`rollout_assembly` (:class:`AssemblyResult`), which measures every
+    controller alike.
+:mod:`.planner`
+    :class:`AssemblyPlanner`: the lookahead over notes, the noise penalty, re-assignment when it pays, no drops.
+:mod:`.run`
+    One seeded run of either controller (:func:`run_assembly`), its trajectories table
+    (:data:`ASSEMBLY_TRAJECTORIES`, :func:`assembly_frame`) and measures (:func:`assembly_summary`).
+:mod:`.report`
+    The run folder of ``chladni assemble``: tables, figures, the animation and the page
+    (:func:`write_assembly_outputs`).
+:mod:`.env`
+    The Gymnasium environment ``chladni/ShapeAssembly-v0`` (:class:`ShapeAssemblyEnv`).
 
 Conventions: mm, origin at the plate's top-left corner as the camera sees it, x right, y down; costs are sums of
-squared distances in mm^2; every random choice comes from an explicit seed or Generator. These modules import
-numpy, scipy, OpenCV and the package's errors, plate model and simulator only.
-
-Still to come: the ``chladni`` command (``--controller acoshape``), the planner, the report and the Gymnasium
-environment of the assembly task, and the benchmark against the published figures.
+squared distances in mm^2; every random choice comes from an explicit seed or Generator.
 """
 
 from __future__ import annotations
 
-from .alignment import Placement, aligned_cost, assign, feasible_rotations, kabsch, kabsch_fit, rotation_matrix
+from .alignment import (
+    Placement,
+    aligned_cost,
+    assign,
+    best_placement,
+    feasible_rotations,
+    kabsch,
+    kabsch_cost,
+    kabsch_fit,
+    refine_placement,
+    rotation_matrix,
+)
 from .baseline import AcoShapeController, AssemblyResult, drop_strays, rollout_assembly
+from .env import ASSEMBLY_ENV_ID, ASSEMBLY_MAX_PLAYS, ShapeAssemblyEnv
+from .planner import AssemblyPlanner
+from .report import ANIMATION_FRAMES, write_assembly_outputs
+from .run import (
+    ASSEMBLY_CONTROLLERS,
+    DEFAULT_SIZE_MM,
+    INNER_FRACTION,
+    AssemblyRun,
+    assembly_frame,
+    assembly_summary,
+    make_assembly_controller,
+    run_assembly,
+    uniform_start,
+)
 from .shapes import BUILTIN_SHAPES, builtin_mask, read_mask, read_points_csv, target_points
 
 __all__ = [
+    "ANIMATION_FRAMES",
+    "ASSEMBLY_CONTROLLERS",
+    "ASSEMBLY_ENV_ID",
+    "ASSEMBLY_MAX_PLAYS",
     "BUILTIN_SHAPES",
+    "DEFAULT_SIZE_MM",
+    "INNER_FRACTION",
     "AcoShapeController",
+    "AssemblyPlanner",
     "AssemblyResult",
+    "AssemblyRun",
     "Placement",
+    "ShapeAssemblyEnv",
     "aligned_cost",
+    "assembly_frame",
+    "assembly_summary",
     "assign",
+    "best_placement",
     "builtin_mask",
     "drop_strays",
     "feasible_rotations",
     "kabsch",
+    "kabsch_cost",
     "kabsch_fit",
+    "make_assembly_controller",
     "read_mask",
     "read_points_csv",
+    "refine_placement",
     "rollout_assembly",
     "rotation_matrix",
+    "run_assembly",
     "target_points",
+    "uniform_start",
+    "write_assembly_outputs",
 ]

@@ -19,8 +19,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
-__all__ = ["Placement", "aligned_cost", "assign", "feasible_rotations", "kabsch", "kabsch_fit",
-           "rotation_matrix"]
+__all__ = ["Placement", "aligned_cost", "assign", "best_placement", "feasible_rotations", "kabsch", "kabsch_cost",
+           "kabsch_fit", "refine_placement", "rotation_matrix"]
 
 logger = logging.getLogger(__name__)
 
@@ -202,3 +202,92 @@ def feasible_rotations(particles: np.ndarray, targets: np.ndarray, n_rotations: 
     kept = [placements[i] for i in np.argsort(costs, kind="stable") if costs[i] <= best * (1.0 + tolerance)]
     logger.debug("kept %d of %d rotations (best cost %.4g mm^2)", len(kept), len(placements), best)
     return kept
+
+
+def kabsch_cost(source: np.ndarray, dest: np.ndarray) -> np.ndarray:
+    """The cost of :func:`kabsch_fit` without forming the placed points: fast over large stacks of ``dest``.
+
+    With ``a`` the centred source and ``b`` the centred destination, the best proper rotation leaves
+    ``|a|^2 + |b|^2 - 2 hypot(sum a.b, sum a x b)`` (the 2-D Kabsch optimum in closed form).
+
+    Parameters
+    ----------
+    source : array (n, 2)
+        One set of points, mm (e.g. the assigned targets).
+    dest : array (..., n, 2)
+        Any stack of corresponding point sets, mm (e.g. predicted positions after every note).
+
+    Returns
+    -------
+    array (...,)
+        Sum of squared distances after the best rotation and translation, mm^2 (NaN where ``dest`` is).
+    """
+    src, dst = np.asarray(source, dtype=float), np.asarray(dest, dtype=float)
+    if src.ndim != 2 or src.shape[1] != 2 or dst.shape[-2:] != src.shape:
+        raise ValueError(f"source must be (n, 2) and dest (..., n, 2) of the same n, got {src.shape} and {dst.shape}")
+    a = src - src.mean(0)
+    n = src.shape[0]
+    mean = dst.mean(-2)
+    sb = np.sum(dst * dst, axis=(-1, -2)) - n * np.sum(mean * mean, axis=-1)
+    # a is centred, so the sums against dst equal those against the centred dst.
+    flat = dst.reshape(*dst.shape[:-2], 2 * n)
+    dot = flat @ a.reshape(-1)
+    cross = flat @ np.column_stack([-a[:, 1], a[:, 0]]).reshape(-1)
+    return np.maximum(np.sum(a * a) + sb - 2.0 * np.hypot(dot, cross), 0.0)
+
+
+def _placement(particles: np.ndarray, targets: np.ndarray, assignment: np.ndarray,
+               rotation_rad: float) -> Placement:
+    placed, cost, rotation = kabsch_fit(targets[assignment], particles)
+    return Placement(float(rotation_rad), assignment, float(np.arctan2(rotation[1, 0], rotation[0, 0])),
+                     particles.mean(0) - targets[assignment].mean(0) @ rotation.T, placed, float(cost))
+
+
+def refine_placement(particles: np.ndarray, targets: np.ndarray, assignment: np.ndarray,
+                     max_iterations: int = 5) -> Placement:
+    """Improve a placement by alternating assignment and alignment (ICP) until the cost stops falling.
+
+    Each iteration places every target by the Kabsch fit of the assigned ones, re-assigns the particles to the
+    placed targets (Hungarian) and fits again; an iteration is kept only when it lowers the cost, so the result
+    never costs more than ``assignment`` kept as it is.
+
+    Parameters
+    ----------
+    particles, targets : array (n, 2) and (m, 2), m >= n
+        Particle positions and target points, mm.
+    assignment : int array (n,)
+        A starting assignment (indices into ``targets``, no index twice), e.g. that of the last play.
+    max_iterations : int
+        At most this many re-assignments.
+    """
+    p, t = _points("particles", particles), _points("targets", targets)
+    current = _placement(p, t, np.asarray(assignment, dtype=np.intp), float("nan"))
+    for _ in range(int(max_iterations)):
+        rotation = rotation_matrix(current.angle_rad)
+        trial = _placement(p, t, assign(p, t @ rotation.T + current.translation_mm), float("nan"))
+        if not trial.cost_mm2 < current.cost_mm2 * (1.0 - 1e-12):
+            break
+        current = trial
+    return current
+
+
+def best_placement(particles: np.ndarray, targets: np.ndarray, previous: np.ndarray | None = None,
+                   n_rotations: int = 16) -> Placement:
+    """The lowest-cost placement found from ``n_rotations`` starting rotations and, when given, from the
+    assignment ``previous`` refined (:func:`refine_placement`): the measure of how well particles form a shape.
+
+    Parameters
+    ----------
+    particles, targets : array (n, 2) and (m, 2), m >= n
+        Particle positions and target points, mm.
+    previous : int array (n,), optional
+        An assignment to refine as well (e.g. the best one of the last play); ignored when its length differs.
+    n_rotations : int
+        Starting rotations of the search (0: only ``previous``, which must then be given).
+    """
+    found = feasible_rotations(particles, targets, n_rotations, 0.0) if n_rotations > 0 else []
+    if previous is not None and len(previous) == np.shape(particles)[0]:
+        found.append(refine_placement(particles, targets, previous))
+    if not found:
+        raise ValueError("best_placement needs n_rotations > 0 or a previous assignment")
+    return min(found, key=lambda pl: pl.cost_mm2)

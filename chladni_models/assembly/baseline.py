@@ -1,7 +1,7 @@
 """The published programmable-assembly controller (Kopitca, Latifi and Zhou, Science Advances 2021) and a rollout.
 
-:class:`AcoShapeController` (``--controller acoshape``, to come) chooses each play as the paper describes: place the
-target points on the particles from 16 starting rotations (:func:`.alignment.feasible_rotations`), keep those
+:class:`AcoShapeController` (``chladni assemble --controller acoshape``) chooses each play as the paper describes:
+place the target points on the particles from 16 starting rotations (:func:`.alignment.feasible_rotations`), keep those
 within 5 % of the best cost, predict every note's outcome with the mean field, re-align each kept placement to the
 predicted positions by Kabsch, and play the note with the lowest predicted sum of squared distances (a random note
 when none lowers it). Particles farther from their targets than ``drop_factor`` times the mean distance are dropped
@@ -19,7 +19,7 @@ import numpy as np
 
 from ..plate_model import PlateModel
 from ..simulator import Simulator
-from .alignment import Placement, feasible_rotations, kabsch_fit
+from .alignment import Placement, best_placement, feasible_rotations, kabsch_fit, refine_placement
 from .shapes import target_points
 
 __all__ = ["AcoShapeController", "AssemblyResult", "drop_strays", "rollout_assembly"]
@@ -57,7 +57,28 @@ def drop_strays(particles_mm: np.ndarray, placed_mm: np.ndarray, drop_factor: fl
     return distance > drop_factor * distance.mean()
 
 
-class AcoShapeController:
+class ShapeMembership:
+    """Which particles are in the shape (:attr:`dropped`), as every assembly controller keeps it."""
+
+    dropped: np.ndarray | None = None
+
+    def exclude(self, mask: np.ndarray) -> None:
+        """Take the particles where ``mask`` (P,) holds out of the shape (e.g. those that left the plate)."""
+        mask = np.asarray(mask, dtype=bool)
+        self.dropped = mask.copy() if self.dropped is None else self.dropped | mask
+
+    def _positions(self, xy_mm: np.ndarray) -> np.ndarray:
+        """``xy_mm`` (P, 2) as floats; a particle without a finite position leaves the shape."""
+        xy = np.asarray(xy_mm, dtype=float)
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise ValueError(f"xy_mm must be (P, 2), got {xy.shape}")
+        if self.dropped is None or self.dropped.shape != (xy.shape[0],):
+            self.dropped = np.zeros(xy.shape[0], dtype=bool)
+        self.dropped |= ~np.isfinite(xy).all(1)
+        return xy
+
+
+class AcoShapeController(ShapeMembership):
     """Plays the note that best assembles the particles into a shape, after the published method.
 
     Parameters
@@ -111,11 +132,6 @@ class AcoShapeController:
         self.last_placements: list[Placement] = []
         self._initial_targets = self.targets_mm.shape[0]
 
-    def exclude(self, mask: np.ndarray) -> None:
-        """Take the particles where ``mask`` (P,) holds out of the shape (e.g. those that left the plate)."""
-        mask = np.asarray(mask, dtype=bool)
-        self.dropped = mask.copy() if self.dropped is None else self.dropped | mask
-
     def _replace_targets(self, n_kept: int) -> None:
         if self.shape is None:
             return
@@ -131,12 +147,7 @@ class AcoShapeController:
         xy_mm : array (P, 2)
             Positions of every particle, mm (non-finite ones are dropped).
         """
-        xy = np.asarray(xy_mm, dtype=float)
-        if xy.ndim != 2 or xy.shape[1] != 2:
-            raise ValueError(f"xy_mm must be (P, 2), got {xy.shape}")
-        if self.dropped is None or self.dropped.shape != (xy.shape[0],):
-            self.dropped = np.zeros(xy.shape[0], dtype=bool)
-        self.dropped |= ~np.isfinite(xy).all(1)
+        xy = self._positions(xy_mm)
         kept = feasible_rotations(xy[~self.dropped], self.targets_mm, self.n_rotations, self.keep_within)
         strays = drop_strays(xy[~self.dropped], kept[0].placed_mm, self.drop_factor)
         if strays.any():
@@ -186,54 +197,127 @@ class AssemblyResult:
     notes : int array (T,)
         Note of each play.
     cost_mm2 : array (T + 1,)
-        Cost of the best placement of the particles in the shape before each play and after the last, mm^2.
+        The aligned cost of the particles in the shape before each play and after the last, mm^2: the lower of
+        the controller's own placement and the last play's measured assignment refined (ICP), so every
+        controller is measured alike; after the last play the 16-rotation search is added.
+    in_shape_mask : bool array (T + 1, P)
+        Which particles are in the shape at each of those times (a stray dropped before a play is out of it).
+    lost_mask : bool array (T + 1, P)
+        Which particles have left the plate by each of those times.
+    placed_mm : array (T + 1, P, 2)
+        Each particle's target in the placement of ``cost_mm2``, mm (NaN for a particle out of the shape).
     dropped : bool array (P,)
         Particles dropped from the shape by the end (strays, and those that left the plate).
     off_plate : bool array (P,)
         Particles that left the plate.
+    plan_ms : array (T,)
+        Wall time the controller took to choose each play's note, ms.
+    plan_cpu_ms : array (T,)
+        CPU time of the calling thread for the same, ms: on a shared machine, the time on one core.
     """
 
     positions_mm: np.ndarray
     notes: np.ndarray
     cost_mm2: np.ndarray
+    in_shape_mask: np.ndarray
+    lost_mask: np.ndarray
+    placed_mm: np.ndarray
     dropped: np.ndarray
     off_plate: np.ndarray
+    plan_ms: np.ndarray
+    plan_cpu_ms: np.ndarray
+
+    @property
+    def in_shape(self) -> np.ndarray:
+        """Particles in the shape at each time, int array (T + 1,)."""
+        return self.in_shape_mask.sum(1)
+
+    @property
+    def rms_mm(self) -> np.ndarray:
+        """RMS distance of the particles in the shape to their aligned targets at each time, array (T + 1,) mm."""
+        return np.sqrt(self.cost_mm2 / np.maximum(self.in_shape, 1))
+
+    def plays_to(self, rms_mm: float) -> int | None:
+        """Plays until the RMS first falls to ``rms_mm`` or below (0: at the start; None: never)."""
+        below = np.flatnonzero(self.rms_mm <= rms_mm)
+        return int(below[0]) if below.size else None
 
 
-def rollout_assembly(simulator: Simulator, controller: AcoShapeController, start_xy: Any, max_plays: int,
-                     rng: np.random.Generator) -> AssemblyResult:
+def _controller_placement(controller: Any) -> Placement | None:
+    placement = getattr(controller, "last_placement", None)
+    if placement is None and getattr(controller, "last_placements", None):
+        placement = controller.last_placements[0]
+    return placement
+
+
+def rollout_assembly(simulator: Simulator, controller: Any, start_xy: Any, max_plays: int,
+                     rng: np.random.Generator, progress: Any = None) -> AssemblyResult:
     """Run ``controller`` for ``max_plays`` plays on one simulated plate.
 
     Parameters
     ----------
     simulator : Simulator
         The transition model (its own random stream draws the noise).
-    controller : AcoShapeController
-        Picks the notes; it keeps its drop state, so use a fresh one per rollout.
+    controller : AcoShapeController or AssemblyPlanner
+        Picks the notes (``act``, ``place``, ``exclude``, ``targets_mm``, ``dropped``); it keeps its state, so
+        use a fresh one per rollout.
     start_xy : array (P, 2)
         Start positions, mm.
     max_plays : int
         Number of plays.
     rng : numpy Generator
         Randomness of the controller (its random notes).
+    progress : callable, optional
+        Called with no argument after each play (e.g. a progress bar's ``update``).
     """
+    import time
+
     xy = np.array(start_xy, dtype=float)
     if xy.ndim != 2 or xy.shape[1] != 2:
         raise ValueError(f"start_xy must be (P, 2), got {xy.shape}")
-    positions = np.empty((int(max_plays) + 1, *xy.shape))
+    t_max = int(max_plays)
+    positions = np.empty((t_max + 1, *xy.shape))
     positions[0] = xy
-    notes = np.empty(int(max_plays), dtype=np.int64)
-    costs = np.empty(int(max_plays) + 1)
+    notes = np.empty(t_max, dtype=np.int64)
+    costs = np.empty(t_max + 1)
+    in_shape = np.zeros((t_max + 1, xy.shape[0]), dtype=bool)
+    lost = np.zeros((t_max + 1, xy.shape[0]), dtype=bool)
+    placed = np.full((t_max + 1, *xy.shape), np.nan)
+    plan_ms = np.empty(t_max)
+    plan_cpu_ms = np.empty(t_max)
     off_plate = np.zeros(xy.shape[0], dtype=bool)
-    for t in range(int(max_plays)):
+    measured: tuple[np.ndarray, np.ndarray, int] | None = None  # (kept mask, assignment, number of targets)
+
+    def measure(t: int, final: bool = False) -> None:
+        nonlocal measured
+        kept = ~controller.dropped
+        targets = controller.targets_mm
+        own = _controller_placement(controller)
+        candidates = [own] if own is not None else []
+        if measured is not None and measured[2] == targets.shape[0] and measured[0].shape == kept.shape \
+                and not (kept & ~measured[0]).any():
+            candidates.append(refine_placement(xy[kept], targets, measured[1][kept[measured[0]]], 2))
+        if final or not candidates:
+            candidates.append(best_placement(xy[kept], targets, None))
+        best = min(candidates, key=lambda pl: pl.cost_mm2)
+        measured = (kept.copy(), best.assignment, targets.shape[0])
+        costs[t], in_shape[t], lost[t] = best.cost_mm2, kept, off_plate
+        placed[t][kept] = best.placed_mm
+
+    for t in range(t_max):
+        t0, c0 = time.perf_counter(), time.thread_time()
         notes[t] = controller.act(xy, rng)
-        costs[t] = controller.last_cost_mm2
+        plan_ms[t], plan_cpu_ms[t] = 1e3 * (time.perf_counter() - t0), 1e3 * (time.thread_time() - c0)
+        measure(t)
         new, off = simulator.step(xy[None], np.array([notes[t]]))
         off_plate |= off[0]
         # A particle off the plate is gone: it keeps its last position on the plate and leaves the shape.
         xy = np.where(off_plate[:, None], xy, np.asarray(new[0], dtype=float))
         controller.exclude(off_plate)
         positions[t + 1] = xy
+        if progress is not None:
+            progress()
     controller.place(xy)
-    costs[-1] = controller.last_cost_mm2
-    return AssemblyResult(positions, notes, costs, controller.dropped.copy(), off_plate)
+    measure(t_max, final=True)
+    return AssemblyResult(positions, notes, costs, in_shape, lost, placed, controller.dropped.copy(), off_plate,
+                          plan_ms, plan_cpu_ms)

@@ -35,9 +35,11 @@ from typing import Any, NamedTuple
 
 from ..task import Task
 from .base import EpisodeRecord, Learner, LinearEpsilonConfig, Transitions, probe_states, scale_inputs
+from .lattice import Lattice, solve_values
 from .loop import EvaluationResult, TrainingResult, TrainingState, evaluate, run_episode, train
 from .mlp import EnsembleMLP, MLPConfig, MLPLearner
 from .paper import PaperConfig, PaperLearner, PaperNetworks, levenberg_marquardt, q_targets_paper
+from .plan import MoveStatistics, PlanConfig, PlanLearner
 from .rbf import RBFConfig, RBFLearner, RBFNetwork
 
 __all__ = [
@@ -47,13 +49,17 @@ __all__ = [
     "EnsembleMLP",
     "EpisodeRecord",
     "EvaluationResult",
+    "Lattice",
     "Learner",
     "LinearEpsilonConfig",
     "MLPConfig",
     "MLPLearner",
+    "MoveStatistics",
     "PaperConfig",
     "PaperLearner",
     "PaperNetworks",
+    "PlanConfig",
+    "PlanLearner",
     "RBFConfig",
     "RBFLearner",
     "RBFNetwork",
@@ -70,6 +76,7 @@ __all__ = [
     "q_targets_paper",
     "run_episode",
     "scale_inputs",
+    "solve_values",
     "train",
 ]
 
@@ -108,6 +115,9 @@ ALGORITHMS: dict[str, Algorithm] = {
                                "goal-conditioned ensemble MLP, hindsight relabelling, fitted-Q iterations"),
     PaperLearner.algo: Algorithm(PaperLearner.algo, PaperConfig, PaperLearner, 200,
                                  "the paper's Algorithm 1: a 2P-7-1 network per note refitted by LM"),
+    PlanLearner.algo: Algorithm(PlanLearner.algo, PlanConfig, PlanLearner, 100,
+                                "value iteration on each note's learnt mean move and spread, optimistic "
+                                "exploration"),
 }
 #: The algorithm used when none is named.
 DEFAULT_ALGORITHM = next(iter(ALGORITHMS))

@@ -111,6 +111,9 @@ class RBFNetwork:
         Reads ``objective``, ``rbf_*`` and ``loss_penalty``.
     """
 
+    #: Outputs per note: move x, move y (mm) and the loss indicator.
+    n_outputs: ClassVar[int] = 3
+
     def __init__(self, task: Task, n_notes: int, config: RBFConfig) -> None:
         lo, hi = task.box(config.rbf_margin_mm)
         lo, hi = lo.min(axis=0), hi.max(axis=0)                                # one box around every particle
@@ -128,15 +131,16 @@ class RBFNetwork:
             raise ValueError(f"objective must be 'progress', 'squared_distance' or 'auto', got {config.objective!r}")
         f = len(self.centres) * (3 if self.local_linear else 1)
         self.n_features = f
-        # Per note, sum of phi [s' - s, lost]^T: the move and whether the episode ended with a particle lost.
-        self.moment = np.zeros((n_notes, f, 3))
+        # Per note, sum of phi [s' - s, lost]^T: the move and whether the episode ended with a particle lost (and
+        # whatever else a subclass regresses on the same features, :meth:`_regressands`).
+        self.moment = np.zeros((n_notes, f, self.n_outputs))
         self.plays = np.zeros(n_notes, np.int64)
         self._updates = np.zeros(n_notes, np.int64)                            # Woodbury updates per note
         # (sum of phi phi^T + ridge I)^-1 per note, updated by the Woodbury identity: an episode costs
         # O(F^2 n) instead of a fresh O(F^3) solve per note (F = 361 units for the two-particle task).
         self.inverse = np.broadcast_to(np.eye(f) / self.ridge, (n_notes, f, f)).copy()
-        self.weights = torch.zeros((n_notes, f, 3), dtype=torch.float64)
-        self._flat = np.zeros((f, 3 * n_notes))                                # weights as (F, A 3) for matmul
+        self.weights = torch.zeros((n_notes, f, self.n_outputs), dtype=torch.float64)
+        self._flat = np.zeros((f, self.n_outputs * n_notes))                   # weights as (F, A 3) for matmul
         self.loss_penalty = config.loss_penalty
 
     def features(self, xy_mm: np.ndarray) -> np.ndarray:
@@ -154,7 +158,7 @@ class RBFNetwork:
     def _outputs(self, xy_mm: np.ndarray) -> np.ndarray:
         xy_mm = np.asarray(xy_mm, float)
         out = self.features(xy_mm) @ self._flat                               # (n P, A 3)
-        return out.reshape(*xy_mm.shape[:-1], self.n_notes, 3)
+        return out.reshape(*xy_mm.shape[:-1], self.n_notes, self.n_outputs)
 
     def moves(self, xy_mm: np.ndarray) -> np.ndarray:
         """Learnt mean move of every note, positions (n, P, 2) mm -> (n, P, A, 2) mm."""
@@ -202,8 +206,7 @@ class RBFNetwork:
         phi = self.features(xy_mm)                                             # (n P, F)
         lost = np.zeros(n, bool) if lost is None else np.asarray(lost, bool)
         # Which particle was lost is not observed: each particle of that play shares the loss (1 / P each).
-        move = np.concatenate([(next_xy_mm - xy_mm).reshape(-1, 2),
-                               np.repeat(lost / p, p)[:, None]], axis=1)
+        move = self._regressands((next_xy_mm - xy_mm).reshape(-1, 2), np.repeat(lost / p, p))
         note = np.repeat(np.asarray(action, np.int64), p)
         played = np.unique(note)
         for a in played:
@@ -219,6 +222,10 @@ class RBFNetwork:
             self.moment[a] += pa.T @ move[rows]
             self.plays[a] += int(rows.sum())
         self.set_weights(self.inverse[played] @ self.moment[played], played)
+
+    def _regressands(self, move_mm: np.ndarray, lost_share: np.ndarray) -> np.ndarray:
+        """The outputs regressed per particle-play: moves (m, 2) mm and loss shares (m,) -> (m, n_outputs)."""
+        return np.concatenate([move_mm, lost_share[:, None]], axis=1)
 
     def set_weights(self, weights: np.ndarray | torch.Tensor, notes: np.ndarray | None = None) -> None:
         """Set the output weights (k, F, 3) of ``notes`` (k,), or all of them (A, F, 3): move x, move y, risk."""

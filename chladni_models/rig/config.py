@@ -37,10 +37,12 @@ from .signal import MIN_SAMPLES_PER_CYCLE, SIGNAL_BACKENDS
 
 __all__ = [
     "CAMERA_BACKENDS",
+    "DEFAULT_FRAME_PX",
     "DEFAULT_MAX_LOST_FRAMES",
     "DEFAULT_RAMP_MS",
     "DEFAULT_SETTLE_MS",
     "RIG_FORMAT_VERSION",
+    "VIRTUAL_LOOKS",
     "CameraConfig",
     "RigConfig",
     "SafetyConfig",
@@ -52,8 +54,13 @@ logger = logging.getLogger(__name__)
 
 #: Version of ``rig.json`` this package reads.
 RIG_FORMAT_VERSION = 1
-#: Camera backends by name (``camera.backend``): a real camera through OpenCV, or the simulated plate.
-CAMERA_BACKENDS = ("opencv", "virtual")
+#: Camera backends by name (``camera.backend``): a real camera through OpenCV, a recording played back as if live,
+#: or the simulated plate.
+CAMERA_BACKENDS = ("opencv", "replay", "virtual")
+#: Side of the virtual camera's square frames unless ``camera.frame_px`` says otherwise, px.
+DEFAULT_FRAME_PX = 1024
+#: How the virtual camera draws (``camera.look``): the lab's camera (light, texture, noise, blur) or plain balls.
+VIRTUAL_LOOKS = ("realistic", "clean")
 #: Length of each ramp of a tone, ms: long enough against clicks, short beside a 500 ms play.
 DEFAULT_RAMP_MS = 10.0
 #: Wait after a play before the frame that measures it, ms (the balls roll on briefly after the tone stops).
@@ -65,7 +72,10 @@ _BACKEND_MAX_AMPLITUDE = {"sounddevice": 1.0, "nidaqmx": 10.0}
 
 _TOP_KEYS = ("format_version", "description", "camera", "plate_size_mm", "corners_px", "particle_diameter_mm",
              "particle_polarity", "signal", "settle_ms", "notes", "safety")
-_CAMERA_KEYS = {"opencv": ("backend", "device", "fps", "exposure_ms"), "virtual": ("backend", "plate_model", "fps")}
+_CAMERA_KEYS = {"opencv": ("backend", "device", "fps", "exposure_ms"),
+                "replay": ("backend", "recording", "fps"),
+                "virtual": ("backend", "plate_model", "reference_plate", "fps", "frame_px", "look", "seed",
+                            "realtime")}
 _SIGNAL_KEYS = ("backend", "device", "channel", "sample_rate_hz", "amplitude", "duration_ms", "ramp_ms")
 _SAFETY_KEYS = ("max_amplitude", "max_plays_per_episode", "stop_on_particle_off_plate", "max_lost_frames")
 
@@ -79,20 +89,40 @@ class CameraConfig:
     backend : str
         One of :data:`CAMERA_BACKENDS`.
     device : int or str or None
-        OpenCV's camera index or a stream URL / file (``opencv``); None for ``virtual``.
-    fps : float
-        Frame rate, frames/s.
+        OpenCV's camera index or a stream URL / file (``opencv``); None otherwise.
+    fps : float or None
+        Frame rate, frames/s (``replay``: None takes the recording's).
     exposure_ms : float or None
         Exposure time, ms, where the camera lets it be set; None leaves the camera's own.
     plate_model : Path or None
-        The plate model the ``virtual`` camera simulates (resolved against the folder of ``rig.json``).
+        The plate model the ``virtual`` plate follows (resolved against the folder of ``rig.json``).
+    reference_plate : int or None
+        ``virtual``: instead of ``plate_model``, the reference plate of this seed
+        (:func:`chladni_models.reference_plate.reference_plate`, built in memory).
+    recording : Path or None
+        ``replay``: the recording folder played back (resolved against the folder of ``rig.json``).
+    frame_px : int
+        ``virtual``: side of the square frames, px.
+    look : str
+        ``virtual``: one of :data:`VIRTUAL_LOOKS`.
+    seed : int
+        ``virtual``: seed of the virtual plate's noise and of the camera's.
+    realtime : bool
+        ``virtual``: take as long as the real rig would (plays, settle time, frame interval); else as fast as
+        possible.
     """
 
     backend: str
     device: int | str | None
-    fps: float
+    fps: float | None
     exposure_ms: float | None = None
     plate_model: Path | None = None
+    reference_plate: int | None = None
+    recording: Path | None = None
+    frame_px: int = DEFAULT_FRAME_PX
+    look: str = "realistic"
+    seed: int = 0
+    realtime: bool = False
 
 
 @dataclass(frozen=True)
@@ -160,7 +190,8 @@ class RigConfig:
     plate_size_mm : (float, float)
         Plate width and height, mm.
     corners_px : array (4, 2) or None
-        The plate's corners TL, TR, BR, BL in pixels (None for the virtual camera when not given).
+        The plate's corners TL, TR, BR, BL in pixels (None when not given: the virtual camera's own, or the
+        replayed recording's).
     particle_diameter_mm : float
     particle_polarity : str
         ``"bright"`` or ``"dark"``.
@@ -289,7 +320,7 @@ def read_rig_config(path: str | os.PathLike[str]) -> RigConfig:
             corners = corner_list(data["corners_px"], None)
         except InputError as exc:
             raise r.fail("corners_px", f"is wrong: {exc.problem}") from None
-    elif camera.backend != "virtual":
+    elif camera.backend == "opencv":
         raise r.fail("corners_px", "is required (the plate's four corners in pixels) for a real camera")
     diameter = r.number(data, "particle_diameter_mm", "", DEFAULT_PARTICLE_DIAMETER_MM)
     polarity = r.choice(data, "particle_polarity", "", ("bright", "dark"), "bright")
@@ -323,22 +354,57 @@ def _camera(r: _Reader, data: Mapping[str, Any]) -> CameraConfig:
         raise r.fail("camera", f"must be an object with a 'backend', got {raw!r}")
     backend = r.choice(raw, "backend", "camera.", CAMERA_BACKENDS)
     section = r.section(data, "camera", _CAMERA_KEYS[backend])
-    fps = r.number(section, "fps", "camera.", required=True)
-    assert fps is not None
+    fps = r.number(section, "fps", "camera.", required=backend != "replay")
     if backend == "virtual":
-        model = section.get("plate_model")
-        if not isinstance(model, str) or not model:
-            raise r.fail("camera.plate_model", f"must be the path of a plate model, got {model!r}")
-        model_path = Path(model) if Path(model).is_absolute() else r.path.parent / model
-        if not model_path.is_file():
-            raise r.fail("camera.plate_model", f"names no file: {model_path}")
-        return CameraConfig(backend=backend, device=None, fps=fps, plate_model=model_path)
+        return _virtual_camera(r, section, fps)
+    if backend == "replay":
+        folder = _relative_path(r, section, "recording", "a recording folder")
+        if not folder.is_dir():
+            raise r.fail("camera.recording", f"names no folder: {folder}")
+        return CameraConfig(backend=backend, device=None, fps=fps, recording=folder)
     device = section.get("device", 0)
     if isinstance(device, bool) or not isinstance(device, int | str) or (isinstance(device, int) and device < 0) \
             or device == "":
         raise r.fail("camera.device", f"must be a camera index (0, 1, ...) or a URL or file, got {device!r}")
     exposure = r.number(section, "exposure_ms", "camera.")
     return CameraConfig(backend=backend, device=device, fps=fps, exposure_ms=exposure)
+
+
+def _relative_path(r: _Reader, section: Mapping[str, Any], key: str, what: str) -> Path:
+    """``section[key]``, a path relative to the folder of ``rig.json`` (or absolute)."""
+    value = section.get(key)
+    if not isinstance(value, str) or not value:
+        raise r.fail(f"camera.{key}", f"must be the path of {what}, got {value!r}")
+    return Path(value) if Path(value).is_absolute() else r.path.parent / value
+
+
+def _virtual_camera(r: _Reader, section: Mapping[str, Any], fps: float | None) -> CameraConfig:
+    """The ``virtual`` camera: the plate it follows (a model file or a reference plate's seed) and how it draws."""
+    has_model, has_reference = section.get("plate_model") is not None, section.get("reference_plate") is not None
+    if has_model == has_reference:
+        raise r.fail("camera.plate_model", "or 'camera.reference_plate' (a seed) must be given, one of them"
+                     if not has_model else "and 'camera.reference_plate' are both given: give one of them")
+    model_path = reference = None
+    if has_model:
+        model_path = _relative_path(r, section, "plate_model", "a plate model")
+        if not model_path.is_file():
+            raise r.fail("camera.plate_model", f"names no file: {model_path}")
+    else:
+        reference = section["reference_plate"]
+        if isinstance(reference, bool) or not isinstance(reference, int) or reference < 0:
+            raise r.fail("camera.reference_plate", f"must be a seed (a whole number >= 0), got {reference!r}")
+    frame_px = r.integer(section, "frame_px", "camera.", DEFAULT_FRAME_PX)
+    if frame_px < 64:
+        raise r.fail("camera.frame_px", f"must be at least 64, got {frame_px}")
+    seed = section.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise r.fail("camera.seed", f"must be a whole number >= 0, got {seed!r}")
+    realtime = section.get("realtime", False)
+    if not isinstance(realtime, bool):
+        raise r.fail("camera.realtime", f"must be true or false, got {realtime!r}")
+    return CameraConfig(backend="virtual", device=None, fps=fps, plate_model=model_path, reference_plate=reference,
+                        frame_px=frame_px, look=r.choice(section, "look", "camera.", VIRTUAL_LOOKS, "realistic"),
+                        seed=int(seed), realtime=realtime)
 
 
 def _signal(r: _Reader, data: Mapping[str, Any]) -> SignalConfig:

@@ -9,6 +9,12 @@ on a 2x-downsampled band-pass and the full-resolution band-pass is evaluated onl
 everything is vectorised over the balls of a frame. It is about 30 times faster than trackpy's numba
 ``locate`` at a lower RMS error (``benchmarks/track.py``).
 
+Balls that image as rings (the lab's camera: a bright ring with a darker centre whose uneven brightness turns
+as the ball rolls) are located by their geometry instead: the calibration learns their radial profile from the
+recording, a matched filter gives one candidate per ball (two for touching balls, dim shadowed ones inside
+clusters too), and each is located by fitting the profile along rays, which an uneven brightness does not move
+(:mod:`.geometry`, :mod:`.rings`); dust specks fail the shape tests. Filled discs keep the centroid.
+
 Videos are linked by a nearest-neighbour linker with memory whose ambiguous subnetworks are solved by a
 minimum-cost assignment (the tracks of trackpy's ``link``, about 8 times faster); the lab's before/after
 image pairs by a predictive Hungarian assignment, as balls move up to a few mm between the two images.
@@ -24,7 +30,11 @@ detection
     :class:`DetectionParameters`, the band-pass, the sub-pixel refinement, the frame detector,
     :func:`detection_parameters`, :func:`detect_frame` and :func:`detect_frames` (with its worker processes).
 calibration
-    :func:`calibrate`: the detection threshold and minimum mass from a few frames.
+    :func:`calibrate`: the balls' profile (rings), the detection thresholds and minimum mass from a few frames.
+geometry
+    Detection by geometry: the matched filter, the two-stage ray fit, the shape tests, :func:`learn_geometry`.
+rings
+    The radial profile of a ball and :class:`RingRefiner`, the vectorised ray fit of it.
 linking
     :func:`link_video` and :func:`link_pairs`, the two linkers.
 core
@@ -34,7 +44,7 @@ core
 
 from .calibration import calibrate as calibrate
 from .core import TRACK_COLUMNS, track, track_recording
-from .detection import DetectionParameters, detect_frame, detect_frames, detection_parameters
+from .detection import DetectionParameters, detect_frame, detect_frames, detection_parameters, make_detector
 from .linking import link_pairs, link_video
 
 __all__ = [
@@ -45,6 +55,7 @@ __all__ = [
     "detection_parameters",
     "link_pairs",
     "link_video",
+    "make_detector",
     "track",
     "track_recording",
 ]

@@ -44,7 +44,11 @@ def _split_populations(values: np.ndarray) -> float | None:
 
 def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.ndarray | None = None,
               roi: tuple[slice, slice] | None = None) -> DetectionParameters:
-    """Set the detection threshold and minimum mass from a few frames.
+    """Learn how the balls look and set the detection thresholds from a few frames.
+
+    Unless ``params.locate`` is ``centroid``, the balls' radial profiles, the smallest correlation with them
+    and the thresholds are learnt by :func:`.geometry.learn_geometry` (the balls are then located by their
+    geometry). Otherwise, or when too few balls are seen to learn a profile, the centroid's thresholds:
 
     The band-pass noise level ``sigma`` is estimated robustly over the plate. Local maxima above
     ``5 sigma`` are split into a dim population (surface texture, scratches, dust) and the bright balls
@@ -53,6 +57,17 @@ def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.nd
     mass, which keeps motion-blurred balls while rejecting the texture.
     """
     p = params.resolved()
+    if p.locate != "centroid":
+        if p.geometry and p.threshold and p.min_mass:
+            return p
+        from .geometry import learn_geometry
+
+        learnt = learn_geometry(images, dataclasses.replace(p, profile=(), fine_profile=()), mask, roi,
+                                _split_populations)
+        if learnt.geometry:
+            return learnt
+        logger.info("too few balls to learn their profile from: located by their intensity centroid")
+        p = dataclasses.replace(p, locate="centroid")
     det = _Detector(p, mask, roi)
     peaks, masses, noises, positions = [], [], [], []
     for image in images:

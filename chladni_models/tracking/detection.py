@@ -6,8 +6,13 @@ candidates; each is refined to sub-pixel precision by an iterated, intensity-wei
 circular, anti-aliased mask re-centred on the sub-pixel estimate. Balls of 7 px and more are first found on
 a 2x-downsampled band-pass and the full-resolution band-pass is evaluated only in patches around them.
 
+Balls that image as rings are located by their geometry instead (:mod:`.geometry`, :mod:`.rings`), once
+:func:`calibrate` has learnt their profile; :func:`make_detector` picks the detector.
+
 Functions
 ---------
+make_detector
+    The frame detector for a set of parameters.
 detection_parameters
     The parameters for a recording, from its particle diameter and image scale.
 detect_frame
@@ -35,6 +40,7 @@ __all__ = [
     "detect_frame",
     "detect_frames",
     "detection_parameters",
+    "make_detector",
 ]
 
 logger = logging.getLogger(__name__)
@@ -66,6 +72,28 @@ class DetectionParameters:
     coarse_threshold: float = 0.0
     """Candidate threshold on the 2x-downsampled band-pass (balls of 7 px and more are first found there and
     the full-resolution band-pass is evaluated only around them); 0: calibrated."""
+    locate: str = "auto"
+    """How a ball is located: ``geometry`` (its learnt radial profile fitted along rays, see :mod:`.rings`),
+    ``centroid`` (the intensity centroid of trackpy's recipe) or ``auto`` (geometry once :func:`calibrate`
+    has learnt a profile, the centroid before)."""
+    profile: tuple[float, ...] = ()
+    """The balls' radial profile in the frame without its background, smoothed by ``noise_size_px``, at steps
+    of :data:`.rings.PROFILE_STEP_PX` from the centre, maximum 1; learnt by :func:`calibrate` (rings only:
+    filled discs keep the centroid, which is more precise for them)."""
+    fine_profile: tuple[float, ...] = ()
+    """The same with almost no smoothing (the final, most precise fit)."""
+    min_score: float = 0.0
+    """Smallest correlation of a ball's image with the profile (rejects dust specks and scratches)."""
+    min_amplitude: float = 0.0
+    """Smallest median amplitude of a ball's profile along its rays, band-pass units (a dust speck lights one or
+    two rays, a shadowed ball in a cluster all of them dimly); learnt by :func:`calibrate`."""
+    radius_tolerance_px: float = 0.0
+    """Largest difference of a ball's fitted edge radius from the profile's; 0: chosen from the diameter."""
+
+    @property
+    def geometry(self) -> bool:
+        """Balls are located by their learnt profile (:mod:`.rings`)."""
+        return self.locate != "centroid" and bool(self.profile) and bool(self.fine_profile)
 
     def resolved(self) -> DetectionParameters:
         """A copy with every automatic (0) size parameter filled in from the diameter."""
@@ -352,6 +380,16 @@ class _Detector:
         return x, y, mass, size, peak
 
 
+def make_detector(p: DetectionParameters, mask: np.ndarray | None = None,
+                  roi: tuple[slice, slice] | None = None) -> Any:
+    """The frame detector for resolved parameters: by geometry where a profile was learnt, else the centroid."""
+    if p.geometry:
+        from .geometry import GeometryDetector
+
+        return GeometryDetector(p, mask, roi)
+    return _Detector(p, mask, roi)
+
+
 def detect_frame(image: np.ndarray, params: DetectionParameters) -> pd.DataFrame:
     """Detect the balls in one grayscale frame.
 
@@ -367,7 +405,7 @@ def detect_frame(image: np.ndarray, params: DetectionParameters) -> pd.DataFrame
     DataFrame
         Columns ``x_px, y_px, mass, size`` (size: radius of gyration, px).
     """
-    x, y, mass, size, _ = _Detector(params.resolved()).detect(image)
+    x, y, mass, size, _ = make_detector(params.resolved()).detect(image)
     return pd.DataFrame({"x_px": x, "y_px": y, "mass": mass, "size": size})
 
 
@@ -375,7 +413,7 @@ def _detect_chunk(args: tuple) -> tuple[pd.DataFrame, list[int], list[int]]:
     """Worker: detect the balls in frames ``start .. stop - 1`` of a recording (runs in a subprocess)."""
     recording, p, start, stop = args
     mask, roi = _plate_mask(recording, p)
-    det = _Detector(p, mask, roi)
+    det = make_detector(p, mask, roi)
     parts = []
     damaged = []
     for k, image in recording.frames.iter_frames(start, stop):

@@ -1,0 +1,320 @@
+"""The project's assembly planner: a lookahead over notes on the mean field, beside the published method.
+
+:class:`AssemblyPlanner` (``--controller planner``) keeps what the published controller (:mod:`.baseline`) does
+right, the note chosen by the aligned cost predicted with the mean field, and changes five things, each
+measured against it in ``benchmarks/assembly.py`` (``docs/assembly.md``):
+
+1. **Lookahead.** A beam search over sequences of ``depth`` notes (``beam`` best partial sequences kept per
+   level), plus every note repeated up to ``max(repeats)`` times: a note that helps only after a few plays (a
+   slow drift of the whole cluster) or only after another note is found, where a one-play look sees none. A
+   sequence scores the lowest predicted cost along it; the best one is played out (``commit``), re-checked before
+   each play, so that a gain the horizon keeps ahead is not chased for ever.
+2. **The noise field as a penalty.** Each predicted play adds the variance the model's noise field gives its
+   particles (``noise_weight`` times the sum of ``std_x^2 + std_y^2``, mm^2): the expected cost, not the cost of
+   the mean, so noisy regions cost what they cost on the plate.
+3. **Re-assignment only when it pays.** The assignment of the last play is refined (ICP: re-assign to the
+   placed targets, re-fit, kept only when cheaper) instead of redrawn from 16 rotations every play; the
+   16-rotation search runs every ``search_every`` plays and is taken only when cheaper. The lookahead keeps the
+   assignment fixed, as the published method does within a play.
+4. **No drops, and away from the edges.** A particle far from its target stays in the shape and in the cost, so
+   the lookahead works on bringing it back instead of shrinking the shape around the others; only particles that
+   left the plate leave the shape. Predicted positions within ``edge_margin_mm`` of the plate's edge are
+   penalised, since there the noise alone can throw a particle off.
+5. **An escape on the model, then a hold.** When no sequence lowers the cost, random openings followed by
+   one-play-best plays are tried on the mean field and the best one that does is followed; when none does
+   either, the note of least predicted harm is played (``hold``) instead of a random note on the plate.
+
+All predictions for all notes of a level are one batched call of the simulator's mean field (numpy); the cost of
+every predicted configuration is the closed-form 2-D Kabsch optimum (:func:`.alignment.kabsch_cost`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from typing import Any
+
+import numpy as np
+
+from ..plate_model import PlateModel
+from ..simulator import Simulator
+from .alignment import Placement, best_placement, kabsch_cost, refine_placement
+from .baseline import ShapeMembership
+
+__all__ = ["AssemblyPlanner"]
+
+logger = logging.getLogger(__name__)
+
+#: Relative margin by which a plan must undercut the current cost to be played (the baseline's rule).
+_IMPROVEMENT_RTOL = 1e-9
+
+
+class AssemblyPlanner(ShapeMembership):
+    """Plays the first note of the best short sequence of notes for assembling the particles into a shape.
+
+    Parameters
+    ----------
+    model : PlateModel, path or Simulator
+        The plate model: its mean field predicts the plays, its noise field is the penalty (a Simulator is used
+        as is, through ``expected_positions`` and ``noise_std``).
+    targets_mm : array (m, 2)
+        Target points of the shape, mm, at least as many as particles.
+    depth : int
+        Plays of the beam search (>= 1; 1 is the one-play look of the published method).
+    beam : int
+        Partial sequences kept per level of the search (>= 1).
+    repeats : sequence of int
+        Repetitions of one note that are scored as well (e.g. ``(1, 2, 4, 8, 16)``; empty: none).
+    noise_weight : float
+        Weight of the predicted noise variance in the score (0: the mean field only).
+    search_every : int
+        Plays between 16-rotation placement searches (>= 1); in between the last assignment is refined.
+    n_rotations : int
+        Starting rotations of that search.
+    escape_samples, escape_random, escape_greedy : int
+        When no sequence lowers the cost: ``escape_samples`` random openings of ``escape_random`` notes, each
+        followed by ``escape_greedy`` plays of the one-play best note, are tried on the mean field, and the best
+        that undercuts the current cost is followed (:meth:`escape`); 0 samples: a random note, as published.
+    per_play : bool
+        Score a sequence by its cost decrease per play instead of its lowest cost (measured: no better).
+    commit : bool
+        Play the chosen sequence out, re-checking before each play that what is left of it still promises to
+        undercut the current cost (False: re-plan from scratch every play).
+    hold : bool
+        When neither the search nor the escape lowers the cost, play the note of the lowest predicted score (the
+        least harm) instead of a random one (False: a random note, as published).
+    edge_margin_mm, edge_weight : float
+        Predicted particles closer to the plate's edge than the margin add ``edge_weight`` (mm^2 per mm^2)
+        times the squared depth inside it to the score: the noise alone throws a particle there off the plate.
+
+    Attributes
+    ----------
+    dropped : bool array (P,) or None
+        Particles out of the shape: only those that left the plate (:meth:`exclude`) or have no position.
+    last_cost_mm2 : float
+        Cost of the placement at the last :meth:`place`, mm^2.
+    last_placement : Placement or None
+        That placement (indices among the particles still in the shape).
+    """
+
+    def __init__(self, *, model: PlateModel | str | os.PathLike[str] | Simulator, targets_mm: Any, depth: int = 4,
+                 beam: int = 16, repeats: tuple[int, ...] = (1, 2, 4, 8, 16), noise_weight: float = 1.0,
+                 search_every: int = 25, n_rotations: int = 16, escape_samples: int = 32,
+                 escape_random: int = 4, escape_greedy: int = 6, per_play: bool = False,
+                 edge_margin_mm: float = 2.0, edge_weight: float = 100.0, commit: bool = True,
+                 hold: bool = True) -> None:
+        self.simulator = model if isinstance(model, Simulator) else Simulator(model, noise="none", dtype=np.float64)
+        self.n_notes = self.simulator.n_notes
+        self.targets_mm = np.asarray(targets_mm, dtype=float).reshape(-1, 2)
+        if int(depth) < 1 or int(beam) < 1 or int(search_every) < 1:
+            raise ValueError(f"depth, beam and search_every must be at least 1, got {depth}, {beam}, {search_every}")
+        if any(int(r) < 1 for r in repeats):
+            raise ValueError(f"repeats must be positive numbers of plays, got {tuple(repeats)}")
+        if not (np.isfinite(noise_weight) and noise_weight >= 0):
+            raise ValueError(f"noise_weight must be a non-negative number, got {noise_weight}")
+        self.depth, self.beam = int(depth), int(beam)
+        self.repeats = tuple(sorted({int(r) for r in repeats}))
+        self.noise_weight = float(noise_weight)
+        self.search_every, self.n_rotations = int(search_every), int(n_rotations)
+        self.escape_samples, self.escape_random = int(escape_samples), int(escape_random)
+        self.escape_greedy = int(escape_greedy)
+        self._plan: list[int] = []
+        self.per_play = bool(per_play)
+        self.edge_margin_mm, self.edge_weight = float(edge_margin_mm), float(edge_weight)
+        self.commit, self.hold = bool(commit), bool(hold)
+        self.best_path: list[int] = []
+        self._current = float("nan")
+        self.dropped: np.ndarray | None = None
+        self.last_cost_mm2 = float("nan")
+        self.last_placement: Placement | None = None
+        self._plays = 0
+        self._kept: np.ndarray | None = None  # which particles the last placement's assignment is of
+
+    # ------------------------------------------------------------------ placement
+    def place(self, xy_mm: np.ndarray) -> Placement:
+        """The placement of the targets on the particles still in the shape (updates :attr:`last_placement`).
+
+        The last assignment refined, or every ``search_every`` plays (and at the first) the 16-rotation search
+        too, whichever is cheaper.
+
+        Parameters
+        ----------
+        xy_mm : array (P, 2)
+            Positions of every particle, mm (non-finite ones leave the shape).
+        """
+        xy = self._positions(xy_mm)
+        kept = ~self.dropped
+        previous = None
+        if self.last_placement is not None and self._kept is not None and self._kept.shape == kept.shape:
+            # The assignment of the particles still in the shape (one that left frees its target).
+            previous = self.last_placement.assignment[kept[self._kept]]
+        search = previous is None or self._plays % self.search_every == 0
+        if search:
+            placement = best_placement(xy[kept], self.targets_mm, previous, self.n_rotations)
+        else:
+            placement = refine_placement(xy[kept], self.targets_mm, previous)
+        self.last_placement, self._kept = placement, kept.copy()
+        self.last_cost_mm2 = placement.cost_mm2
+        return placement
+
+    # ------------------------------------------------------------------ the search
+    def scores(self, xy_mm: np.ndarray, placement: Placement) -> np.ndarray:
+        """The best predicted score reachable by a sequence starting with each note, array (n_notes,) in mm^2.
+
+        A sequence scores its lowest predicted cost (Kabsch cost of the assigned targets to the mean-field
+        positions, plus ``noise_weight`` times the noise variance accumulated along it); one that takes a
+        particle off the plate scores ``inf`` from there on.
+        """
+        xy = np.asarray(xy_mm, dtype=float)[~self.dropped]
+        source = self.targets_mm[placement.assignment]
+        k = self.n_notes
+        notes = np.arange(k)
+        best = np.full(k, np.inf)
+        # The noise variance each note adds, taken where the particles are now: the noise field varies over
+        # millimetres, a few plays move the particles a fraction of that, and one evaluation instead of one per
+        # level halves the time of the search.
+        added = np.zeros(k)
+        if self.noise_weight > 0:
+            std = np.asarray(self.simulator.noise_std(np.broadcast_to(xy, (k, *xy.shape)), notes), dtype=float)
+            added = np.nansum(std * std, axis=(-1, -2))
+        states, variance, first = xy[None], np.zeros(1), np.full(1, -1)
+        paths = np.empty((1, 0), dtype=np.int64)  # the notes leading to each beam state
+        self.best_path, lowest = [], np.inf
+        for level in range(self.depth):
+            b = states.shape[0]
+            batch = np.broadcast_to(states[:, None], (b, k, *xy.shape))
+            predicted, off = self.simulator.expected_positions(batch, notes)
+            predicted = np.asarray(predicted, dtype=float)
+            var = variance[:, None] + added[None, :]
+            score = kabsch_cost(source, predicted) + self.noise_weight * var + self._edge(predicted)
+            score[off.any(-1) | ~np.isfinite(score)] = np.inf
+            starts = np.broadcast_to(notes if level == 0 else first[:, None], (b, k)).ravel()
+            scaled = self._per_play(score, level + 1).ravel()
+            np.minimum.at(best, starts, scaled)
+            children = np.column_stack([np.repeat(paths, k, axis=0), np.tile(notes, b)])
+            top = int(np.argmin(scaled))
+            if scaled[top] < lowest:
+                lowest, self.best_path = float(scaled[top]), children[top].tolist()
+            order = np.argsort(score.ravel(), kind="stable")[: self.beam]
+            order = order[np.isfinite(score.ravel()[order])]
+            if order.size == 0:
+                break
+            states = predicted.reshape(-1, *xy.shape)[order]
+            variance, first, paths = var.ravel()[order], starts[order], children[order]
+        longer = [r for r in self.repeats if r > self.depth]
+        if longer:
+            # Each note repeated: the beam's levels already cover the repetitions up to its depth.
+            states = np.broadcast_to(xy, (k, *xy.shape)).copy()
+            alive = np.ones(k, dtype=bool)
+            for r in range(1, longer[-1] + 1):
+                predicted, off = self.simulator.expected_positions(states, notes)
+                states = np.asarray(predicted, dtype=float)
+                alive &= ~off.any(-1) & np.isfinite(states).all((-1, -2))
+                if r in longer:
+                    safe = np.where(alive[:, None, None], states, 0.0)
+                    score = np.where(alive, kabsch_cost(source, safe) + self.noise_weight * r * added
+                                     + self._edge(safe), np.inf)
+                    scaled = self._per_play(score, r)
+                    np.minimum(best, scaled, out=best)
+                    top = int(np.argmin(scaled))
+                    if scaled[top] < lowest:
+                        lowest, self.best_path = float(scaled[top]), [top] * r
+        return best
+
+    def _edge(self, xy: np.ndarray) -> np.ndarray:
+        """The edge penalty of positions (..., n, 2): ``edge_weight`` times the squared depth inside the margin."""
+        if self.edge_margin_mm <= 0 or self.edge_weight == 0:
+            return np.zeros(xy.shape[:-2])
+        w, h = self.simulator.plate_size_mm
+        gap = np.minimum(np.minimum(xy[..., 0], w - xy[..., 0]), np.minimum(xy[..., 1], h - xy[..., 1]))
+        depth = np.clip(self.edge_margin_mm - gap, 0.0, None)
+        return self.edge_weight * np.sum(depth * depth, axis=-1)
+
+    def _per_play(self, score: np.ndarray, plays: int) -> np.ndarray:
+        """A score reached after ``plays`` plays as the one-play score of the same rate of progress."""
+        if not self.per_play:
+            return score
+        return self._current - (self._current - score) / plays
+
+    def _path_cost(self, xy: np.ndarray, source: np.ndarray, notes: list[int]) -> float:
+        """Lowest predicted cost along a sequence of notes from ``xy`` (inf once a particle leaves the plate)."""
+        best = np.inf
+        for note in notes:
+            predicted, off = self.simulator.expected_positions(xy, note)
+            if off.any():
+                break
+            xy = np.asarray(predicted, dtype=float)
+            best = min(best, float(kabsch_cost(source, xy) + self._edge(xy)))
+        return best
+
+    def escape(self, xy_mm: np.ndarray, placement: Placement, rng: np.random.Generator) -> list[int]:
+        """A sequence of notes out of a local minimum, found on the mean field: ``escape_samples`` random
+        sequences of ``escape_random`` notes, each followed by ``escape_greedy`` plays of the one-play best note;
+        the one reaching the lowest cost, cut where it reaches it (empty when none undercuts the current cost)."""
+        if self.escape_samples < 1 or self.escape_random + self.escape_greedy < 1:
+            return []
+        xy = np.asarray(xy_mm, dtype=float)[~self.dropped]
+        source = self.targets_mm[placement.assignment]
+        s, k = self.escape_samples, self.n_notes
+        length = self.escape_random + self.escape_greedy
+        sequences = np.empty((s, length), dtype=np.int64)
+        sequences[:, : self.escape_random] = rng.integers(k, size=(s, self.escape_random))
+        states = np.broadcast_to(xy, (s, *xy.shape)).copy()
+        alive = np.ones(s, dtype=bool)
+        path = np.full((s, length), np.inf)
+        for step in range(length):
+            if step < self.escape_random:
+                predicted, off = self.simulator.expected_positions(states, sequences[:, step])
+                safe = np.nan_to_num(np.asarray(predicted, dtype=float))
+                cost = kabsch_cost(source, safe) + self._edge(safe)
+                off = off.any(-1)
+            else:
+                batch = np.broadcast_to(states[:, None], (s, k, *xy.shape))
+                every, off_all = self.simulator.expected_positions(batch, np.arange(k))
+                every = np.asarray(every, dtype=float)
+                safe = np.nan_to_num(every)
+                cost_all = kabsch_cost(source, safe) + self._edge(safe)
+                cost_all[off_all.any(-1)] = np.inf
+                choice = np.argmin(cost_all, axis=1)
+                sequences[:, step] = choice
+                predicted, cost = every[np.arange(s), choice], cost_all[np.arange(s), choice]
+                off = ~np.isfinite(cost)
+            alive &= ~off
+            states = np.where(alive[:, None, None], np.asarray(predicted, dtype=float), states)
+            path[:, step] = np.where(alive, cost, np.inf)
+        flat = int(np.argmin(path))
+        i, j = divmod(flat, length)
+        if not path[i, j] < self._current * (1.0 - _IMPROVEMENT_RTOL):
+            return []
+        return [int(n) for n in sequences[i, : j + 1]]
+
+    def act(self, xy_mm: np.ndarray, rng: np.random.Generator) -> int:
+        """The note to play for particles at ``xy_mm`` (P, 2) mm: the first of the best sequence, or a random
+        one (drawn from ``rng``) when no sequence is predicted to lower the current cost."""
+        placement = self.place(xy_mm)
+        self._current = self.last_cost_mm2 + float(self._edge(np.asarray(xy_mm, dtype=float)[~self.dropped]))
+        self._plays += 1
+        if self._plan:
+            # An escape is followed while what is left of it still promises to undercut the current cost.
+            rest = self._path_cost(np.asarray(xy_mm, dtype=float)[~self.dropped],
+                                   self.targets_mm[placement.assignment], self._plan)
+            if rest < self._current * (1.0 - _IMPROVEMENT_RTOL):
+                return self._plan.pop(0)
+            self._plan = []
+        best = self.scores(xy_mm, placement)
+        note = int(np.argmin(best))
+        if best[note] < self._current * (1.0 - _IMPROVEMENT_RTOL):
+            if self.commit and self.best_path and self.best_path[0] == note:
+                # The chosen sequence is played out (re-checked every play): re-planning alone would chase a
+                # gain that a receding horizon keeps ahead, a note repeated towards a dip that never comes.
+                self._plan = self.best_path[1:]
+            return note
+        self._plan = self.escape(xy_mm, placement, rng)
+        if self._plan:
+            return self._plan.pop(0)
+        if self.hold and np.isfinite(best[note]):
+            # Nothing found lowers the cost: the note that raises it least holds the shape against the noise,
+            # where a random note (the published fallback) can undo hundreds of plays at once.
+            return note
+        return int(rng.integers(self.n_notes))
+

@@ -1,0 +1,466 @@
+"""``plan``: a learner that plans over what it has learnt: value iteration on the learnt mean move and spread of
+every note, with optimism where the data are thin driving the exploration.
+
+Still model-free in the paper's sense: it sees only the environment's transitions (positions before and after
+each play, the episode ends) and the task (targets, tolerance, nominal start), never a plate model. From the
+transitions it learns, per note, on the normalised RBF features of the ``nfq`` learner (:class:`~.rbf.RBFNetwork`,
+ridge regression with Woodbury updates): the mean move ``m_a(s)``, the mean squared move (hence the spread
+``sigma_a(s)``), the risk of losing the particle, and a soft count ``n_a(s)`` of the plays made near ``s``. On a
+lattice over the manipulation box it then solves, per particle, the expected number of plays to the target
+
+``V(s) = min_a [1 + L r_a(s) + E V(s + m_a(s) + e)],  e ~ N(0, diag(sigma_a(s)^2))``,
+
+by modified policy iteration (the Bellman equation of the DP controller, on the learnt statistics instead of a
+model). Plays choose the note of least ``1 + L r_a + E V(next)`` at the particle's exact position (one play of
+lookahead on the plan); for several particles the particles' values are summed (or their squares: far particles
+weigh more and an arrived one is held).
+
+Exploration is optimism in the face of uncertainty, not a fixed epsilon: while training, a note played fewer
+than about ``prior_plays`` times near ``s`` is assumed to move the particle up to ``optimism_mm`` further along
+the plan's way to the target (``optimism_mm * prior / (prior + n_a(s))``), in the training plan's value
+iteration as well as in the choice of the play. The optimism thus propagates along the plan: a region is
+visited only when untried notes there could shorten the way to the target, so the plays concentrate around the
+route and the start rather than covering the box. The evaluated (greedy) policy plans on the learnt statistics
+alone. Training episodes can also first steer back to the nominal start (``start_fraction``), so that the route
+from the evaluation start is what gets explored.
+
+Read top to bottom: :class:`PlanConfig`, :class:`MoveStatistics` (the regression), :class:`PlanLearner`
+(planning, acting, learning, persistence); the lattice and the value iteration are :mod:`.lattice`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ..task import Task, reached
+from .base import (
+    Transitions,
+    array_like,
+    check_training_state,
+    generator_state,
+    set_generator_state,
+    task_goals,
+    to_tensor,
+)
+from .lattice import Lattice, sigma_points, solve_values
+from .rbf import RBFConfig, RBFNetwork
+
+__all__ = ["MoveStatistics", "PlanConfig", "PlanLearner"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Hyper-parameters of the planning learner (``--algo plan``); see docs/learning.md for the measurements."""
+
+    #: Spacing of the RBF centres, mm (a grid over the box around every start and target plus ``rbf_margin_mm``).
+    rbf_spacing_mm: float = 2.0
+    #: Width (standard deviation) of the RBF units, mm.
+    rbf_width_mm: float = 1.5
+    #: Margin around the box spanned by start and target covered by RBF centres and by the planning lattice, mm.
+    rbf_margin_mm: float = 8.0
+    #: Ridge penalty of the RBF output weights (pulls the statistics of rarely tried notes towards 0).
+    rbf_ridge: float = 0.02
+    #: Spacing of the planning lattice, mm.
+    lattice_mm: float = 0.75
+    #: Cost of losing a particle (off the plate), plays, times the learnt risk of the play.
+    loss_plays: float = 300.0
+    #: Cost of a play that ends beyond the box the learner plans in, plays per mm beyond it: a soft wall (values
+    #: outside would be extrapolations), which also steers a particle that noise pushed out back in.
+    wall_plays_per_mm: float = 50.0
+    #: Value of a lattice node from which the plan finds no way to the target, plays (a cap: keeps the value
+    #: iteration finite where nothing is known).
+    max_value_plays: float = 400.0
+    #: Optimism while training: the extra move, mm, towards the target (along the plan) that a note never played
+    #: near the particle might make; it shrinks as ``prior_plays / (prior_plays + n)`` after n plays nearby.
+    optimism_mm: float = 0.3
+    #: Soft count of plays near a position at which a note's optimism is halved.
+    prior_plays: float = 2.0
+    #: Pessimism of the greedy (evaluated) policy: a note's learnt move counts ``n / (n + greedy_prior_plays)``
+    #: after a soft count of n plays nearby, so the plan keeps to where it has seen the notes work (0 = off).
+    greedy_prior_plays: float = 1.0
+    #: More pessimism of the greedy policy: a note's move counts ``greedy_spread`` times its learnt spread (the
+    #: noise, and the misfit where the field turns within a unit's width) less along the plan's way (0 = off).
+    greedy_spread: float = 0.0
+    #: Probability of a uniformly random note in a training play (optimism does the exploring; 0 = none).
+    epsilon: float = 0.0
+    #: Probability that a training episode first steers back to the nominal start (see ``start_plan``) before it
+    #: plans towards the target: the route from the evaluation start is what gets explored.
+    start_fraction: float = 0.5
+    #: Plays at most of the way back to the nominal start (the episode then plans towards the target).
+    start_plays: int = 40
+    #: Distance to the nominal start at which the way back ends, mm.
+    start_radius_mm: float = 2.0
+    #: The way back to the start is planned as the way to the target is (optimistic value iteration towards the
+    #: start: one more plan per particle); False: myopic, the note of most optimistic progress towards it.
+    start_plan: bool = True
+    #: Re-plan after every one of the first this many episodes ...
+    plan_dense_episodes: int = 20
+    #: ... and later after every this many episodes or ``plan_fraction`` of the episodes so far, whichever is more
+    #: (the learnt statistics themselves update after every episode; the plans cost most of the training time).
+    plan_every: int = 5
+    #: See ``plan_every``: 0.1 re-plans after episodes 1-20, 25, 30, ..., 50, 56, 63, 70, 78, ... (34 plans in 200).
+    plan_fraction: float = 0.1
+    #: Several particles: the plays still to go of the particles are "summed" or their squares ("squared":
+    #: far particles weigh more, an arrived particle is held still).
+    combine: str = "squared"
+    #: The plan's transitions spread each play over the four points mean +- spread (16 lattice nodes, 4 times the
+    #: work) instead of the mean alone (its 4 nodes); the choice of a play always uses the spread.
+    plan_spread: bool = False
+    #: Stop the value iteration when no value changes by more than this, plays.
+    plan_tol: float = 0.01
+    #: Bellman updates per plan at most.
+    plan_max_updates: int = 200
+    #: Policy-evaluation sweeps between Bellman updates (modified policy iteration).
+    plan_sweeps: int = 30
+
+
+class MoveStatistics(RBFNetwork):
+    """The ``nfq`` RBF regression with two more outputs per note, the squared move along x and y (mm^2), and a
+    soft count of the plays of every note near every unit.
+
+    Outputs per note: move x, move y (mm), loss indicator, move x^2, move y^2 (mm^2). The spread of a note's
+    move at ``s`` is ``sqrt(max(E[d^2] - E[d]^2, 0))`` per axis. ``counts[a]`` sums the normalised unit responses
+    of the plays of note a, so ``phi(s) . counts[a] / phi(s) . phi(s)`` is about the number of plays of a within
+    a unit's width of ``s``.
+    """
+
+    n_outputs: ClassVar[int] = 5
+
+    def __init__(self, task: Task, n_notes: int, config: PlanConfig) -> None:
+        super().__init__(task, n_notes, RBFConfig(rbf_spacing_mm=config.rbf_spacing_mm,
+                                                  rbf_width_mm=config.rbf_width_mm,
+                                                  rbf_margin_mm=config.rbf_margin_mm, rbf_ridge=config.rbf_ridge,
+                                                  objective="progress"))
+        self.counts = np.zeros((n_notes, self.n_features))
+
+    def _regressands(self, move_mm: np.ndarray, lost_share: np.ndarray) -> np.ndarray:
+        return np.concatenate([move_mm, lost_share[:, None], move_mm ** 2], axis=1)
+
+    def add(self, xy_mm: np.ndarray, action: np.ndarray, next_xy_mm: np.ndarray,
+            lost: np.ndarray | None = None) -> None:
+        """Add transitions as :meth:`RBFNetwork.add` does, and count them."""
+        super().add(xy_mm, action, next_xy_mm, lost)
+        xy_mm = np.asarray(xy_mm, float)
+        phi = self.features(xy_mm)                                             # (n P, F)
+        note = np.repeat(np.asarray(action, np.int64), xy_mm.shape[1])
+        np.add.at(self.counts, note, phi)
+
+    def statistics(self, xy_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Learnt statistics of every note at positions (..., 2) mm, flattened to m positions.
+
+        Returns
+        -------
+        move : array (m, A, 2)
+            Mean move, mm.
+        spread : array (m, A, 2)
+            Standard deviation of the move per axis, mm.
+        risk : array (m, A)
+            Probability that the play loses the particle, in [0, 1].
+        plays : array (m, A)
+            Soft count of the note's plays near the position.
+        """
+        xy = np.asarray(xy_mm, float).reshape(-1, 2)
+        phi = self.features(xy)                                                # (m, F)
+        out = (phi @ self._flat).reshape(len(xy), self.n_notes, self.n_outputs)
+        move = out[..., :2]
+        spread = np.sqrt(np.maximum(out[..., 3:5] - move ** 2, 0.0))
+        risk = np.clip(out[..., 2], 0.0, 1.0)
+        plays = (phi @ self.counts.T) / (phi * phi).sum(axis=1, keepdims=True)
+        return move, spread, risk, plays
+
+
+class PlanLearner:
+    """The ``plan`` learner: one play of lookahead on value iteration over the learnt statistics.
+
+    Parameters
+    ----------
+    task : Task
+        Targets, tolerance, plate size and nominal start (the RBF centres and the lattice cover the box around
+        start and target).
+    n_notes : int
+        Number of notes A.
+    config : PlanConfig
+    seed : int
+        Seeds every draw of the learner (one numpy Generator: ties, random notes, returns to the start).
+    """
+
+    algo: ClassVar[str] = "plan"
+
+    def __init__(self, task: Task, n_notes: int, config: PlanConfig, seed: int) -> None:
+        if config.combine not in ("summed", "squared"):
+            raise ValueError(f"combine must be 'summed' or 'squared', got {config.combine!r}")
+        self.task, self.n_notes, self.config = task, n_notes, config
+        self.rng = np.random.default_rng(seed)
+        self.stats = MoveStatistics(task, n_notes, config)
+        self.data = Transitions.empty(task.n_particles)
+        self.episode = 0
+        lo, hi = task.box(config.rbf_margin_mm)
+        self.lattice = Lattice(lo.min(axis=0), hi.max(axis=0), config.lattice_mm)
+        self.targets = np.asarray(task.target_mm, float).reshape(-1, 2)
+        self.start = None if task.start_mm is None else np.asarray(task.start_mm, float).reshape(-1, 2)
+        dist = np.linalg.norm(self.lattice.nodes[None] - self.targets[:, None], axis=-1)       # (P, S)
+        self._target_nodes = dist <= task.tolerance_mm
+        # Before any data every note is assumed to make the optimistic move straight to the target.
+        self.values_explore = np.where(self._target_nodes, 0.0,
+                                       np.maximum(dist - task.tolerance_mm, 0.0) / max(config.optimism_mm, 1e-3))
+        self.values_greedy = np.zeros_like(dist)
+        # The optimistic plan of the way back to the nominal start (the target's when there is no start).
+        home = self.targets if self.start is None else self.start
+        dist = np.linalg.norm(self.lattice.nodes[None] - home[:, None], axis=-1)
+        self._start_nodes = dist <= config.start_radius_mm
+        self.values_start = np.where(self._start_nodes, 0.0,
+                                     np.maximum(dist - config.start_radius_mm, 0.0) / max(config.optimism_mm, 1e-3))
+        self._update_gradients()
+        self._returning = False                      # the episode is on its way back to the nominal start
+        self._return_left = 0
+        self._plans = 0
+        self._planned_at = 0                         # the episode after which the plans were last made
+
+    # -- planning
+    def _transitions(self, node_stats: tuple[np.ndarray, ...], grad: np.ndarray | None, target: np.ndarray,
+                     optimism_mm: float, particle: int = 0) -> tuple[sp.csr_matrix, np.ndarray]:
+        """The lattice's transition matrix (A S, S) and costs (A, S) from the learnt statistics at the nodes
+        (``MoveStatistics.statistics``); with optimism, every note's move gains ``optimism_mm * u`` along the
+        plan's descent (``grad``, the gradient (S, 2) of its values, towards the target); without, the moves
+        are those the greedy plan of ``particle`` counts on."""
+        lat, c = self.lattice, self.config
+        move, spread, risk, plays = node_stats                                  # (S, A, 2) ...
+        if optimism_mm > 0:
+            mean = lat.nodes[:, None] + move
+        else:
+            mean = lat.nodes[:, None] + self._trusted(lat.nodes, move, spread, plays, particle)
+        if optimism_mm > 0:
+            mean = mean + self._optimistic_shift(lat.nodes, grad, target, plays, optimism_mm)
+        s, a = mean.shape[:2]
+        mean = mean.transpose(1, 0, 2)                                         # (A, S, 2): rows a S + s
+        if c.plan_spread:
+            points = sigma_points(mean, np.minimum(spread.transpose(1, 0, 2), 4 * lat.h))  # (A, S, 4, 2)
+        else:
+            points = mean[..., None, :]                                         # (A, S, 1, 2)
+        idx, w = lat.weights(points)                                            # (A, S, K, 4)
+        w /= points.shape[-2]
+        k = w.shape[-1] * w.shape[-2]
+        # Duplicate entries (successors clipped onto an edge) add up in products: no need to sum them first.
+        matrix = sp.csr_matrix((w.ravel(), idx.ravel(), np.arange(0, k * a * s + 1, k)), shape=(a * s, s))
+        # A play that ends beyond the box lands on its edge and pays for the distance (the soft wall).
+        beyond = lat.outside_mm(points).mean(-1)                               # (A, S)
+        cost = 1.0 + c.loss_plays * risk.T + c.wall_plays_per_mm * beyond       # (A, S)
+        return matrix, cost
+
+    def _trusted(self, xy_mm: np.ndarray, move: np.ndarray, spread: np.ndarray, plays: np.ndarray,
+                 particle: int) -> np.ndarray:
+        """The moves (m, A, 2) at positions (m, 2) that the greedy plan of ``particle`` counts on: in the box,
+        shrunk where seldom seen and ``greedy_spread`` times the spread shorter along the greedy plan's way."""
+        c = self.config
+        # Beyond the box (pushed out by noise) the moves are trusted as extrapolated: the way back is all that
+        # matters there, and what was seldom seen is all there is.
+        inside = (self.lattice.outside_mm(xy_mm) == 0)[:, None, None]           # (m, 1, 1)
+        trusted = move
+        if c.greedy_prior_plays > 0:
+            trusted = trusted * (plays / (plays + c.greedy_prior_plays))[..., None]
+        if c.greedy_spread > 0:
+            way = self._descent(xy_mm, self._grad_greedy[particle], self.targets[particle])      # (m, 2)
+            trusted = trusted - c.greedy_spread * np.linalg.norm(spread, axis=-1, keepdims=True) * way[:, None, :]
+        return np.where(inside, trusted, move)
+
+    def _descent(self, xy_mm: np.ndarray, grad: np.ndarray | None, target_mm: np.ndarray) -> np.ndarray:
+        """Unit vectors (m, 2) down a plan's gradient ``grad`` (S, 2) at positions (m, 2), straight to the target
+        where the plan is flat (or without a plan)."""
+        direction = np.asarray(target_mm, float).reshape(1, 2) - xy_mm
+        if grad is not None:
+            down = -self._gradient_at(grad, xy_mm)
+            direction = np.where((np.linalg.norm(down, axis=1) > 1e-6)[:, None], down, direction)
+        norm = np.linalg.norm(direction, axis=1, keepdims=True)
+        return np.divide(direction, norm, out=np.zeros_like(direction), where=norm > 0)
+
+    def _optimistic_shift(self, xy_mm: np.ndarray, grad: np.ndarray | None, target_mm: np.ndarray,
+                          plays: np.ndarray, optimism_mm: float) -> np.ndarray:
+        """Optimistic extra move (m, A, 2) at positions (m, 2): ``optimism * u`` down the plan's gradient ``grad``
+        (S, 2) (straight to the target where the plan is flat), ``u = prior / (prior + plays)``."""
+        u = self.config.prior_plays / (self.config.prior_plays + plays)                       # (m, A)
+        return optimism_mm * u[..., None] * self._descent(xy_mm, grad, target_mm)[:, None, :]
+
+    def _gradient_at(self, grad: np.ndarray, xy_mm: np.ndarray) -> np.ndarray:
+        """A lattice gradient (S, 2) interpolated at positions (m, 2): (m, 2) per mm."""
+        idx, w = self.lattice.weights(xy_mm)
+        return (grad[idx] * w[..., None]).sum(-2)
+
+    def plan(self) -> None:
+        """Re-solve both plans: the optimistic one of the training plays (from its last values) and the greedy
+        one on the learnt statistics alone (from its last values)."""
+        c = self.config
+        node_stats = self.stats.statistics(self.lattice.nodes)
+        for p, target in enumerate(self.targets):
+            shared, cost = self._transitions(node_stats, None, target, 0.0, p)
+            self.values_greedy[p], n_g, _ = solve_values(shared, cost, self._target_nodes[p], self.values_greedy[p],
+                                                         c.plan_tol, c.plan_max_updates, c.plan_sweeps,
+                                                         c.max_value_plays)
+            matrix, cost_o = self._transitions(node_stats, self._grad_explore[p], target, c.optimism_mm)
+            self.values_explore[p], n_o, _ = solve_values(matrix, cost_o, self._target_nodes[p],
+                                                          self.values_explore[p], c.plan_tol, c.plan_max_updates,
+                                                          c.plan_sweeps, c.max_value_plays)
+            logger.debug("plan after episode %d, particle %d: %d greedy and %d optimistic updates", self.episode, p,
+                         n_g, n_o)
+            if c.start_plan and self.start is not None and c.start_fraction > 0:
+                matrix, cost_o = self._transitions(node_stats, self._grad_start[p], self.start[p], c.optimism_mm)
+                self.values_start[p], _, _ = solve_values(matrix, cost_o, self._start_nodes[p], self.values_start[p],
+                                                          c.plan_tol, c.plan_max_updates, c.plan_sweeps,
+                                                          c.max_value_plays)
+        self._plans += 1
+        self._planned_at = self.episode
+        self._update_gradients()
+
+    def _update_gradients(self) -> None:
+        """The optimistic plans' gradients (P, S, 2), the direction of the optimism (derived from their values)."""
+        self._grad_explore = np.stack([self.lattice.gradient(v) for v in self.values_explore])
+        self._grad_start = np.stack([self.lattice.gradient(v) for v in self.values_start])
+        self._grad_greedy = np.stack([self.lattice.gradient(v) for v in self.values_greedy])
+
+    # -- acting
+    def _expected_costs(self, xy_mm: np.ndarray, values: np.ndarray, optimism_mm: float,
+                        grads: np.ndarray | None = None, goals: np.ndarray | None = None) -> np.ndarray:
+        """Cost of every note at the states (n, P, 2) mm: the loss risk plus the combined expected plays still to
+        go after the play, (n, A), on the plan ``values`` (P, S); with optimism, along the plan's gradients
+        ``grads`` (default the optimistic plan's, towards the targets) or straight to ``goals`` (P, 2) where it
+        is flat."""
+        grads = self._grad_explore if grads is None else grads
+        goals = self.targets if goals is None else goals
+        c = self.config
+        n, p_count = xy_mm.shape[:2]
+        move, spread, risk, plays = self.stats.statistics(xy_mm)               # (n P, A, 2), ..., (n P, A)
+        shape = (n, p_count, self.n_notes)
+        move, spread = move.reshape(*shape, 2), spread.reshape(*shape, 2)
+        plays = plays.reshape(shape)
+        total = np.zeros((n, self.n_notes))
+        for p in range(p_count):
+            if optimism_mm > 0:
+                mean = xy_mm[:, p, None] + move[:, p]                          # (n, A, 2)
+            else:
+                mean = xy_mm[:, p, None] + self._trusted(xy_mm[:, p], move[:, p], spread[:, p], plays[:, p], p)
+            if optimism_mm > 0:
+                mean = mean + self._optimistic_shift(xy_mm[:, p], grads[p], goals[p], plays[:, p], optimism_mm)
+            points = sigma_points(mean, spread[:, p])                          # (n, A, 4, 2)
+            after = (self.lattice.interpolate(values[p], points)
+                     + c.wall_plays_per_mm * self.lattice.outside_mm(points)).mean(-1)              # (n, A)
+            total += after ** 2 if c.combine == "squared" and p_count > 1 else after
+        return total + c.loss_plays * risk.reshape(shape).sum(1)
+
+    def q_values(self, xy_mm: np.ndarray, goal_mm: np.ndarray | None = None) -> np.ndarray:
+        """Q of every note at positions (n, P, 2) mm: minus the greedy plan's expected plays to go after the play
+        (the loss risk included; for several particles their combination), (n, A). For goals other than the
+        task's targets (the plan is made for those), the learnt moves projected on the unit vectors to the goals."""
+        xy_mm = np.asarray(xy_mm, float)
+        if goal_mm is not None and not np.array_equal(np.asarray(goal_mm, float), task_goals(self.task, xy_mm)):
+            return self.stats.q(xy_mm, np.asarray(goal_mm, float))
+        return -self._expected_costs(xy_mm.reshape(-1, self.task.n_particles, 2), self.values_greedy, 0.0)
+
+    def exploration(self) -> float:
+        """Probability of a random note in the current episode (``epsilon``; optimism explores besides)."""
+        return float(self.config.epsilon)
+
+    def act(self, xy_mm: np.ndarray, explore: bool) -> int:
+        """The note to play at ``xy_mm`` (P, 2) mm: least expected plays on the greedy plan, or while training on
+        the optimistic plan (after a way back to the nominal start, see ``start_fraction``)."""
+        xy_mm = np.asarray(xy_mm, float).reshape(-1, 2)
+        c = self.config
+        if not explore:
+            return int(np.argmin(self._expected_costs(xy_mm[None], self.values_greedy, 0.0)[0]))
+        if c.epsilon > 0 and self.rng.random() < c.epsilon:
+            return int(self.rng.integers(self.n_notes))
+        if self._returning:
+            if self._return_left <= 0 or reached(xy_mm, self.start, c.start_radius_mm):
+                self._returning = False
+            else:
+                self._return_left -= 1
+                if not c.start_plan:
+                    return self._towards_start(xy_mm)
+                cost = self._expected_costs(xy_mm[None], self.values_start, c.optimism_mm, self._grad_start,
+                                            self.start)[0]
+                return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
+        cost = self._expected_costs(xy_mm[None], self.values_explore, c.optimism_mm)[0]
+        # Ties (every note unknown and as promising) are broken at random, not towards the lowest note.
+        return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
+
+    def _towards_start(self, xy_mm: np.ndarray) -> int:
+        """The note of largest optimistic progress towards the nominal start (summed over particles)."""
+        move, _, _, plays = self.stats.statistics(xy_mm)
+        to_start = self.start - xy_mm
+        dist = np.linalg.norm(to_start, axis=1, keepdims=True)
+        unit = np.divide(to_start, dist, out=np.zeros_like(to_start), where=dist > 0)
+        u = self.config.prior_plays / (self.config.prior_plays + plays)
+        progress = np.einsum("pak,pk->pa", move, unit) + self.config.optimism_mm * u
+        return int(np.argmax(progress.sum(0) + 1e-9 * self.rng.random(self.n_notes)))
+
+    # -- learning
+    def add_episode(self, episode: Transitions) -> None:
+        """Add one episode to the statistics, re-plan on schedule, and decide how the next episode begins."""
+        c = self.config
+        self.data = self.data.concat(episode)
+        self.episode += 1
+        lost = episode.terminal & ~reached(episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
+        self.stats.add(episode.state_mm, episode.action, episode.next_state_mm, lost)
+        gap = max(c.plan_every, 1, int(np.ceil(c.plan_fraction * self.episode)))
+        if self.episode <= c.plan_dense_episodes or self.episode - self._planned_at >= gap:
+            self.plan()
+        self._returning = self.start is not None and bool(self.rng.random() < c.start_fraction)
+        self._return_left = c.start_plays
+
+    # -- persistence
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """What the greedy policy needs: the statistics' output weights (A, F, 5), the soft counts (A, F) and the
+        greedy plan (P, S)."""
+        return {"rbf_weights": self.stats.weights.clone(), "counts": to_tensor(self.stats.counts),
+                "values_greedy": to_tensor(self.values_greedy)}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore weights saved by :meth:`state_dict`."""
+        self.stats.set_weights(state["rbf_weights"])
+        self.stats.counts = array_like(state["counts"], self.stats.counts, "counts")
+        self.values_greedy = array_like(state["values_greedy"], self.values_greedy, "values_greedy")
+        self._update_gradients()
+
+    def training_state(self) -> dict[str, Any]:
+        """What training continues from: the normal equations and Woodbury inverses as updated, the counts, both
+        plans (each warm-starts the next), the transitions, the generator and the episode's way back to the
+        start (see :meth:`Learner.training_state`)."""
+        st = self.stats
+        return {"algo": self.algo, "episode": self.episode, "rng": generator_state(self.rng),
+                "data": self.data.to_tensors(), "moment": to_tensor(st.moment), "plays": to_tensor(st.plays),
+                "updates": to_tensor(st._updates), "inverse": to_tensor(st.inverse), "weights": st.weights.clone(),
+                "counts": to_tensor(st.counts), "values_explore": to_tensor(self.values_explore),
+                "values_start": to_tensor(self.values_start),
+                "values_greedy": to_tensor(self.values_greedy), "returning": bool(self._returning),
+                "return_left": int(self._return_left), "plans": int(self._plans),
+                "planned_at": int(self._planned_at)}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`training_state` (see :meth:`Learner.load_training_state`)."""
+        check_training_state(self, state)
+        st = self.stats
+        arrays = {name: array_like(state[name], like, name)
+                  for name, like in (("moment", st.moment), ("plays", st.plays), ("updates", st._updates),
+                                     ("inverse", st.inverse), ("counts", st.counts),
+                                     ("values_explore", self.values_explore), ("values_greedy", self.values_greedy),
+                                     ("values_start", self.values_start))}
+        weights = state["weights"]
+        if tuple(weights.shape) != tuple(st.weights.shape):
+            raise ValueError(f"training state: weights {tuple(weights.shape)}, expected {tuple(st.weights.shape)}")
+        st.moment, st.plays, st._updates, st.inverse = (arrays[k] for k in ("moment", "plays", "updates", "inverse"))
+        st.counts = arrays["counts"]
+        st.set_weights(weights)
+        self.values_explore, self.values_greedy = arrays["values_explore"], arrays["values_greedy"]
+        self.values_start = arrays["values_start"]
+        self.data = Transitions.from_tensors(state["data"])
+        self.episode = int(state["episode"])
+        self._returning, self._return_left = bool(state["returning"]), int(state["return_left"])
+        self._plans, self._planned_at = int(state["plans"]), int(state["planned_at"])
+        self._update_gradients()
+        set_generator_state(self.rng, state["rng"])

@@ -1,0 +1,722 @@
+"""A synthetic camera: what the lab's camera sees of solder balls on the plate, with known truth.
+
+:class:`SyntheticCamera` draws one 8-bit grey frame of balls at given plate positions (mm). It owns the scene
+that does not move: the plate's corners in the frame (a slight perspective tilt), the plate's texture, the
+illumination and, in the realistic look, dust specks. Two looks:
+
+``"clean"``
+    The project's original renderer: anti-aliased, sphere-shaded filled discs on a grey plate.
+``"realistic"``
+    What the lab's camera shows (``docs/recording-format.md`` has the statistics it is calibrated to, measured
+    on ``../shared/real_footage``): balls image as bright rings with a darker centre; the ring's brightness is
+    uneven around it (one-sided) and the uneven side turns as the ball rolls; balls inside clusters are
+    shadowed by their neighbours (dimmer, partial rings); dust specks as bright as a dim ball that never move;
+    a dark plate with texture and an illumination gradient. ``polarity="dark"`` draws dark balls on a bright
+    plate instead.
+
+Both add shot and read noise and motion blur (sub-exposure positions). :func:`cluster_frames` renders the
+dense-cluster case of the tracker's acceptance (50 balls packed in a 6 mm disc).
+
+Why this module is long: it holds both looks (the clean one kept frame for frame as it was), the realistic
+look's static scene, its per-ball looks and rolling state, the neighbours' shadows, and the packing of the
+dense-cluster case; they share the patch and compositing machinery, the seam along which it would split is
+between the camera and :func:`cluster_frames`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from .recording import homography, mm_to_px
+
+__all__ = ["DEFAULT_LOOK", "LOOKS", "POLARITIES", "REALISTIC_NOISE", "SHADOWED_LIGHT", "CameraLook", "SyntheticCamera",
+           "cluster_frames", "separate_balls", "touching_mask"]
+
+logger = logging.getLogger(__name__)
+
+#: The look ``chladni synth-recording`` draws unless told otherwise.
+DEFAULT_LOOK = "clean"
+#: The looks a :class:`SyntheticCamera` can draw.
+LOOKS = ("realistic", "clean")
+#: Balls brighter than the plate (the lab's camera) or darker.
+POLARITIES = ("bright", "dark")
+#: Sensor noise of the realistic look in ``synth_recording``: the real footage's plate varies by about 1 DN.
+REALISTIC_NOISE = {"read_noise_dn": 0.9, "shot_noise_gain": 0.01}
+#: A ball whose ring gets less than this share of the ring light (its neighbours' shadows) counts as shadowed.
+SHADOWED_LIGHT = 0.75
+
+
+@dataclass(frozen=True)
+class CameraLook:
+    """Options of a :class:`SyntheticCamera` (keyword ``look_options``); lengths relative to the ball unless named."""
+
+    plate_fill: float = 0.86
+    """Share of the frame width the plate spans (when the corners are not given)."""
+    tilt: float = 0.015
+    """Size of the perspective distortion of the corners, share of the frame."""
+    exposure: float = 0.5
+    """Exposure time as a share of the frame interval (motion blur from ``previous_xy_mm``)."""
+    exposure_samples: int = 4
+    """Sub-exposures drawn for motion blur."""
+    diameter_spread: float = 0.05
+    """Relative spread of ball diameters the drawing patch must hold (4 spreads)."""
+    read_noise_dn: float = 1.8
+    """Read noise, DN (the realistic look of ``synth_recording`` uses :data:`REALISTIC_NOISE`)."""
+    shot_noise_gain: float = 0.03
+    """Shot-noise variance per grey level, DN."""
+    # The realistic look (ignored by "clean").
+    polarity: str = "bright"
+    """``bright`` balls on a dark plate (the lab's camera) or ``dark`` balls on a bright plate."""
+    plate_level: float = 0.085
+    """Plate brightness at the centre of the frame, share of full scale (0-1)."""
+    ring_level: float = 0.86
+    """Peak brightness of an unshadowed ring of a ball of mean brightness, share of full scale."""
+    centre_level: float = 0.0
+    """Brightness in the middle of a ball relative to its ring's peak (about the plate's: the centre reflects
+    the dark surroundings)."""
+    ring_radius: float = 0.72
+    """Radius of the ring's brightest circle, share of the ball's radius."""
+    ring_width: float = 0.30
+    """Gaussian sigma of the ring's cross-section, share of the ball's radius."""
+    brightness_spread: float = 0.30
+    """Standard deviation of the log of the balls' ring brightness."""
+    uneven_mean: float = 0.20
+    """Mean one-sided variation of the ring's brightness around it (its first harmonic over its mean; Rayleigh
+    distributed over the balls)."""
+    uneven_max: float = 0.6
+    """Largest one-sided variation."""
+    roll_turns: float = 0.3
+    """Turns of the uneven side per circumference rolled."""
+    shadow: float = 0.25
+    """How much a touching neighbour dims the side of the ring facing it (0: no shadows)."""
+    dust: int = 0
+    """Dust specks on the plate (they never move)."""
+    dust_size_mm: tuple[float, float] = (0.12, 0.22)
+    """Range of the specks' diameters, mm (1.2-2.2 px at 10 px/mm)."""
+    dust_level: tuple[float, float] = (0.35, 0.8)
+    """Range of the specks' brightness relative to a ring's peak (a dim ball's)."""
+    gradient: float = 1.25
+    """Change of the plate's brightness across the frame, share of its level at the centre (scattered light
+    from the LED strip on one side; the balls' light does not follow it)."""
+    vignetting: float = 0.15
+    """Fall-off of all light from the centre to the frame's corners."""
+    texture: float = 0.03
+    """Relative standard deviation of the plate's texture."""
+    blur_px: float = 0.0
+    """Gaussian sigma of the optics' blur, pixels (the realistic look's ring already has the measured width)."""
+
+
+def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], sigma: float) -> np.ndarray:
+    import cv2
+
+    noise = rng.standard_normal(shape).astype(np.float32)
+    out = cv2.GaussianBlur(noise, (0, 0), sigma)
+    return out / (out.std() + 1e-12)
+
+
+def _plate_mask(size: int, corners: np.ndarray) -> np.ndarray:
+    import cv2
+
+    mask = np.zeros((size, size), np.uint8)
+    cv2.fillConvexPoly(mask, np.round(corners * 16).astype(np.int32), 255, lineType=cv2.LINE_AA, shift=4)
+    return mask.astype(np.float32) / 255.0
+
+
+def _clean_background(size: int, corners: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Reflectance (0-1) of the scene without balls, and the illumination map, both (size, size) float32."""
+    import cv2
+
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    inside = _plate_mask(size, corners)
+    texture = 0.012 * _smooth_noise(rng, (size, size), 1.2) + 0.010 * _smooth_noise(rng, (size, size), 6.0)
+    # A few faint polishing scratches on the plate.
+    scratches = np.zeros((size, size), np.float32)
+    for _ in range(6):
+        p0 = rng.uniform(0, size, 2)
+        p1 = p0 + rng.normal(0, size / 4, 2)
+        cv2.line(scratches, tuple(int(v) for v in p0), tuple(int(v) for v in p1), 1.0, 1, cv2.LINE_AA)
+    plate = 0.34 + texture + 0.015 * cv2.GaussianBlur(scratches, (0, 0), 0.7)
+    mount = 0.12 + 0.02 * _smooth_noise(rng, (size, size), 3.0)
+    reflectance = inside * plate + (1 - inside) * mount
+    # Ring light: bright rim, falling off towards the corners, with a slight tilt of the light.
+    c = (size - 1) / 2
+    r = np.hypot(xx - c, yy - c) / (size / 2)
+    g = rng.normal(0, 1, 2)
+    illum = (1.0 - 0.22 * r**2 + 0.06 * (g[0] * (xx - c) + g[1] * (yy - c)) / size
+             + 0.05 * np.exp(-((r - 0.75) ** 2) / 0.02))
+    return reflectance.astype(np.float32), illum.astype(np.float32)
+
+
+def _unit_hash(ids: np.ndarray, seed: int, salt: int) -> np.ndarray:
+    """Uniform numbers in [0, 1) that depend only on (id, seed, salt): a ball keeps its looks in every frame."""
+    with np.errstate(over="ignore"):
+        z = (np.asarray(ids, np.int64).astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+             + np.uint64((seed * 1_000_003 + salt * 7919) & 0xFFFFFFFFFFFFFFFF))
+        # splitmix64 finaliser.
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
+def separate_balls(xy: np.ndarray, sep_mm: float, iterations: int = 8, mates: np.ndarray | None = None,
+                   contact_mm: np.ndarray | None = None, slack: float = 1.001) -> np.ndarray:
+    """Push balls closer than ``sep_mm`` apart (each moves half the overlap, to ``slack`` times ``sep_mm``).
+
+    ``mates`` (n,) gives each ball's touching partner (an index, -1 for none): partners are not pushed apart but
+    set to their contact distance ``contact_mm`` (n,) instead (each moves half the difference).
+    """
+    from scipy.spatial import cKDTree
+
+    xy = xy.copy()
+    for _ in range(iterations):
+        if len(xy) < 2:
+            break
+        pairs = cKDTree(xy).query_pairs(sep_mm, output_type="ndarray")
+        if mates is not None and len(pairs):
+            pairs = pairs[mates[pairs[:, 0]] != pairs[:, 1]]
+        if not len(pairs) and mates is None:
+            break
+        moves = np.zeros_like(xy)
+        if len(pairs):
+            i, j = pairs[:, 0], pairs[:, 1]
+            d = xy[j] - xy[i]
+            dist = np.hypot(d[:, 0], d[:, 1])
+            dist = np.where(dist < 1e-9, 1e-9, dist)
+            push = ((sep_mm * slack - dist) / 2 / dist)[:, None] * d
+            np.add.at(moves, i, -push)
+            np.add.at(moves, j, push)
+        if mates is not None:
+            i = np.nonzero(mates > np.arange(len(xy)))[0]
+            j = mates[i]
+            d = xy[j] - xy[i]
+            dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+            pull = ((contact_mm[i] - dist) / 2 / dist)[:, None] * d
+            moves[i] -= pull
+            moves[j] += pull
+            if not len(pairs) and np.all(np.abs(contact_mm[i] - dist) < 1e-6):
+                break
+        xy += moves
+    return xy
+
+
+def touching_mask(xy_mm: np.ndarray, diameter_mm: np.ndarray | float, tolerance_mm: float = 0.03) -> np.ndarray:
+    """Which balls touch another: centres closer than the sum of the radii plus ``tolerance_mm``.
+
+    Parameters
+    ----------
+    xy_mm : ndarray, shape (P, 2)
+        Ball centres, mm.
+    diameter_mm : ndarray, shape (P,), or float
+        Ball diameters, mm.
+    tolerance_mm : float
+        Gap still counted as contact, mm.
+
+    Returns
+    -------
+    ndarray of bool, shape (P,)
+    """
+    from scipy.spatial import cKDTree
+
+    xy = np.asarray(xy_mm, float).reshape(-1, 2)
+    d = np.broadcast_to(np.asarray(diameter_mm, float), (len(xy),))
+    out = np.zeros(len(xy), bool)
+    if len(xy) < 2:
+        return out
+    pairs = cKDTree(xy).query_pairs(float(d.max()) + tolerance_mm, output_type="ndarray")
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        close = np.hypot(*(xy[i] - xy[j]).T) < (d[i] + d[j]) / 2 + tolerance_mm
+        out[i[close]] = True
+        out[j[close]] = True
+    return out
+
+
+class SyntheticCamera:
+    """Draws frames of solder balls on the plate, as the lab's camera would see them.
+
+    Parameters
+    ----------
+    plate_size_mm : (float, float)
+        Plate width and height, mm.
+    frame_px : int
+        Frame width and height, pixels.
+    particle_diameter_mm : float
+        Nominal ball diameter, mm (a ball drawn without its own diameter has this one).
+    look : str
+        ``"realistic"`` or ``"clean"`` (:data:`LOOKS`).
+    corners_px : ndarray, shape (4, 2), optional
+        The plate's corners TL, TR, BR, BL in the frame, pixels; default: the plate centred on ``plate_fill`` of
+        the frame with its corners moved at random by up to ``tilt`` of the frame.
+    seed : int
+        Seed of the static scene (corners, texture, light, dust) and of the balls' looks.
+    rng : numpy.random.Generator, optional
+        Draw the static scene from this generator instead of ``seed`` (``synth_recording`` shares one generator
+        so that a clean recording is the same as before the camera existed).
+    **look_options
+        Fields of :class:`CameraLook` (``dust=20``, ``polarity="dark"``, ...).
+
+    Attributes
+    ----------
+    corners_px : ndarray, shape (4, 2)
+        The plate's corners TL, TR, BR, BL, pixels.
+    px_per_mm : float
+        Mean scale of the plate's edges, pixels per mm.
+    homography_px_to_mm : ndarray, shape (3, 3)
+    dust_xy_mm, dust_xy_px : ndarray, shape (D, 2)
+        Dust specks' centres on the plate (mm) and in the frame (px); empty in the clean look.
+    dust_diameter_px : ndarray, shape (D,)
+    """
+
+    def __init__(self, *, plate_size_mm: tuple[float, float], frame_px: int, particle_diameter_mm: float,
+                 look: str = DEFAULT_LOOK, corners_px: np.ndarray | None = None, seed: int = 0,
+                 rng: np.random.Generator | None = None, **look_options: Any) -> None:
+        if look not in LOOKS:
+            raise ValueError(f"look must be one of {', '.join(LOOKS)}, got {look!r}")
+        names = {f.name for f in fields(CameraLook)}
+        unknown = sorted(set(look_options) - names)
+        if unknown:
+            raise TypeError(f"unknown look options: {', '.join(unknown)}")
+        self.options = replace(CameraLook(), **look_options)
+        if self.options.polarity not in POLARITIES:
+            raise ValueError(f"polarity must be bright or dark, got {self.options.polarity!r}")
+        if not (isinstance(frame_px, (int, np.integer)) and frame_px >= 16):
+            raise ValueError(f"frame_px must be an integer of 16 or more, got {frame_px!r}")
+        if not particle_diameter_mm > 0:
+            raise ValueError(f"particle_diameter_mm must be positive, got {particle_diameter_mm!r}")
+        self.look = look
+        self.seed = int(seed)
+        self.size = int(frame_px)
+        self.plate_size_mm = (float(plate_size_mm[0]), float(plate_size_mm[1]))
+        self.particle_diameter_mm = float(particle_diameter_mm)
+        gen = rng if rng is not None else np.random.default_rng(self.seed)
+        o = self.options
+        size = self.size
+        if corners_px is None:
+            half = o.plate_fill * size / 2
+            c = (size - 1) / 2
+            base = np.array([[c - half, c - half], [c + half, c - half], [c + half, c + half],
+                             [c - half, c + half]])
+            corners = base + gen.uniform(-1, 1, (4, 2)) * o.tilt * size
+        else:
+            corners = np.asarray(corners_px, float).reshape(4, 2)
+        self.corners_px = corners
+        self.homography_px_to_mm = homography(corners, self.plate_size_mm)
+        w_mm, h_mm = self.plate_size_mm
+        self.px_per_mm = float(np.mean([np.linalg.norm(corners[1] - corners[0]) / w_mm,
+                                        np.linalg.norm(corners[3] - corners[0]) / h_mm]))
+        if look == "clean":
+            self._reflectance, illum = _clean_background(size, corners, gen)
+            self._illum = illum * 255.0
+            self.dust_xy_mm = np.empty((0, 2))
+            self.dust_diameter_px = np.empty(0)
+            self.dust_level = np.empty(0)
+        else:
+            # The realistic scene comes from its own generator: its extra draws leave `gen` as a clean one
+            # would have left it.
+            self._build_realistic(corners, np.random.default_rng([self.seed, 0x5EED]))
+        self.dust_xy_px = mm_to_px(self.homography_px_to_mm, self.dust_xy_mm).reshape(-1, 2)
+        self.max_radius_px = (self.particle_diameter_mm * (1 + 4 * o.diameter_spread) / 2 * self.px_per_mm
+                              * 1.1)
+        self._bank = gen.standard_normal((6, size, size)).astype(np.float32)
+        # Rolling state of the realistic look: the angle of each ball's uneven side, by ball id.
+        self._roll_angle: dict[int, float] = {}
+
+    # ------------------------------------------------------------------ the static scene of the realistic look
+    def _build_realistic(self, corners: np.ndarray, gen: np.random.Generator) -> None:
+        o = self.options
+        size = self.size
+        yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+        inside = _plate_mask(size, corners)
+        # Texture on two scales (grain of the polished silicon and slow blotches), relative.
+        texture = 1.0 + o.texture * (0.6 * _smooth_noise(gen, (size, size), 0.8)
+                                     + 0.8 * _smooth_noise(gen, (size, size), 0.05 * size))
+        c = (size - 1) / 2
+        r = np.hypot(xx - c, yy - c) / (size / 2)
+        g = gen.normal(0, 1, 2)
+        g = g / (np.hypot(*g) + 1e-12)
+        illum = 1.0 - o.vignetting * r**2 / 2
+        ramp = np.clip(1.0 + o.gradient * (g[0] * (xx - c) + g[1] * (yy - c)) / size, 0.2, None)
+        if o.polarity == "bright":
+            plate = o.plate_level * texture * ramp
+            mount = 0.5 * o.plate_level * (1 + 0.1 * _smooth_noise(gen, (size, size), 3.0))
+        else:
+            plate = 0.62 * texture * (1 + 0.2 * (ramp - 1))
+            mount = 0.3 * (1 + 0.1 * _smooth_noise(gen, (size, size), 3.0))
+        self._reflectance = (inside * plate + (1 - inside) * mount).astype(np.float32)
+        self._illum = (np.clip(illum, 0.2, None) * 255.0).astype(np.float32)
+        # Dust: specks stuck to the plate, drawn at render time from fixed positions.
+        w_mm, h_mm = self.plate_size_mm
+        margin = 1.0
+        self.dust_xy_mm = np.column_stack([gen.uniform(margin, w_mm - margin, o.dust),
+                                           gen.uniform(margin, h_mm - margin, o.dust)])
+        self.dust_diameter_px = gen.uniform(*o.dust_size_mm, o.dust) * self.px_per_mm
+        self.dust_level = gen.uniform(*o.dust_level, o.dust)
+
+    # ------------------------------------------------------------------ drawing
+    def render(self, xy_mm: np.ndarray, *, rng: np.random.Generator, previous_xy_mm: np.ndarray | None = None,
+               exposure_xy_mm: np.ndarray | None = None, diameter_mm: np.ndarray | None = None,
+               brightness: np.ndarray | None = None, ids: np.ndarray | None = None) -> np.ndarray:
+        """One frame of balls.
+
+        Parameters
+        ----------
+        xy_mm : ndarray, shape (P, 2)
+            Ball centres on the plate at the end of the frame's exposure, mm.
+        rng : numpy.random.Generator
+            Source of the frame's noise.
+        previous_xy_mm : ndarray, shape (P, 2), optional
+            The balls' centres one frame earlier, mm: each ball moves in a straight line from there during the
+            frame interval (motion blur over the last ``exposure`` of it), and its ring's uneven side turns by
+            the distance rolled over the circumference. Without it the balls are still.
+        exposure_xy_mm : ndarray, shape (P, S, 2), optional
+            The balls' centres at ``S`` sub-exposures instead (overrides the straight line; ``xy_mm`` still
+            gives the roll with ``previous_xy_mm``).
+        diameter_mm : ndarray, shape (P,), optional
+            Ball diameters, mm (default: the nominal one).
+        brightness : ndarray, shape (P,), optional
+            Relative ball brightness (default 1).
+        ids : ndarray of int, shape (P,), optional
+            Ball identities: a ball's looks and roll follow its id from frame to frame (default: its row).
+
+        Returns
+        -------
+        ndarray of uint8, shape (frame_px, frame_px)
+        """
+        xy_mm = np.asarray(xy_mm, float).reshape(-1, 2)
+        n = len(xy_mm)
+        if exposure_xy_mm is not None:
+            sub_mm = np.asarray(exposure_xy_mm, float).reshape(n, -1, 2)
+        elif previous_xy_mm is not None:
+            prev = np.asarray(previous_xy_mm, float).reshape(n, 2)
+            s = max(1, int(self.options.exposure_samples))
+            t = 1.0 - self.options.exposure * (1.0 - (np.arange(s) + 0.5) / s)
+            sub_mm = prev[:, None, :] + t[None, :, None] * (xy_mm - prev)[:, None, :]
+        else:
+            sub_mm = xy_mm[:, None, :]
+        diam = (np.full(n, self.particle_diameter_mm) if diameter_mm is None
+                else np.asarray(diameter_mm, float).reshape(n))
+        bright = np.ones(n) if brightness is None else np.asarray(brightness, float).reshape(n)
+        if n:
+            sub_px = mm_to_px(self.homography_px_to_mm, sub_mm.reshape(-1, 2)).reshape(sub_mm.shape)
+        else:
+            sub_px = np.empty((0, 1, 2))
+        radius_px = diam / 2 * self.px_per_mm
+        if self.look == "clean":
+            image = self._draw_clean(sub_px, radius_px, bright)
+        else:
+            ids_arr = np.arange(n) if ids is None else np.asarray(ids, np.int64).reshape(n)
+            angle = self._roll(ids_arr, xy_mm, previous_xy_mm, diam)
+            image = self._draw_realistic(sub_px, radius_px, bright, ids_arr, angle, xy_mm, diam)
+            if self.options.blur_px > 0:
+                import cv2
+
+                image = cv2.GaussianBlur(image, (0, 0), self.options.blur_px)
+        return self._expose(image, rng)
+
+    def _expose(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Light, shot and read noise, quantisation: uint8 (size, size)."""
+        o = self.options
+        signal = image * self._illum
+        sigma = np.sqrt(o.read_noise_dn**2 + o.shot_noise_gain * signal)
+        noise = self._bank[rng.integers(len(self._bank))]
+        if rng.random() < 0.5:
+            noise = noise[::-1]
+        if rng.random() < 0.5:
+            noise = noise[:, ::-1]
+        return np.clip(signal + sigma * noise + 0.5, 0, 255).astype(np.uint8)
+
+    def _patches(self, sub_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """Pixel grids around each ball: (px, py) int (P, k, k) broadcastable, float copies, patch half-size."""
+        centre = sub_px.mean(axis=1)
+        spread = float(np.abs(sub_px - centre[:, None, :]).max()) if sub_px.shape[1] > 1 else 0.0
+        half = math.ceil(self.max_radius_px + spread + 1.5)
+        k = np.arange(-half, half + 1, dtype=np.int32)
+        ic = np.round(centre).astype(np.int32)
+        px = ic[:, 0, None, None] + k[None, None, :]
+        py = ic[:, 1, None, None] + k[None, :, None]
+        return px, py, px.astype(np.float32), py.astype(np.float32), half
+
+    def _composite(self, image: np.ndarray, px: np.ndarray, py: np.ndarray, cover: np.ndarray,
+                   value: np.ndarray) -> None:
+        """Lay balls over the scene in place: ``image = (1 - cover) * image + value`` on each patch."""
+        size = self.size
+        px_b = np.broadcast_to(px, cover.shape)
+        py_b = np.broadcast_to(py, cover.shape)
+        ok = (px_b >= 0) & (px_b < size) & (py_b >= 0) & (py_b < size) & (cover > 0)
+        flat = (py_b * size + px_b)[ok]
+        base = image.ravel()[flat]
+        delta = value[ok] - cover[ok] * base
+        image += np.bincount(flat, weights=delta, minlength=size * size).reshape(size, size).astype(np.float32)
+
+    def _draw_clean(self, xy_px: np.ndarray, radius_px: np.ndarray, bright: np.ndarray) -> np.ndarray:
+        image = self._reflectance.copy()
+        if not len(xy_px):
+            return image
+        px, py, pxf, pyf, _ = self._patches(xy_px)
+        cover = np.zeros((len(xy_px), px.shape[2], px.shape[2]), np.float32)
+        shade = np.zeros_like(cover)
+        r = radius_px[:, None, None].astype(np.float32)
+        inv_r2 = 1.0 / (r * r)
+        for s in range(xy_px.shape[1]):
+            dx = pxf - xy_px[:, s, 0, None, None].astype(np.float32)
+            dy = pyf - xy_px[:, s, 1, None, None].astype(np.float32)
+            d2 = dx * dx + dy * dy
+            c = np.clip(r - np.sqrt(d2) + 0.5, 0.0, 1.0)
+            rho2 = np.minimum(d2 * inv_r2, 1.0)
+            # Sphere shading plus the ring light's highlight at the top of the ball.
+            value = 0.55 + 0.25 * np.sqrt(1.0 - rho2) + 0.35 * np.exp(rho2 * -12.5)
+            cover += c
+            shade += c * value
+        n_sub = xy_px.shape[1]
+        if n_sub > 1:
+            cover /= n_sub
+            shade /= n_sub
+        self._composite(image, px, py, cover, shade * bright[:, None, None].astype(np.float32))
+        return image
+
+    # ------------------------------------------------------------------ realistic look
+    def _roll(self, ids: np.ndarray, xy_mm: np.ndarray, previous_xy_mm: np.ndarray | None,
+              diam: np.ndarray) -> np.ndarray:
+        """Angle of each ball's uneven side, rad: a fixed start per ball, turned by rolled distance / circumference."""
+        start = 2 * np.pi * _unit_hash(ids, self.seed, 1)
+        angle = np.array([self._roll_angle.get(int(i), s) for i, s in zip(ids, start, strict=False)], float)
+        if previous_xy_mm is not None:
+            rolled = np.hypot(*(xy_mm - np.asarray(previous_xy_mm, float).reshape(-1, 2)).T)
+            # Half the balls turn one way: the sense depends on how the uneven patch sits on the sphere.
+            sense = np.where(_unit_hash(ids, self.seed, 2) < 0.5, -1.0, 1.0)
+            angle = np.mod(angle + sense * 2 * np.pi * self.options.roll_turns * rolled / (np.pi * diam),
+                           2 * np.pi)
+        self._roll_angle.update(zip(ids.tolist(), angle.tolist(), strict=False))
+        return angle
+
+    def ball_looks(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        """The fixed looks of balls by id: ``brightness`` (relative ring peak) and ``uneven`` (one-sided variation)."""
+        o = self.options
+        ids = np.asarray(ids, np.int64)
+        u1, u2 = _unit_hash(ids, self.seed, 3), _unit_hash(ids, self.seed, 4)
+        # Log-normal spread of the rings' brightness (Box-Muller from two hashes).
+        z = np.sqrt(-2 * np.log(np.clip(u1, 1e-12, 1))) * np.cos(2 * np.pi * u2)
+        brightness = np.exp(o.brightness_spread * z - o.brightness_spread**2 / 2)
+        # One-sided variation: Rayleigh (a first harmonic with Gaussian components) of mean `uneven_mean`.
+        scale = o.uneven_mean / math.sqrt(math.pi / 2)
+        uneven = np.minimum(scale * np.sqrt(-2 * np.log(np.clip(1 - _unit_hash(ids, self.seed, 5), 1e-12, 1))),
+                            o.uneven_max)
+        return {"brightness": brightness, "uneven": uneven}
+
+    def light(self, xy_mm: np.ndarray, diameter_mm: np.ndarray | float | None = None,
+              n_angles: int = 32) -> np.ndarray:
+        """Share of the ring light that reaches each ball around its ring, after its neighbours' shadows.
+
+        Parameters
+        ----------
+        xy_mm : ndarray, shape (P, 2)
+        diameter_mm : ndarray, shape (P,), or float, optional
+        n_angles : int
+            Angles around the ring at which the light is given.
+
+        Returns
+        -------
+        ndarray, shape (P, n_angles)
+            1: unshadowed; the mean over the angles is how lit the ball is (``shadowed`` in the truth tracks when
+            below 0.75).
+        """
+        xy = np.asarray(xy_mm, float).reshape(-1, 2)
+        d = np.broadcast_to(np.asarray(self.particle_diameter_mm if diameter_mm is None else diameter_mm, float),
+                            (len(xy),))
+        theta = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
+        ang, weight = self._neighbours(xy, d)
+        return self._light_at(theta[None, :], ang, weight)
+
+    def _neighbours(self, xy: np.ndarray, d: np.ndarray, k: int = 6) -> tuple[np.ndarray, np.ndarray]:
+        """Directions (P, k) rad, and shadow weights (P, k) of each ball's nearest neighbours."""
+        from scipy.spatial import cKDTree
+
+        n = len(xy)
+        if n < 2 or self.options.shadow <= 0:
+            return np.zeros((n, 1)), np.zeros((n, 1))
+        kk = min(k + 1, n)
+        dist, idx = cKDTree(xy).query(xy, kk)
+        dist, idx = dist[:, 1:], idx[:, 1:]
+        vec = xy[idx] - xy[:, None, :]
+        ang = np.arctan2(vec[..., 1], vec[..., 0])
+        # A neighbour at contact casts the full shadow; it fades out by 2 diameters.
+        dd = d[:, None]
+        weight = self.options.shadow * np.clip((2.0 * dd - dist) / dd, 0.0, 1.0)
+        return ang, weight
+
+    @staticmethod
+    def _light_at(theta: np.ndarray, ang: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """Light at angles ``theta`` (broadcast against (P, ...)) given neighbours (P, k)."""
+        out = np.ones(np.broadcast_shapes(theta.shape, ang.shape[:1] + (1,) * (theta.ndim - 1)), np.float32)
+        extra = (1,) * (theta.ndim - 1)
+        for j in range(ang.shape[1]):
+            a = ang[:, j].reshape((-1, *extra))
+            w = weight[:, j].reshape((-1, *extra))
+            facing = np.maximum(np.cos(theta - a), 0.0)
+            out = out * (1.0 - w * facing**2)
+        return out
+
+    def _draw_realistic(self, xy_px: np.ndarray, radius_px: np.ndarray, bright: np.ndarray, ids: np.ndarray,
+                        angle: np.ndarray, xy_mm: np.ndarray, diam: np.ndarray) -> np.ndarray:
+        o = self.options
+        image = self._reflectance.copy()
+        self._draw_dust(image)
+        if not len(xy_px):
+            return image
+        looks = self.ball_looks(ids)
+        peak = (o.ring_level * looks["brightness"] * bright).astype(np.float32)[:, None, None]
+        uneven = looks["uneven"].astype(np.float32)[:, None, None]
+        phase = angle.astype(np.float32)[:, None, None]
+        n_ang, weight = self._neighbours(xy_mm, diam)
+        px, py, pxf, pyf, _ = self._patches(xy_px)
+        shape = (len(xy_px), px.shape[2], px.shape[2])
+        # What depends on the angle about the ball (its uneven side, its neighbours' shadows) is computed once
+        # about the exposure's mean centre; the sub-exposures move only the radial profile (motion blur).
+        centre = xy_px.mean(axis=1).astype(np.float32)
+        dxc = pxf - centre[:, 0, None, None]
+        dyc = pyf - centre[:, 1, None, None]
+        dc = np.maximum(np.sqrt(dxc * dxc + dyc * dyc), np.float32(1e-6))
+        n_bins = 64
+        bins = np.linspace(-np.pi, np.pi, n_bins, endpoint=False) + np.pi / n_bins
+        light = self._light_at(bins[None, :], n_ang, weight).astype(np.float32)  # (P, n_bins)
+        index = ((np.arctan2(dyc, dxc) + np.pi) * (n_bins / (2 * np.pi))).astype(np.int64) % n_bins
+        lit = np.take_along_axis(light, index.reshape(len(xy_px), -1), axis=1).reshape(shape)
+        cos_p, sin_p = np.cos(phase), np.sin(phase)
+        around = (1.0 + uneven * (dxc * cos_p + dyc * sin_p) / dc) * lit
+        dim_centre = np.float32(o.centre_level) * light.mean(axis=1)[:, None, None]
+        cover = np.zeros(shape, np.float32)
+        shade = np.zeros(shape, np.float32)
+        r = radius_px[:, None, None].astype(np.float32)
+        ring_r = np.float32(o.ring_radius) * r
+        inv_w2 = 1.0 / (2 * (np.float32(o.ring_width) * r) ** 2)
+        for s in range(xy_px.shape[1]):
+            dx = pxf - xy_px[:, s, 0, None, None].astype(np.float32)
+            dy = pyf - xy_px[:, s, 1, None, None].astype(np.float32)
+            d = np.sqrt(dx * dx + dy * dy)
+            c = np.clip(r - d + 0.5, 0.0, 1.0)
+            ring = np.exp(-((d - ring_r) ** 2) * inv_w2)
+            # The centre reflects the dark surroundings above the plate; it dims with the ball's light too.
+            value = peak * (dim_centre * (1 - ring) + ring * around)
+            cover += c
+            shade += c * value
+        n_sub = xy_px.shape[1]
+        if n_sub > 1:
+            cover /= n_sub
+            shade /= n_sub
+        if o.polarity == "dark":
+            # Dark balls: a dark disc whose ring highlight is faint against the bright plate.
+            shade = cover * 0.06 + 0.15 * shade
+        self._composite(image, px, py, cover, shade)
+        return image
+
+    def _draw_dust(self, image: np.ndarray) -> None:
+        o = self.options
+        if not len(self.dust_xy_px):
+            return
+        px, py, pxf, pyf, _ = self._patches(self.dust_xy_px[:, None, :])
+        dx = pxf - self.dust_xy_px[:, 0, None, None].astype(np.float32)
+        dy = pyf - self.dust_xy_px[:, 1, None, None].astype(np.float32)
+        rad = (self.dust_diameter_px / 2)[:, None, None].astype(np.float32)
+        cover = np.clip(rad - np.sqrt(dx * dx + dy * dy) + 0.5, 0.0, 1.0)
+        level = o.ring_level * self.dust_level if o.polarity == "bright" else 0.1 + 0 * self.dust_level
+        self._composite(image, px, py, cover, cover * level[:, None, None].astype(np.float32))
+
+
+def _pack_disc(rng: np.random.Generator, n: int, disc_mm: float, diameter_mm: float,
+               iterations: int = 300) -> np.ndarray:
+    """``n`` non-overlapping ball centres (n, 2) mm packed in a disc of diameter ``disc_mm`` about (0, 0).
+
+    Random start, then rounds of a gentle pull towards the centre, pushing overlapping balls apart to contact
+    and holding them inside the disc: a disordered cluster in which most balls touch a neighbour, as where
+    nodal lines cross.
+    """
+
+    room = disc_mm / 2 - diameter_mm / 2
+    r = room * np.sqrt(rng.uniform(0, 1, n))
+    a = rng.uniform(0, 2 * np.pi, n)
+    xy = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    for it in range(iterations):
+        if it < iterations - 50:
+            # A gentle pull (at most 2 um a round) brings neighbours into contact without crystallising.
+            rr = np.maximum(np.hypot(xy[:, 0], xy[:, 1]), 1e-9)
+            xy -= (np.minimum(rr, 0.002) / rr)[:, None] * xy
+        xy = separate_balls(xy, diameter_mm, iterations=4, slack=1.0005)
+        rr = np.hypot(xy[:, 0], xy[:, 1])
+        out = rr > room
+        xy[out] *= (room / rr[out])[:, None]
+    return xy
+
+
+def cluster_frames(px_per_mm: tuple[float, ...] = (10.0, 16.0), *, n_balls: int = 50, disc_mm: float = 6.0,
+                   n_frames: int = 5, particle_diameter_mm: float = 0.6, jitter_mm: float = 0.01, seed: int = 0,
+                   look: str = "realistic", **look_options: Any) -> dict[float, dict[str, Any]]:
+    """The dense-cluster case: ``n_balls`` balls packed in a ``disc_mm`` disc, shadowed, at each camera scale.
+
+    The balls are packed touching (:func:`_pack_disc`) in the middle of a 14 mm square view; between frames each
+    ball moves by a Gaussian ``jitter_mm`` (then pushed apart to contact again), so the frames are independent
+    looks at one cluster and the uneven sides of the rings turn as the balls roll.
+
+    Parameters
+    ----------
+    px_per_mm : tuple of float
+        Camera scales, pixels per mm (the view is square and untilted: exactly this scale).
+    n_balls, disc_mm, particle_diameter_mm : int, float, float
+        The cluster: balls, the disc's diameter (mm), the balls' diameter (mm).
+    n_frames : int
+        Frames per scale.
+    jitter_mm : float
+        RMS of each ball's move between frames, mm.
+    seed : int
+        Same seed, same frames and positions.
+    look : str
+        :data:`LOOKS`; ``**look_options`` as for :class:`SyntheticCamera`.
+
+    Returns
+    -------
+    dict
+        For each scale: ``frames`` uint8 (n_frames, H, W); ``xy_px`` and ``xy_mm`` (n_frames, n_balls, 2) true
+        centres (mm in the view, whose origin is its top-left corner); ``shadowed`` and ``touching`` bool
+        (n_frames, n_balls); ``light`` (n_frames, n_balls) mean share of the ring light reaching each ball;
+        ``diameter_px``; ``px_per_mm``; ``corners_px`` (4, 2).
+    """
+
+    view_mm = 14.0
+    rng = np.random.default_rng(seed)
+    xy0 = _pack_disc(rng, n_balls, disc_mm, particle_diameter_mm)
+    tracks = [xy0]
+    for _ in range(n_frames - 1):
+        xy = tracks[-1] + rng.normal(0, jitter_mm, xy0.shape)
+        tracks.append(separate_balls(xy, particle_diameter_mm, iterations=20, slack=1.0005))
+    xy_mm = np.array(tracks) + view_mm / 2
+    out: dict[float, dict[str, Any]] = {}
+    for scale in px_per_mm:
+        # The view fills the frame but for a 1 mm border, untilted: its scale is exactly `scale`.
+        frame_px = math.ceil((view_mm + 2) * scale)
+        lo = (frame_px - 1) / 2 - view_mm * scale / 2
+        hi = lo + view_mm * scale
+        corners = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]])
+        camera = SyntheticCamera(plate_size_mm=(view_mm, view_mm), frame_px=frame_px,
+                                 particle_diameter_mm=particle_diameter_mm, look=look, corners_px=corners,
+                                 seed=seed, **look_options)
+        frame_rng = np.random.default_rng([seed, round(scale * 1000)])
+        frames, light = [], []
+        prev = None
+        for xy in xy_mm:
+            frames.append(camera.render(xy, rng=frame_rng, previous_xy_mm=prev))
+            light.append(camera.light(xy).mean(axis=1))
+            prev = xy
+        light_a = np.array(light)
+        out[float(scale)] = {
+            "frames": np.array(frames), "xy_mm": xy_mm.copy(),
+            "xy_px": mm_to_px(camera.homography_px_to_mm, xy_mm), "light": light_a,
+            "shadowed": light_a < SHADOWED_LIGHT,
+            "touching": np.array([touching_mask(xy, particle_diameter_mm) for xy in xy_mm]),
+            "diameter_px": particle_diameter_mm * camera.px_per_mm, "px_per_mm": camera.px_per_mm,
+            "corners_px": corners}
+    return out

@@ -1,0 +1,139 @@
+"""Assemble many particles into a shape on a simulated plate, and write the run with its report page.
+
+Starts --particles particles uniformly over the inner 80 % of the plate (or at the points of --start CSV),
+places --shape (a built-in shape, a PNG mask or a CSV of x_mm,y_mm points; --size-mm its larger side) wherever
+and at whatever rotation fits them best, and lets --controller choose each of --plays plays on the simulated
+plate (mean displacement plus noise per play): acoshape is the published method (Kopitca, Latifi and Zhou 2021),
+planner the project's lookahead planner (docs/assembly.md). Writes into the folder --out (built aside, swapped in
+complete; an existing one only with --force): trajectories.parquet, cost.csv, summary.json, configurations.png,
+cost.png, animation.gif and index.html. Prints the final RMS distance to the aligned targets, the plays until it
+first fell to 1 mm and the path of the page. The same --seed gives the same run, and both controllers the same
+start and plate noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+
+from ._common import check_minimums, positive_float
+
+logger = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from chladni_models.assembly import ASSEMBLY_CONTROLLERS, BUILTIN_SHAPES, DEFAULT_SIZE_MM
+    from chladni_models.assembly.report import ANIMATION_FRAMES
+
+    parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
+    parser.add_argument("--shape", required=True, metavar="SHAPE",
+                        help=f"a built-in shape ({', '.join(BUILTIN_SHAPES)}), a PNG mask (nonzero inside) or a "
+                             "CSV of x_mm,y_mm points")
+    parser.add_argument("--particles", type=int, metavar="N",
+                        help="number of particles (default: the rows of --start; needed without it)")
+    parser.add_argument("--start", metavar="START.csv",
+                        help="start positions, a CSV with columns x_mm,y_mm (default: uniform over the inner 80 %% "
+                             "of the plate, drawn from --seed)")
+    parser.add_argument("--plays", type=int, default=1500, metavar="MAX", help="plays of the run (default: 1500)")
+    parser.add_argument("--controller", choices=ASSEMBLY_CONTROLLERS, default="planner",
+                        help="acoshape: the published method; planner: the project's planner (default: planner)")
+    parser.add_argument("--size-mm", type=positive_float, default=DEFAULT_SIZE_MM,
+                        help=f"larger side of the shape on the plate, mm (default: {DEFAULT_SIZE_MM:g})")
+    parser.add_argument("--noise", choices=("gaussian", "none"), default="gaussian",
+                        help="simulated noise (default: gaussian, the model's per-axis std)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--frames", type=int, default=ANIMATION_FRAMES,
+                        help=f"frames of the animation at most (default: {ANIMATION_FRAMES})")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out folder (once the new one is complete)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--out", required=True, metavar="RUN", help="output folder")
+
+
+def _shape(text: str):
+    """The --shape value as target_points takes it; a one-line error for a name that is neither."""
+    from pathlib import Path
+
+    from chladni_models.assembly import BUILTIN_SHAPES
+    from chladni_models.errors import InputError
+
+    if text in BUILTIN_SHAPES:
+        return text
+    path = Path(text)
+    if path.suffix.lower() not in (".png", ".csv", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
+        raise InputError(None, f"--shape {text!r}: not a built-in shape ({', '.join(BUILTIN_SHAPES)}) nor a PNG "
+                               "or CSV file")
+    if path.is_dir():
+        raise InputError(path, "is a folder, expected a PNG mask or a CSV of points")
+    if not path.is_file():
+        raise InputError(path, "no such shape file")
+    return path
+
+
+def _command(args: argparse.Namespace) -> str:
+    words = ["chladni", "assemble", "--model", args.model, "--shape", args.shape]
+    for option in ("particles", "start", "plays", "controller", "size_mm", "noise", "seed", "frames"):
+        value = getattr(args, option)
+        if value is not None:
+            words += [f"--{option.replace('_', '-')}", str(value)]
+    return shlex.join([*words, "--out", args.out])
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from chladni_models.assembly import assembly_summary, read_points_csv, run_assembly, target_points
+    from chladni_models.assembly.report import write_assembly_outputs
+    from chladni_models.errors import InputError
+    from chladni_models.fileio import atomic_folder, check_output_folder
+    from chladni_models.plate_model import PlateModel
+
+    from ._common import print_json
+
+    check_minimums(("--plays", args.plays, 1), ("--particles", args.particles, 2), ("--frames", args.frames, 2))
+    out = check_output_folder(args.out, force=args.force)
+    shape = _shape(args.shape)
+    start = None
+    if args.start is not None:
+        start = read_points_csv(args.start)
+        if args.particles is not None and args.particles != start.shape[0]:
+            raise InputError(args.start, f"holds {start.shape[0]} start positions but --particles is {args.particles}")
+        if start.shape[0] < 2:
+            raise InputError(args.start, "holds one start position; an assembly needs at least 2 particles")
+    elif args.particles is None:
+        raise InputError(None, "give --particles N (or --start CSV with the start positions)")
+    n = int(args.particles if args.particles is not None else start.shape[0])
+    try:
+        target_points(shape, n, args.size_mm, 0)  # a shape that cannot take n points fails here, in a second
+    except ValueError as exc:
+        raise InputError(shape if not isinstance(shape, str) else None, f"--shape {args.shape}: {exc}") from None
+    plate = PlateModel.read(args.model)
+    if start is not None:
+        w, h = plate.plate_size_mm
+        outside = ~((start >= 0) & (start <= [w, h])).all(1)
+        if outside.any():
+            i = int(np.flatnonzero(outside)[0])
+            raise InputError(args.start, f"start position {i} ({start[i, 0]:g}, {start[i, 1]:g}) mm is off the "
+                                         f"{w:g} x {h:g} mm plate")
+
+    from tqdm import tqdm
+
+    with tqdm(total=args.plays, desc=f"assemble ({args.controller})", unit="play", disable=None, leave=False) as bar:
+        result = run_assembly(plate, shape, n, controller=args.controller, max_plays=args.plays, seed=args.seed,
+                              size_mm=args.size_mm, start_xy=start, noise=args.noise, progress=bar.update,
+                              shape_name=args.shape)
+    with atomic_folder(out, force=args.force) as tmp:
+        summary = write_assembly_outputs(result, plate, tmp, model_path=str(args.model), command=_command(args),
+                                         frames=args.frames, status=logger.info)
+    summary = summary or assembly_summary(result)
+    if args.json:
+        print_json({**result.parameters, **summary, "report": str(out / "index.html")})
+        return 0
+    reached = "never" if summary["plays_to_1mm"] is None else f"after {summary['plays_to_1mm']} plays"
+    print(f"{args.controller}: {n} particles into {args.shape} in {summary['plays']} plays: final RMS "
+          f"{summary['final_rms_mm']:.2f} mm (start {summary['start_rms_mm']:.2f} mm), "
+          f"{summary['within_1mm_fraction']:.0%} within 1 mm, RMS <= 1 mm {reached}, {summary['dropped']} dropped "
+          f"({summary['lost']} off the plate), planning {summary['plan_ms_median']:.1f} ms per play (median)")
+    print(out / "index.html")
+    return 0

@@ -1,0 +1,203 @@
+"""Closed-loop control on a rig: a trained policy or a reference controller plays notes until the particles arrive.
+
+`chladni control --rig RIG.json --policy RUN_DIR --target X,Y` (or `--controller greedy|dp --model PLATE`) runs
+--episodes closed-loop episodes on the rig of rig.json (docs/rig.md): each episode brings the particles to --start
+(a virtual rig places them; a real rig homes them with greedy on --model, or asks the operator), then plays the
+note the policy or controller chooses from the tracked positions until every particle is within --tolerance-mm of
+its target, a particle is lost, or --max-plays. A live progress line shows the episode, the play and the
+distance to the target; the summary gives the success rate, the plays to the target, and the loop's latency from
+the frame grabbed to the note chosen. The session is recorded into --session (a recording folder that
+`chladni fit-video` refits the plate model from).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from ._common import check_minimums, positions, positive_float
+
+logger = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from chladni_models.controllers import DPController
+    from chladni_models.task import TOLERANCE_MM
+
+    from ._common import default_of
+
+    parser.add_argument("--rig", required=True, metavar="RIG.json", help="the rig's configuration (docs/rig.md)")
+    chooser = parser.add_mutually_exclusive_group(required=True)
+    chooser.add_argument("--policy", metavar="RUN_DIR", help="a trained policy (the run folder of chladni train)")
+    chooser.add_argument("--controller", choices=("greedy", "dp"), help="a reference controller on --model")
+    parser.add_argument("--model", metavar="PLATE.parquet",
+                        help="the plate model the controller plans on (required with --controller); a real rig also "
+                             "homes its particles with greedy on it")
+    parser.add_argument("--target", type=positions, required=True, metavar="X,Y[;X,Y...]",
+                        help="target of each particle, mm")
+    parser.add_argument("--start", type=positions, default=None, metavar="X,Y[;X,Y...]",
+                        help="start of each particle, mm (default: the policy's start; required with --controller)")
+    parser.add_argument("--tolerance-mm", type=positive_float, default=None,
+                        help=f"arrival radius, mm (default: the policy's, else {TOLERANCE_MM:g})")
+    parser.add_argument("--episodes", type=int, default=1, help="closed-loop episodes (default: 1)")
+    parser.add_argument("--max-plays", type=int, default=None,
+                        help="plays per episode at most (default and upper bound: the rig's "
+                             "safety.max_plays_per_episode)")
+    dp_grid = default_of(DPController, "grid")
+    parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
+    parser.add_argument("--session", default=None, metavar="SESSION_DIR",
+                        help="record the session into this new folder (default: rig-sessions/control-<UTC time>)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes (default: 0)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _chooser(args: argparse.Namespace, n_notes: int):
+    """The note chooser ``xy (P, 2) -> note``, the plate model it plans on (or None), and its task's defaults."""
+    import numpy as np
+
+    from chladni_models.errors import InputError
+    from chladni_models.plate_model import PlateModel
+
+    model = PlateModel.read(args.model) if args.model else None
+    if model is not None and model.n_notes != n_notes:
+        raise InputError(args.model, f"has {model.n_notes} notes but the rig plays {n_notes}")
+    if args.policy:
+        import torch
+
+        from chladni_models.policy import load_policy
+
+        torch.set_num_threads(1)
+        learner, doc = load_policy(args.policy)
+        if learner.n_notes != n_notes:
+            raise InputError(args.policy, f"the policy plays {learner.n_notes} notes but the rig has {n_notes}")
+        env = doc["env"]
+        target = np.asarray(args.target, float)
+        if target.shape != np.asarray(env["target"], float).shape or not np.allclose(target, env["target"]):
+            raise InputError(None, f"--target: the policy in {args.policy} was trained for target "
+                                   f"{np.asarray(env['target']).tolist()} mm, not {target.tolist()}")
+
+        def choose(xy):
+            return learner.act(xy, explore=False)
+
+        return choose, model, env.get("start"), float(env["tolerance_mm"])
+    from chladni_models.controllers import make_controller
+
+    if model is None:
+        raise InputError(None, f"--controller {args.controller} needs --model PLATE.parquet (the model it plans on)")
+    if args.start is None:
+        raise InputError(None, f"--controller {args.controller} needs --start X,Y[;X,Y...]")
+    if args.controller == "dp" and len(args.target) != 1:
+        raise InputError(None, "the dp controller moves one particle: give one --start and one --target")
+    from chladni_models.task import TOLERANCE_MM
+
+    tolerance = args.tolerance_mm or TOLERANCE_MM
+    options = {"grid": args.dp_grid, "progress": True} if args.controller == "dp" else {}
+    controller = make_controller(args.controller, model, np.asarray(args.target, float), tolerance_mm=tolerance,
+                                 **options)
+    rng = np.random.default_rng(args.seed)
+
+    def choose(xy):
+        return int(controller.act(np.asarray(xy, float)[None], rng)[0])
+
+    return choose, model, None, tolerance
+
+
+def run(args: argparse.Namespace) -> int:
+    import datetime
+    import time
+
+    import cv2
+    import numpy as np
+    from tqdm import tqdm
+
+    from chladni_models.envs import PlateEnv
+    from chladni_models.errors import InputError
+    from chladni_models.fileio import check_output_folder
+    from chladni_models.rig import open_rig, read_rig_config
+    from chladni_models.task import RETURN_PLAYS, Task, distance_to_target, summarise
+
+    from ._common import print_json
+
+    check_minimums(("--episodes", args.episodes, 1), ("--max-plays", args.max_plays, 1))
+    if args.dp_grid < 3:
+        raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
+    session = Path(args.session or f"rig-sessions/control-{stamp}")
+    if session.is_dir():
+        # A session is written play by play (a crash keeps every play), so it is never built aside and swapped in:
+        # an existing one would be overwritten in place, hence refused outright.
+        raise InputError(session, "exists; a session is recorded into a new folder (give another --session)")
+    session = check_output_folder(session)
+    config = read_rig_config(args.rig)
+    limit = config.safety.max_plays_per_episode
+    if args.max_plays is not None and args.max_plays > limit:
+        raise InputError(None, f"--max-plays {args.max_plays} is above the rig's safety.max_plays_per_episode {limit}")
+    max_plays = args.max_plays or limit
+    choose, model, policy_start, tolerance = _chooser(args, len(config.notes))
+    if args.tolerance_mm is not None:
+        tolerance = args.tolerance_mm
+    start = args.start if args.start is not None else policy_start
+    if start is None:
+        raise InputError(None, "--start is needed: the policy records no start")
+    target = np.asarray(args.target, float)
+    start = np.asarray(start, float)
+    try:
+        Task(target, tolerance, config.plate_size_mm, start).check()
+    except ValueError as exc:
+        raise InputError(None, f"--start/--target: {exc}") from None
+    cv2.setNumThreads(1)  # the loop's latency on one core
+    success, lost, plays, returns = [], [], [], []
+    t0 = time.perf_counter()
+    with open_rig(config, session=session, home_model=model) as rig:
+        env = PlateEnv(rig=rig, start=start.tolist(), target=target.tolist(), tolerance_mm=tolerance,
+                       start_mode="fixed")
+        bar = tqdm(total=args.episodes, desc="control", unit="episode", leave=False, disable=None)
+        for episode in range(args.episodes):
+            _, info = env.reset(seed=args.seed + episode)
+            xy = info["positions_mm"]
+            rewards: list[float] = []
+            arrived = gone = False
+            for t in range(max_plays):
+                _, reward, terminated, _, info = env.step(int(choose(xy)))
+                xy = info["positions_mm"]
+                rewards.append(float(reward))
+                bar.set_postfix_str(f"episode {episode + 1}/{args.episodes}, play {t + 1}, distance "
+                                    f"{float(distance_to_target(xy, target).max()):.2f} mm", refresh=True)
+                if terminated:
+                    arrived, gone = bool(info["success"]), bool(info["failure"])
+                    break
+            success.append(arrived)
+            lost.append(gone)
+            plays.append(len(rewards))
+            returns.append(sum(rewards[:RETURN_PLAYS]))
+            bar.update(1)
+            logger.info("episode %d: %s after %d plays", episode, "arrived" if arrived else
+                        "lost a particle" if gone else "play limit", len(rewards))
+        bar.close()
+        latencies = np.asarray(rig.latencies_ms)
+    recorded = rig.session.plays if rig.session is not None else 0  # after close: the last play is written then
+    elapsed = time.perf_counter() - t0
+    summary = summarise(success, lost, plays, returns, max_plays).as_dict()
+    summary.update({"rig": str(args.rig), "chooser": f"policy {args.policy}" if args.policy else
+                    f"{args.controller} on {args.model}", "start_mm": start.tolist(), "target_mm": target.tolist(),
+                    "tolerance_mm": tolerance, "plays_per_episode": plays, "success_per_episode": success,
+                    "latency_ms_median": float(np.median(latencies)) if latencies.size else None,
+                    "latency_ms_p99": float(np.percentile(latencies, 99)) if latencies.size else None,
+                    "latency_ms_max": float(latencies.max()) if latencies.size else None,
+                    "session": str(session), "session_plays": recorded, "elapsed_s": round(elapsed, 2)})
+    if args.json:
+        print_json(summary)
+        return 0
+
+    def fmt(v: float) -> str:
+        return "-" if v is None or not np.isfinite(v) else f"{v:g}"
+
+    print(f"{summary['chooser']} on {args.rig}: {args.episodes} episode(s), success {summary['success_rate']:.0%}, "
+          f"lost {summary['lost_rate']:.0%}, play limit {summary['timeout_rate']:.0%}")
+    print(f"plays to target: median {fmt(summary['median_plays'])} (quartiles {fmt(summary['plays_q25'])}-"
+          f"{fmt(summary['plays_q75'])}); loop latency (frame to note) median {summary['latency_ms_median'] or 0:.2f} "
+          f"ms, p99 {summary['latency_ms_p99'] or 0:.2f} ms")
+    print(f"session recorded in {session} ({recorded} plays; chladni fit-video {session} refits the plate from it); "
+          f"{elapsed:.1f} s")
+    return 0

@@ -1,0 +1,227 @@
+"""The planning learner (``--algo plan``): value iteration on the learnt statistics, optimism instead of a fixed
+epsilon, the box it plans in, several particles, checkpoints and resume, the registry and the CLI."""
+
+from __future__ import annotations
+
+import io
+
+import gymnasium
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from chladni_models import learning
+from chladni_models.learning import Lattice, PlanConfig, PlanLearner, Transitions, solve_values
+from chladni_models.task import Task
+
+torch.set_num_threads(1)
+
+FAST = {"lattice_mm": 1.0, "plan_max_updates": 50}
+TASK = Task(np.array([[30.0, 25.0]]), 1.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
+#: Notes 0-3 of the toy plate move 0.5 mm right, left, down, up (+- 0.05 mm); notes 4-7 do not move.
+MOVES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [0, 0], [0, 0], [0, 0], [0, 0]], float) * 0.5
+
+
+class DriftPlate(gymnasium.Env):
+    """A plate-free toy environment of P particles with the moves of :data:`MOVES` (rewards and ends as in
+    chladni/PlateManipulation-v0: progress reward, success when every particle arrived, loss off the plate)."""
+
+    def __init__(self, start, target, tolerance_mm=1.5, max_plays=80, box=True):
+        self.start, self.target = np.asarray(start, float), np.asarray(target, float)
+        self.tolerance_mm, self.max_plays, self.box = tolerance_mm, max_plays, box
+        p = len(self.start)
+        self.observation_space = gymnasium.spaces.Box(0.0, 50.0, shape=(p, 2), dtype=np.float32)
+        self.action_space = gymnasium.spaces.Discrete(len(MOVES))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        lo, hi = np.minimum(self.start, self.target), np.maximum(self.start, self.target)
+        self.xy = self.np_random.uniform(lo, hi) if self.box else self.start.copy()
+        self.t = 0
+        return self.xy.astype(np.float32), {}
+
+    def step(self, action):
+        new = self.xy + MOVES[int(action)] + 0.05 * self.np_random.standard_normal(self.xy.shape)
+        to = self.target - self.xy
+        reward = float((((new - self.xy) * to).sum(1) / np.maximum(np.linalg.norm(to, axis=1), 1e-12)).sum())
+        self.xy, self.t = new, self.t + 1
+        off = bool(np.any((new < 0) | (new > 50)))
+        success = bool(np.all(np.linalg.norm(new - self.target, axis=1) <= self.tolerance_mm)) and not off
+        terminated = success or off
+        return (np.clip(new, 0, 50).astype(np.float32), reward, terminated,
+                not terminated and self.t >= self.max_plays, {})
+
+
+def _uniform_plays(task, n=3000, seed=0):
+    """Transitions of random notes at random positions of the box of ``task`` on the toy plate."""
+    rng = np.random.default_rng(seed)
+    lo, hi = task.box(6.0)
+    xy = rng.uniform(lo.min(0), hi.max(0), (n, 1, 2))
+    a = rng.integers(0, len(MOVES), n)
+    nxt = xy + MOVES[a][:, None] + 0.05 * rng.standard_normal((n, 1, 2))
+    goal = np.broadcast_to(task.target_mm, (n, 1, 2)).copy()
+    return Transitions(xy, a, np.zeros(n), nxt, np.zeros(n, bool), np.zeros(n, bool), goal)
+
+
+def test_solve_values_gives_the_expected_plays_of_a_chain():
+    # Nodes 0..9 on a line, target node 9; note 0 moves one node right with probability 0.5 (else stays), note 1
+    # does not move: the expected plays from node i are 2 (9 - i).
+    s = 10
+    rows, cols, vals = [], [], []
+    for i in range(s):
+        rows += [i, i, s + i]
+        cols += [min(i + 1, s - 1), i, i]
+        vals += [0.5, 0.5, 1.0]
+    matrix = sp.csr_matrix((vals, (rows, cols)), shape=(2 * s, s))
+    target = np.arange(s) == s - 1
+    value, updates, residual = solve_values(matrix, np.ones((2, s)), target, np.zeros(s), 1e-9, 500, 30, 1e6)
+    np.testing.assert_allclose(value, 2.0 * (s - 1 - np.arange(s)), atol=1e-6)
+    assert residual < 1e-9 and updates > 1
+    # The cap bounds nodes from which the target cannot be reached (here: note 0 never moves).
+    stuck = sp.csr_matrix((np.ones(2 * s), (np.arange(2 * s), np.tile(np.arange(s), 2))), shape=(2 * s, s))
+    value, _, _ = solve_values(stuck, np.ones((2, s)), target, np.zeros(s), 1e-9, 500, 30, 40.0)
+    assert value[-1] == 0 and np.all(value[:-1] == 40.0)
+
+
+def test_lattice_interpolates_bilinearly_and_says_what_lies_outside_its_box():
+    lat = Lattice(np.array([2.0, 4.0]), np.array([10.0, 8.0]), 0.5)
+    assert lat.shape == (9, 17) and lat.size == 153
+    value = 3.0 * lat.nodes[:, 0] - 2.0 * lat.nodes[:, 1]                  # linear: interpolation is exact
+    xy = np.array([[2.2, 4.1], [7.77, 5.55], [10.0, 8.0]])
+    np.testing.assert_allclose(lat.interpolate(value, xy), 3.0 * xy[:, 0] - 2.0 * xy[:, 1])
+    np.testing.assert_allclose(lat.gradient(value), np.broadcast_to([3.0, -2.0], (153, 2)), atol=1e-12)
+    np.testing.assert_allclose(lat.outside_mm(np.vstack([xy, [[1.0, 5.0], [13.0, 12.0]]])), [0, 0, 0, 1.0, 5.0])
+    # Beyond the box: the value of the nearest point of the box.
+    assert lat.interpolate(value, np.array([[11.0, 5.0]]))[0] == pytest.approx(3.0 * 10.0 - 2.0 * 5.0)
+
+
+def test_the_plan_learns_the_moves_and_their_spread_and_the_value_is_the_plays_to_go():
+    # Without the greedy policy's pessimism its values are the expected plays on the learnt moves.
+    learner = PlanLearner(TASK, len(MOVES), PlanConfig(greedy_prior_plays=0, greedy_spread=0), seed=0)
+    learner.add_episode(_uniform_plays(TASK))
+    move, spread, risk, plays = learner.stats.statistics(np.array([[20.0, 25.0]]))
+    np.testing.assert_allclose(move[0, :4], MOVES[:4], atol=0.1)
+    np.testing.assert_allclose(move[0, 4:], 0.0, atol=0.1)
+    # The spread (the toy's noise is 0.05 mm per axis) is small beside the moves; no play lost a particle.
+    assert np.all((spread >= 0) & (spread < 0.15)) and np.all(risk == 0) and np.all(plays > 5)
+    # From (10, 25) the target (30, 25) is 20 mm away, 1.5 mm tolerance, 0.5 mm per play: about 37 plays.
+    values = learner.lattice.interpolate(learner.values_greedy[0], np.array([[10.0, 25.0], [30.0, 20.0]]))
+    assert 35 <= values[0] <= 40 and 6 <= values[1] <= 9
+    assert learner.act(np.array([[10.0, 25.0]]), explore=False) == 0             # right
+    assert learner.act(np.array([[30.0, 20.0]]), explore=False) == 2             # down (y grows downwards)
+    q = learner.q_values(np.array([[[10.0, 25.0]]]))
+    assert q.shape == (1, len(MOVES)) and q[0].argmax() == 0 and q[0, 0] == pytest.approx(-values[0], abs=1.5)
+    # With greedy_spread 1 each move counts its spread (about 0.05-0.1 mm here) shorter: a few more plays.
+    cautious = PlanLearner(TASK, len(MOVES), PlanConfig(greedy_spread=1.0), seed=0)
+    cautious.add_episode(_uniform_plays(TASK))
+    more = cautious.lattice.interpolate(cautious.values_greedy[0], np.array([10.0, 25.0]))
+    assert values[0] + 2 < more < 1.5 * values[0] and cautious.act(np.array([[10.0, 25.0]]), explore=False) == 0
+
+
+def test_the_box_is_a_soft_wall_that_steers_back_in():
+    learner = PlanLearner(TASK, len(MOVES), PlanConfig(), seed=0)
+    learner.add_episode(_uniform_plays(TASK))
+    lo = learner.lattice.lo
+    # At the top edge of the box (y at its minimum) "up" leaves it: never the choice, even towards a target above.
+    edge = np.array([[20.0, lo[1] + 0.1]])
+    assert learner.act(edge, explore=False) != 3
+    cost = -learner.q_values(edge[None])[0]
+    assert cost[3] > cost[0] + learner.config.wall_plays_per_mm * 0.2          # 0.4 mm beyond the box
+    # A particle beyond the box (pushed out by noise) is brought back in first.
+    assert learner.act(np.array([[20.0, lo[1] - 2.0]]), explore=False) == 2
+
+
+def test_optimism_explores_untried_notes_instead_of_a_fixed_epsilon():
+    config = PlanConfig(**FAST)
+    assert config.epsilon == 0.0
+    learner = PlanLearner(TASK, len(MOVES), config, seed=0)
+    env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)], box=False)
+    counts = []
+    for episode in range(4):
+        batch, success = learning.run_episode(env, lambda xy: learner.act(xy, explore=True), TASK, 60, seed=episode)
+        learner.add_episode(batch)
+        counts.append((np.bincount(batch.action, minlength=len(MOVES)), success, len(batch)))
+    # Nothing is known in the first episode: every note is tried (ties broken at random), none of them often.
+    assert np.all(counts[0][0] >= 3) and not counts[0][1]
+    # Then the optimism is spent: the plays settle on the note that moves right, in the optimal 37 plays or so.
+    for played, success, plays in counts[2:]:
+        assert success and plays <= 40 and played[0] == plays
+    # Optimism is spent where data are: after many plays near the start every note's optimism is gone there.
+    learner.add_episode(_uniform_plays(TASK))
+    _, _, _, plays = learner.stats.statistics(np.array([[10.0, 25.0]]))
+    shift = learner._optimistic_shift(np.array([[10.0, 25.0]]), None, TASK.target_mm[0], plays, 0.3)
+    assert np.all(np.linalg.norm(shift, axis=-1) < 0.3 * config.prior_plays / (config.prior_plays + 5))
+
+
+def test_the_plan_learner_moves_two_particles_on_the_toy_plate():
+    start, target = [(10.0, 15.0), (10.0, 35.0)], [(25.0, 15.0), (25.0, 35.0)]
+    task = Task(np.array(target), 1.5, (50.0, 50.0), np.array(start))
+    result = learning.train(DriftPlate(start, target), task, PlanConfig(**FAST), 6, seed=0, max_plays=80)
+    ev = learning.evaluate(DriftPlate(start, target, box=False), lambda xy: result.learner.act(xy, explore=False),
+                           task, 5, 80, seed=3)
+    assert ev.success.all() and np.median(ev.plays) < 40                     # 27 plays at 0.5 mm per play
+
+
+def _train(episodes, **kw):
+    env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)])
+    eval_env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)], box=False)
+    return learning.train(env, TASK, PlanConfig(**FAST, plan_dense_episodes=2, plan_every=2), episodes, seed=7,
+                          max_plays=40, eval_env=eval_env, eval_every=2, eval_rollouts=2, eval_max_plays=40,
+                          snapshot_episodes=(1, 3), **kw)
+
+
+def _through_a_file(state):
+    buffer = io.BytesIO()
+    torch.save(state.to_dict(), buffer)
+    buffer.seek(0)
+    return learning.TrainingState.from_dict(torch.load(buffer, weights_only=True))
+
+
+def test_a_resumed_plan_run_gives_exactly_the_numbers_of_an_uninterrupted_one():
+    full = _train(5)
+    states = []
+    _train(3, checkpoint_every=3, on_checkpoint=states.append)
+    # A run of 5 episodes checkpointed after 3 of them (its environment continues from the saved generator).
+    cut = []
+    _train(5, checkpoint_every=3, on_checkpoint=cut.append)
+    resumed = _train(5, resume=_through_a_file(cut[0]))
+    assert cut[0].episode == 3 and resumed.log == full.log
+    for key, value in full.learner.training_state().items():
+        other = resumed.learner.training_state()[key]
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, other), key
+    for key in ("rbf_weights", "values_greedy"):
+        assert torch.equal(resumed.learner.state_dict()[key], full.learner.state_dict()[key])
+    assert {k: v.as_dict() for k, v in resumed.checkpoints.items()}.keys() == full.checkpoints.keys()
+
+
+def test_the_greedy_policy_is_restored_from_its_state_dict():
+    result = _train(3)
+    learner = PlanLearner(TASK, len(MOVES), PlanConfig(**FAST, plan_dense_episodes=2, plan_every=2), seed=0)
+    learner.load_state_dict(result.learner.state_dict())
+    probe = np.random.default_rng(0).uniform(5, 40, (6, 1, 2))
+    np.testing.assert_array_equal(learner.q_values(probe), result.learner.q_values(probe))
+
+
+def test_plan_configuration_validates_its_combination_rule():
+    with pytest.raises(ValueError, match="combine"):
+        PlanLearner(TASK, 4, PlanConfig(combine="max"), seed=0)
+    assert learning.config_from_dict("plan", {"optimism_mm": 0.2}).optimism_mm == 0.2
+    with pytest.raises(ValueError, match="unknown plan setting"):
+        learning.config_from_dict("plan", {"gamma": 0.9})
+
+
+def test_chladni_train_offers_the_plan_algorithm(tmp_path, reference0, capsys):
+    from chladni_models.policy import load_policy
+    from pipelines.cli import main
+
+    plate = tmp_path / "ref.parquet"
+    reference0.write(plate)
+    out = tmp_path / "run"
+    code = main(["train", "--model", str(plate), "--start", "10,10", "--target", "16,10", "--episodes", "2",
+                 "--algo", "plan", "--set", "lattice_mm=1.0", "--max-plays", "20", "--eval-every", "0",
+                 "--seed", "0", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    learner, doc = load_policy(out)
+    assert doc["algo"] == "plan" and isinstance(learner, PlanLearner) and doc["config"]["lattice_mm"] == 1.0
