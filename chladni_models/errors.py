@@ -24,3 +24,8 @@ class InputError(ValueError):
         self.path = None if path is None else str(path)
         self.problem = " ".join(str(problem).split())  # guarantee a single line
         super().__init__(self.problem if self.path is None else f"{self.path}: {self.problem}")
+
+    def __reduce__(self) -> tuple[type[InputError], tuple[str | None, str]]:
+        # Rebuilt from its two arguments (the default would pass only the message): an error raised in a worker
+        # process (a Dask worker, a process pool) reaches the command line intact.
+        return type(self), (self.path, self.problem)

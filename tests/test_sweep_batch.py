@@ -123,3 +123,17 @@ def test_bad_batches_are_one_line(recordings, tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, (args, err)
     assert not list(tmp_path.glob("*.parquet"))
+
+
+def test_an_unreadable_recording_in_a_batch_is_one_line(recordings, tmp_path, capsys):
+    """Every recording of a batch is opened before the engine starts: an unreadable video is one line naming it,
+    and nothing is written."""
+    bad = tmp_path / "recs" / "r9"
+    shutil.copytree(recordings / "recs" / "r1", bad)
+    for video in bad.glob("*.mp4"):
+        video.write_bytes(b"not a video")
+    out = tmp_path / "t.parquet"
+    assert main(["track", str(recordings / "recs" / "r1"), str(bad), "--out", str(out), "--jobs", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("chladni track: error: ") and "r9" in err[0], err
+    assert not out.exists()

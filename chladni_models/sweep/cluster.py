@@ -104,8 +104,9 @@ def dask_client(scheduler: str | None = None, workers: int | None = None,
 
 
 def _guarded(function: Callable[[Any], Any], item: Any) -> tuple[str, Any]:
-    """``function(item)`` on a worker, an :class:`InputError` returned as ``("error", (path, problem))`` (it does
-    not pickle as an exception)."""
+    """``function(item)`` on a worker, an :class:`InputError` returned as ``("error", (path, problem))``: bad input
+    is an answer, not a failed task (a task that raises makes the worker log "Compute Failed" with its traceback
+    on the user's stderr, beside the one line of the error)."""
     try:
         return "ok", function(item)
     except InputError as exc:
