@@ -118,8 +118,8 @@ from .rig import (
     MIN_SAMPLES_PER_CYCLE, PLAYS_FILE, RIG_FORMAT_VERSION, SIGNAL_BACKENDS, TRACKER_COLUMNS, TRACKER_FILE,
     VIRTUAL_LOOKS, Camera, CameraConfig, CameraRig, LiveTracker, NidaqmxOutput, NullOutput, OpenCVCamera, PlayRecord,
     ReplayCamera, RigConfig, SafetyConfig, SessionWriter, SignalConfig, SignalOutput, SoundDeviceOutput, TrackState,
-    VirtualCamera, VirtualOutput, VirtualPlate, VirtualRig, ask_operator, open_camera, open_rig, open_signal_output,
-    read_rig_config, repair_session, rig_plate_model, tone,
+    VirtualCamera, VirtualOutput, VirtualPlate, VirtualRig, ask_operator, check_session_folder, open_camera, open_rig,
+    open_signal_output, read_rig_config, repair_session, rig_plate_model, tone,
 )
 
 # --- Sweeps and batches of recordings on Dask
@@ -315,6 +315,7 @@ __all__ = [
     "check_output_files",
     "check_output_folder",
     "check_positions",
+    "check_session_folder",
     "chromatic_notes",
     "cluster_frames",
     "compare_models",

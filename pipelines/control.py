@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 
 from ._common import check_minimums, positions, positive_float
 
@@ -113,8 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
     from chladni_models.envs import PlateEnv
     from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_folder
-    from chladni_models.rig import open_rig, read_rig_config
+    from chladni_models.rig import check_session_folder, open_rig, read_rig_config
     from chladni_models.task import RETURN_PLAYS, Task, distance_to_target, summarise
 
     from ._common import print_json
@@ -123,12 +121,7 @@ def run(args: argparse.Namespace) -> int:
     if args.dp_grid < 3:
         raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
-    session = Path(args.session or f"rig-sessions/control-{stamp}")
-    if session.is_dir():
-        # A session is written play by play (a crash keeps every play), so it is never built aside and swapped in:
-        # an existing one would be overwritten in place, hence refused outright.
-        raise InputError(session, "exists; a session is recorded into a new folder (give another --session)")
-    session = check_output_folder(session)
+    session = check_session_folder(args.session or f"rig-sessions/control-{stamp}")
     config = read_rig_config(args.rig)
     limit = config.safety.max_plays_per_episode
     if args.max_plays is not None and args.max_plays > limit:

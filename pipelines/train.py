@@ -200,8 +200,7 @@ def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
     from pathlib import Path
 
     from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_folder
-    from chladni_models.rig import open_rig, read_rig_config
+    from chladni_models.rig import check_session_folder, open_rig, read_rig_config
     from chladni_models.runs import rig_envs
 
     if args.rig is None:
@@ -210,10 +209,7 @@ def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
         return None
     config = read_rig_config(args.rig)
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
-    session = Path(args.session or f"rig-sessions/train-{Path(job.out).name}-{stamp}")
-    if session.is_dir():
-        raise InputError(session, "exists; a session is recorded into a new folder (give another --session)")
-    check_output_folder(session)
+    session = check_session_folder(args.session or f"rig-sessions/train-{Path(job.out).name}-{stamp}")
     factory = None
 
     def make_env(*, start_mode: str, max_plays: int) -> Any:

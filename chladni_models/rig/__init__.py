@@ -52,7 +52,7 @@ from .config import (
 )
 from .live import DEFAULT_GATE_MM, LiveTracker, TrackState
 from .rigs import CameraRig, VirtualRig, ask_operator, open_rig, rig_plate_model
-from .session import PLAYS_FILE, TRACKER_COLUMNS, TRACKER_FILE, SessionWriter, repair_session
+from .session import PLAYS_FILE, TRACKER_COLUMNS, TRACKER_FILE, SessionWriter, check_session_folder, repair_session
 from .signal import (
     MIN_SAMPLES_PER_CYCLE,
     SIGNAL_BACKENDS,
@@ -101,6 +101,7 @@ __all__ = [
     "VirtualPlate",
     "VirtualRig",
     "ask_operator",
+    "check_session_folder",
     "open_camera",
     "open_rig",
     "open_signal_output",

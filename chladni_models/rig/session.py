@@ -36,10 +36,11 @@ import pandas as pd
 
 from .._version import __version__
 from ..errors import InputError
+from ..fileio import check_output_folder
 from ..recording import PAIR_PATTERN, RECORDING_FORMAT_VERSION, pair_filename
 
 __all__ = ["PLAYS_FILE", "SESSION_IMAGE_SUFFIX", "TRACKER_COLUMNS", "TRACKER_FILE", "SessionWriter",
-           "repair_session"]
+           "check_session_folder", "repair_session"]
 
 logger = logging.getLogger(__name__)
 
@@ -77,6 +78,23 @@ def repair_session(folder: str | os.PathLike[str]) -> int:
     if removed:
         logger.warning("%s: removed %d file(s) of an interrupted play", folder, removed)
     return removed
+
+
+def check_session_folder(path: str | os.PathLike[str]) -> Path:
+    """Check, before any work, that a new session can be recorded into ``path``; returns it as a Path.
+
+    A session is written play by play (a crash keeps every play), so it is never built aside and swapped in: an
+    existing folder would be written into, hence it is refused outright (there is no ``--force``).
+
+    Raises
+    ------
+    InputError
+        ``path`` exists, is a file, or its parent is not a writable folder.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(path, "exists; a session is recorded into a new folder (give another --session)")
+    return check_output_folder(path)
 
 
 class SessionWriter:
