@@ -1,4 +1,10 @@
-"""Learning benchmark: success of the NFQ learners against episodes, beside the greedy and DP controllers.
+"""Learning benchmark: success of the learners against episodes, beside the greedy and DP controllers.
+
+Every table is a sweep (docs/sweeps.md): the options below are written as a sweep file, ``chladni sweep`` runs it
+on a local Dask cluster (``--workers`` processes, one BLAS and torch thread each, set where the engine starts
+them), and the tables are printed from its ``results.parquet``. ``--sweep FILE`` runs a sweep file as it is (the
+tables of docs/benchmarks.md are ``benchmarks/sweeps/*.toml``); ``--out DIR`` keeps the sweep folder, and the same
+command again skips the cells already finished.
 
 The lab's one-particle task (start (10, 10) mm, target (40, 10) mm, tolerance 1.5 mm, training episodes of 110
 plays from starts in the box between start and target): for every plate and seed, train, then roll the greedy
@@ -6,11 +12,11 @@ policy out from the start (--rollouts, at most 300 plays) and report success rat
 greedy and DP controllers (which know the model) on the same plate, and the training time.
 
     .venv/bin/python benchmarks/learn.py                       # nfq, 20 episodes, reference plates 0-4 + real
+    .venv/bin/python benchmarks/learn.py --sweep benchmarks/sweeps/three_particles.toml --out /tmp/three
     .venv/bin/python benchmarks/learn.py --algo nfq-paper --episodes 200 --seeds 0,1,2
     .venv/bin/python benchmarks/learn.py --algo nfq-mlp --set gamma=0.9 --quick   # the MLP alternative
     .venv/bin/python benchmarks/learn.py --quick               # one reference plate, 2 seeds
     .venv/bin/python benchmarks/learn.py --task two --episodes 500 --checkpoints 100 --plates real,ref0 --seeds 0,1,2
-    .venv/bin/python benchmarks/learn.py --task three --episodes 5000 --checkpoints 500 --plates real,ref0 --seeds 0,1,2
     .venv/bin/python benchmarks/learn.py --speed --plates real,ref0   # learning.train beside `chladni train`
     .venv/bin/python benchmarks/learn.py --algo plan --episodes 100 --rollouts 50 \
         --target-success 0.9 --target-ratio 1.2     # the planning learner's acceptance on every plate
@@ -18,16 +24,16 @@ greedy and DP controllers (which know the model) on the same plate, and the trai
         --target-success 1 --target-ratio 1.1
 
 Tasks: "one" (above), "two" ((15,15)->(35,15) and (15,35)->(35,35), tolerance 2 mm) and "three" (a third
-particle (15,25)->(35,25)); one note moves every particle. DP is a one-particle controller (shown as nan for
-several particles).
-
-Plates are built on the fly (reference plates by seed; the real 2020 plate from ../shared/real_plates when
-present). Runs are spread over --jobs processes (torch single-threaded in each).
+particle (15,25)->(35,25)); one note moves every particle. DP is a one-particle controller (nan for several
+particles). Plates: reference plates by seed (ref0-ref4) and the real 2020 plate from ../shared/real_plates when
+present. Each cell is evaluated as ``chladni evaluate`` does (reset seeds 0, 1, ... from the task's start; the
+controllers with their own streams).
 
 --speed times, on each plate of --plates, 200 episodes (or --episodes) of the library call ``learning.train``
-(no evaluation rollouts, in this process) and of the command ``chladni train --eval-every 0`` and ``chladni train``
-with its default evaluations (each a new process: wall time including start-up, imports and writing the run
-folder, with the BLAS threads the command chooses itself), and checks that they learn the same transitions.
+(no evaluation rollouts, in this process, one thread as on a sweep's workers) and of the command
+``chladni train --eval-every 0`` and ``chladni train`` with its default evaluations (each a new process: wall time
+including start-up, imports and writing the run folder, with the threads the command chooses itself), and checks
+that they learn the same transitions.
 """
 
 from __future__ import annotations
@@ -39,18 +45,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-# One BLAS thread per process (set before numpy loads; the workers inherit it): the learner's matrices are
-# small, and --jobs processes each running multi-threaded BLAS on the 2 cores slowed training about 6-fold.
-# The variables set here are not passed on to the `chladni train` that --speed times: it sets its own.
-_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-_SET_HERE = [v for v in _THREAD_VARS if v not in os.environ]
-for _var in _THREAD_VARS:
-    os.environ.setdefault(_var, "1")
+import numpy as np
 
-import numpy as np  # noqa: E402
+if TYPE_CHECKING:
+    import pandas as pd
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "real_plates"
@@ -61,6 +62,88 @@ TASKS = {
     "two": ([(15.0, 15.0), (15.0, 35.0)], [(35.0, 15.0), (35.0, 35.0)], 2.0),
     "three": ([(15.0, 15.0), (15.0, 25.0), (15.0, 35.0)], [(35.0, 15.0), (35.0, 25.0), (35.0, 35.0)], 2.0),
 }
+
+
+def _toml(value: object) -> str:
+    """``value`` as a TOML value (JSON's notation is TOML's for numbers, strings, booleans and arrays)."""
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }" if value else "{}"
+    return json.dumps(value)
+
+
+def sweep_text(args: argparse.Namespace, overrides: dict, plates: list[str]) -> str:
+    """The sweep file of the options: one task, one algorithm and setting, one episode budget, the seeds."""
+    start, target, tolerance = TASKS[args.task]
+    sources = {"real": {"mat": str(SHARED / "maps-2020-5.mat"), "mode_info": str(SHARED / "modeInfo.mat"),
+                        "plate_size_mm": 50}}
+    baselines = ["greedy", "dp"] if len(start) == 1 else ["greedy"]  # DP moves one particle
+    lines = [f"name = {_toml(f'learn {args.algo} {args.task}')}", f"algorithms = {_toml([args.algo])}",
+             f"episodes = {_toml([args.episodes])}", f"seeds = {_toml([int(s) for s in args.seeds.split(',')])}",
+             "", "[plates]"]
+    lines += [f"{p} = {_toml(sources.get(p) or {'reference': int(p.removeprefix('ref'))})}" for p in plates]
+    lines += ["", f"[tasks.{args.task}]", f"start = {_toml([list(xy) for xy in start])}",
+              f"target = {_toml([list(xy) for xy in target])}", f"tolerance_mm = {tolerance}",
+              f"particles = {len(start)}", "", "[settings]", f"default = {_toml(overrides)}", "", "[training]",
+              f"eval_every = {args.checkpoints}", "eval_rollouts = 10", "", "[evaluation]",
+              f"rollouts = {args.rollouts}", f"baselines = {_toml(baselines)}", ""]
+    return "\n".join(lines)
+
+
+def run_sweep_file(sweep: Path, out: Path, workers: int) -> pd.DataFrame:
+    """Run ``chladni sweep SWEEP --out OUT --workers N`` (its progress on this terminal) and read its table."""
+    import pandas as pd
+
+    command = [sys.executable, "-m", "pipelines", "sweep", str(sweep), "--out", str(out), "--workers", str(workers)]
+    code = subprocess.run(command, cwd=REPO).returncode
+    if code not in (0, 1):  # 1: some cells failed, named on stderr; their rows say why
+        sys.exit(code)
+    return pd.read_parquet(out / "results.parquet")
+
+
+def print_tables(table: pd.DataFrame, target_success: float | None, target_ratio: float | None) -> None:
+    """The tables of docs/benchmarks.md from a sweep's results: one row per plate, task, algorithm, setting and
+    episode budget (a column per seed), then the success against episodes of the training checkpoints."""
+    failed = table[table["status"] != "ok"]
+    for _, row in failed.iterrows():
+        print(f"{row['cell']}: failed: {row['error']}")
+    ok = table[table["status"] == "ok"]
+    keys = ["plate", "task", "algo", "setting", "episodes"]
+    seeds = sorted(ok["seed"].unique())
+    print("(success rate, median plays) of the final greedy rollouts; median plays / DP over the seeds that "
+          "succeed at all")
+    print("| plate | task | algo | setting | episodes | " + " | ".join(f"seed {s}" for s in seeds)
+          + " | min success | median plays / DP | worst seed / DP | greedy | DP | train s (mean wall) |"
+          " cell CPU s (mean) |")
+    print("|" + " --- |" * (len(keys) + len(seeds) + 7))
+    verdicts = []
+    for key, rows in ok.groupby(keys, sort=False):
+        by_seed = {int(r["seed"]): r for _, r in rows.iterrows()}
+        cells = [f"{by_seed[s]['success_rate']:.0%}, {by_seed[s]['median_plays']:.0f}" if s in by_seed else "-"
+                 for s in seeds]
+        plays = [r["median_plays"] for r in by_seed.values() if r["success_rate"] > 0]
+        dp = float(rows["dp_median_plays"].iloc[0])
+        med = float(np.median(plays)) if plays else float("nan")
+        worst = float(np.max(plays)) if plays else float("nan")
+        low = float(rows["success_rate"].min())
+        greedy = f"{rows['greedy_success_rate'].iloc[0]:.0%}, {rows['greedy_median_plays'].iloc[0]:.0f}"
+        dp_text = "-" if np.isnan(dp) else f"{rows['dp_success_rate'].iloc[0]:.0%}, {dp:.0f}"
+        ratio, worst_ratio = med / dp, worst / dp
+        print("| " + " | ".join(str(k) for k in key) + " | " + " | ".join(cells) + f" | {low:.0%} | "
+              + ("-" if np.isnan(dp) else f"{ratio:.2f}") + " | " + ("-" if np.isnan(dp) else f"{worst_ratio:.2f}")
+              + f" | {greedy} | {dp_text} | {rows['train_s'].mean():.1f} | {rows['cpu_s'].mean():.1f} |")
+        name = "/".join(str(k) for k in key)
+        if target_success is not None and low < target_success:
+            verdicts.append(f"{name}: a seed at {low:.0%} success (target {target_success:.0%})")
+        if target_ratio is not None and not ratio <= target_ratio:
+            verdicts.append(f"{name}: median plays {ratio:.2f}x DP (target {target_ratio:g}x)")
+    if target_success is not None or target_ratio is not None:
+        print("\nacceptance: " + ("met on every plate" if not verdicts else "NOT met: " + "; ".join(verdicts)))
+    print("\nsuccess against episodes (greedy rollouts of the training checkpoints, mean over seeds):")
+    for key, rows in ok.groupby(keys, sort=False):
+        curves = [dict(zip(r["curve_episodes"], r["curve_success"], strict=True)) for _, r in rows.iterrows()]
+        episodes = sorted({int(e) for c in curves for e in c})
+        print("  " + "/".join(str(k) for k in key) + ": "
+              + ", ".join(f"{e}: {np.mean([c[e] for c in curves if e in c]):.0%}" for e in episodes))
 
 
 def _plate_path(name: str, folder: Path) -> Path:
@@ -78,53 +161,6 @@ def _plate_path(name: str, folder: Path) -> Path:
     return path
 
 
-def _train_one(job: tuple) -> dict:
-    plate, name, algo, seed, episodes, rollouts, overrides, checkpoints, task_name = job
-    START, TARGET, TOL = TASKS[task_name]
-    import gymnasium
-    import torch
-
-    import chladni_models.envs  # noqa: F401
-    from chladni_models import learning
-    from chladni_models.task import EVAL_MAX_PLAYS, TRAIN_MAX_PLAYS, Task
-
-    torch.set_num_threads(1)
-    kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
-    env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=TRAIN_MAX_PLAYS, start_mode="box", **kw)
-    ev = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=EVAL_MAX_PLAYS, start_mode="fixed", **kw)
-    task = Task.from_env(env, TARGET, TOL, start_mm=START)
-    cfg = learning.config_from_dict(algo, overrides)
-    t0, c0 = time.perf_counter(), time.process_time()
-    res = learning.train(env, task, cfg, episodes, seed, eval_env=ev, eval_every=checkpoints, eval_rollouts=10)
-    train_s, train_cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    final = learning.evaluate(ev, lambda xy: res.learner.act(xy, explore=False), task, rollouts, EVAL_MAX_PLAYS,
-                              seed=10_000 + seed).summary().as_dict()
-    return {"plate": name, "algo": algo, "seed": seed, "episodes": episodes, "train_s": train_s,
-            "train_cpu_s": train_cpu_s, "transitions": len(res.learner.data), "final": final,
-            "curve": {k: v.success_rate for k, v in res.checkpoints.items()}}
-
-
-def _controllers(plate: Path, rollouts: int, task_name: str = "one") -> dict:
-    from chladni_models.controllers import make_controller, rollout
-    from chladni_models.simulator import Simulator
-    from chladni_models.task import EVAL_MAX_PLAYS
-
-    START, TARGET, TOL = TASKS[task_name]
-    out = {}
-    start = np.broadcast_to(np.array(START), (rollouts, len(START), 2)).copy()
-    for k, name in enumerate(("greedy", "dp")):
-        if name == "dp" and len(START) > 1:
-            out[name] = {"success_rate": float("nan"), "median_plays": float("nan")}   # DP: one particle only
-            continue
-        ctrl = make_controller(name, plate, TARGET, tolerance_mm=TOL)
-        res = rollout(Simulator(plate, seed=k), ctrl, start, TARGET, TOL, EVAL_MAX_PLAYS,
-                      rng=np.random.default_rng(k))
-        ok = res.plays[res.success]
-        out[name] = {"success_rate": float(res.success.mean()),
-                     "median_plays": float(np.median(ok)) if ok.size else float("nan")}
-    return out
-
-
 def _time_cli(plate: Path, algo: str, episodes: int, extra: list[str]) -> tuple[float, int]:
     """Wall time of ``chladni train`` (a new process: start-up, imports, training, writing the run folder) on the
     one-particle task, seed 0, and the transitions it learnt from."""
@@ -132,13 +168,12 @@ def _time_cli(plate: Path, algo: str, episodes: int, extra: list[str]) -> tuple[
 
     START, TARGET, TOL = TASKS["one"]
     out = Path(tempfile.mkdtemp(prefix="chladni-speed-")) / "run"
-    env = {k: v for k, v in os.environ.items() if k not in _SET_HERE}
     command = [sys.executable, "-m", "pipelines", "train", "--model", str(plate),
                "--start", ";".join(f"{x:g},{y:g}" for x, y in START),
                "--target", ";".join(f"{x:g},{y:g}" for x, y in TARGET), "--tolerance-mm", f"{TOL:g}",
                "--episodes", str(episodes), "--algo", algo, "--seed", "0", *extra, "--out", str(out)]
     t0 = time.perf_counter()
-    subprocess.run(command, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t0
     return wall, int(pd.read_parquet(out / "learning_log.parquet")["n_transitions"].iloc[-1])
 
@@ -147,14 +182,14 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
     """Time ``learning.train`` (no evaluation rollouts) beside ``chladni train`` on ``plate``; for nfq-paper also
     compare one refit with per-note scipy LM on the same data."""
     import gymnasium
-    import torch
     from scipy.optimize import least_squares
 
     import chladni_models.envs  # noqa: F401
     from chladni_models import learning
+    from chladni_models.sweep import pin_threads
     from chladni_models.task import TRAIN_MAX_PLAYS, Task
 
-    torch.set_num_threads(1)
+    pin_threads()  # one torch and BLAS thread, as on a sweep's workers
     START, TARGET, TOL = TASKS["one"]
     kw = {"model": str(plate), "start": START, "target": TARGET, "tolerance_mm": TOL}
     env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=TRAIN_MAX_PLAYS, start_mode="box", **kw)
@@ -202,9 +237,13 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
 
 def main() -> int:
     from chladni_models.learning import ALGORITHMS, DEFAULT_ALGORITHM
-    from chladni_models.task import EVAL_MAX_PLAYS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sweep", metavar="FILE", type=Path,
+                        help="run this sweep file as it is (the other options of the sweep are ignored)")
+    parser.add_argument("--out", metavar="DIR", type=Path,
+                        help="the sweep's folder (kept; the same command again skips finished cells; default: a "
+                             "new temporary folder)")
     parser.add_argument("--algo", default=DEFAULT_ALGORITHM, choices=list(ALGORITHMS))
     parser.add_argument("--task", default="one", choices=sorted(TASKS), help="one, two or three particles")
     parser.add_argument("--episodes", type=int, default=20)
@@ -213,69 +252,35 @@ def main() -> int:
     parser.add_argument("--rollouts", type=int, default=100)
     parser.add_argument("--checkpoints", type=int, default=5, help="greedy evaluation every N episodes")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="hyper-parameter override")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--workers", "--jobs", type=int, default=2, help="worker processes of the local cluster")
     parser.add_argument("--quick", action="store_true", help="ref0 only, seeds 0,1, 30 rollouts")
-    parser.add_argument("--json", metavar="FILE", help="also write every result as JSON")
     parser.add_argument("--target-success", type=float, help="acceptance: success rate every seed must reach")
     parser.add_argument("--target-ratio", type=float, help="acceptance: largest median plays / DP of a plate")
     parser.add_argument("--speed", action="store_true", help="only time --episodes (default 200 here) episodes "
                                                                 "of learning.train and chladni train on each plate")
     args = parser.parse_args()
+    load = ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    print(f"load average before: {load} on {os.cpu_count()} cores")
     if args.speed:
         folder = Path(tempfile.mkdtemp(prefix="chladni-learn-"))
-        print(f"load average before: {', '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
         for name in args.plates.split(","):
             speed(_plate_path(name, folder), 200 if args.episodes == 20 else args.episodes, (args.algo,))
-        print(f"load average after: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
-        return 0
-    if args.quick:
-        args.plates, args.seeds, args.rollouts = "ref0", "0,1", 30
-    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
-    plates = [p for p in args.plates.split(",") if p != "real" or SHARED.exists()]
-    seeds = [int(s) for s in args.seeds.split(",")]
-    folder = Path(tempfile.mkdtemp(prefix="chladni-learn-"))
-    paths = {name: _plate_path(name, folder) for name in plates}
-    jobs = [(paths[p], p, args.algo, s, args.episodes, args.rollouts, overrides, args.checkpoints, args.task)
-            for p in plates for s in seeds]
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        results = list(pool.map(_train_one, jobs))
-        refs = dict(zip(plates, pool.map(_controllers, [paths[p] for p in plates], [args.rollouts] * len(plates),
-                                         [args.task] * len(plates)), strict=True))
-    print(f"load average at the end: {', '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores "
-          f"(a shared machine: the wall times are pessimistic, the CPU times less so)")
-    print(f"{args.algo}, task {args.task} {TASKS[args.task]}, {args.episodes} episodes, overrides "
-          f"{overrides or 'none'}; greedy evaluation over {args.rollouts} rollouts of at most {EVAL_MAX_PLAYS} plays "
-          f"(success rate, median plays)")
-    print("| plate | " + " | ".join(f"seed {s}" for s in seeds)
-          + " | min success | median plays / DP | worst seed / DP | greedy | DP | train s (mean wall, CPU) |")
-    print("|" + " --- |" * (len(seeds) + 7))
-    verdicts = []
-    for p in plates:
-        rows = [r for r in results if r["plate"] == p]
-        cells = [f"{r['final']['success_rate']:.0%}, {r['final']['median_plays']:.0f}" for r in rows]
-        steps = [r["final"]["median_plays"] for r in rows if r["final"]["success_rate"] > 0]
-        med = float(np.median(steps)) if steps else float("nan")
-        worst = float(np.max(steps)) if steps else float("nan")
-        dp, gr = refs[p]["dp"], refs[p]["greedy"]
-        low = min(r["final"]["success_rate"] for r in rows)
-        print(f"| {p} | " + " | ".join(cells) + f" | {low:.0%} | "
-              f"{med / dp['median_plays']:.2f} | {worst / dp['median_plays']:.2f} | "
-              f"{gr['success_rate']:.0%}, {gr['median_plays']:.0f} | "
-              f"{dp['success_rate']:.0%}, {dp['median_plays']:.0f} | "
-              f"{np.mean([r['train_s'] for r in rows]):.1f}, {np.mean([r['train_cpu_s'] for r in rows]):.1f} |")
-        if args.target_success is not None and low < args.target_success:
-            verdicts.append(f"{p}: a seed at {low:.0%} success (target {args.target_success:.0%})")
-        if args.target_ratio is not None and not med / dp["median_plays"] <= args.target_ratio:
-            verdicts.append(f"{p}: median plays {med / dp['median_plays']:.2f}x DP (target {args.target_ratio:g}x)")
-    if args.target_success is not None or args.target_ratio is not None:
-        print("\nacceptance: " + ("met on every plate" if not verdicts else "NOT met: " + "; ".join(verdicts)))
-    print("\nsuccess against episodes (10 greedy rollouts per checkpoint, mean over seeds):")
-    for p in plates:
-        rows = [r for r in results if r["plate"] == p]
-        eps = sorted({int(k) for r in rows for k in r["curve"]})
-        print(f"  {p}: " + ", ".join(f"{e}: {np.mean([r['curve'][e] for r in rows]):.0%}" for e in eps))
-    if args.json:
-        Path(args.json).write_text(json.dumps({"results": results, "controllers": refs}, indent=1))
+    else:
+        out = args.out or Path(tempfile.mkdtemp(prefix="chladni-learn-")) / "sweep"
+        sweep = args.sweep
+        if sweep is None:
+            if args.quick:
+                args.plates, args.seeds, args.rollouts = "ref0", "0,1", 30
+            overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
+            plates = [p for p in args.plates.split(",") if p != "real" or SHARED.exists()]
+            sweep = Path(tempfile.mkdtemp(prefix="chladni-learn-")) / "learn.toml"
+            sweep.write_text(sweep_text(args, overrides, plates))
+            print(f"sweep file {sweep}:\n{sweep.read_text()}")
+        started = time.perf_counter()
+        table = run_sweep_file(sweep, out, args.workers)
+        print(f"sweep {sweep} -> {out}: {len(table)} cells, {time.perf_counter() - started:.0f} s wall")
+        print_tables(table, args.target_success, args.target_ratio)
+    print(f"load average after: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     return 0
 
 

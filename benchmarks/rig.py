@@ -7,11 +7,17 @@ live tracker; the controller sees only the tracked positions.
 1. ``policy``: a policy trained in simulation on the same model (``chladni train``, --run or trained here) on the
    paper's task (start (10, 10) mm, target (40, 10) mm, tolerance 1.5 mm): --runs closed-loop runs on the virtual
    rig beside the same number of rollouts in pure simulation (``PlateEnv(model=...)``, the same seeds).
+   ``policy3`` (needs --run3): the same for a three-particle policy trained in simulation on the real plate
+   (``chladni train --start "15,15;15,25;15,35" --target "35,15;35,25;35,35" --tolerance-mm 2``, e.g. a cell
+   of ``benchmarks/sweeps/three_particles.toml``), on its own task (policy.json); --run3 may be repeated.
 2. ``greedy3``: the greedy controller on three particles ((10, 10), (10, 25), (10, 40) -> (40, 10), (40, 25),
    (40, 40)), on the rig and in simulation (greedy knows the model: the rig's tracking is all that differs).
 3. ``latency``: the loop's latency, frame grabbed -> note chosen (the tracker in its window, the environment's step,
-   the chooser), for 1, 3 and 10 particles, in wall time and in the thread's CPU time (one core; the machine is
-   shared, so wall-time tails include waits for other processes).
+   the chooser), for 1, 3 and 10 particles, in wall time, in the thread's CPU time (its cost on one core) and, of
+   the wall time, the part the thread waited for a CPU while other processes ran (``CameraRig.wait_latencies_ms``);
+   wall less that wait is the loop's own time (see ``latency_summary``). The virtual camera draws each frame in
+   the loop's thread before the frame's time is taken (as a real camera's driver delivers a finished frame), so
+   the drawing is in none of the figures.
 4. ``plays``: --plays plays of greedy on three particles from random starts, counting tracking losses (a particle
    the tracker lost while the virtual plate still holds it) and the tracking error against the plate's truth.
 5. ``gap`` (needs --truth, --fitted and --fitted-samples: the demo's truth plate, the model ``chladni fit-video``
@@ -23,11 +29,16 @@ live tracker; the controller sees only the tracked positions.
 6. ``train``: the model-free learner on the virtual rig, as ``chladni train --rig`` runs it: ``learning.loop.train``
    on ``PlateEnv(rig=open_rig(...), start_mode="box")``, nfq, 20 episodes of at most 110 plays, for seeds 0-4
    (frames of --train-frame-px, 512 by default: 10,000 plays at 1024 px did not fit the session), then its greedy
-   policy in 100 simulated rollouts and 5 runs on the rig; seed 0 is also interrupted after 10 episodes and resumed
-   on a new rig from the checkpoint, and must give the same learning log and weights.
+   policy in 100 simulated rollouts and 5 runs on the rig; the seeds of --resume-seeds (0) are also interrupted
+   after 10 episodes and resumed on a new rig from the checkpoint, and must give the same learning log and weights.
+7. ``train-cli``: the same through the command, for the seeds of --resume-seeds: ``chladni train --rig`` (nfq, 20
+   episodes, frames of --train-frame-px) left alone, its policy evaluated as in 6, and the same run stopped by
+   SIGTERM after its checkpoint of episode 10 and continued with ``chladni train --resume RUN --rig``: the
+   learning log and the weights must be the same.
 
     .venv/bin/python benchmarks/rig.py --run /tmp/run --out /tmp/bench_rig.json      # all four
     .venv/bin/python benchmarks/rig.py --parts latency,plays --frame-px 512             # a quick look
+    .venv/bin/python benchmarks/rig.py --parts policy3 --run3 /tmp/three/cells/real_three_nfq_default_e5000_s0/run
     .venv/bin/python benchmarks/rig.py --parts gap --truth ref0.parquet --fitted demo_fit.parquet \
         --fitted-samples demo_samples.parquet
 
@@ -38,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -85,20 +97,71 @@ def closed_loop(env, choose, runs: int, max_plays: int) -> dict:
 
 
 def latency_summary(rig) -> dict:
+    """The loop's latency (frame grabbed -> note chosen) over the rig's control plays, ms.
+
+    ``wall``: the clock; ``cpu``: the loop thread's CPU time (its cost on one core); ``wait``: the time the thread
+    waited for a CPU while other processes ran (Linux's schedstat); ``own`` = wall - wait, the loop's own wall
+    time; ``other`` = wall - cpu - wait, what the thread spent neither running nor waiting for a CPU in this
+    machine: sleeping, I/O or a lock (none for a loop that never blocks), or the virtual machine's CPU taken by
+    its host ("steal", which neither clock of the guest counts).
+    """
     wall, cpu = np.asarray(rig.latencies_ms), np.asarray(rig.cpu_latencies_ms)
-    return {"plays": int(wall.size), "wall_ms_median": float(np.median(wall)),
-            "wall_ms_p99": float(np.percentile(wall, 99)), "cpu_ms_median": float(np.median(cpu)),
-            "cpu_ms_p99": float(np.percentile(cpu, 99)), "cpu_ms_max": float(cpu.max())}
+    wait = np.asarray(rig.wait_latencies_ms)
+    own, other = wall - wait, wall - cpu - wait
+    out = {"plays": int(wall.size)}
+    for name, values in (("wall", wall), ("cpu", cpu), ("wait", wait), ("own", own), ("other", other)):
+        out.update({f"{name}_ms_median": float(np.median(values)), f"{name}_ms_p99": float(np.percentile(values, 99)),
+                    f"{name}_ms_max": float(values.max())})
+    out["plays_waiting_for_a_cpu"] = int((wait > 0.05).sum())
+    return out
 
 
-def on_rig(config, model, session: Path, start, target, choose_for, runs: int, max_plays: int) -> tuple[dict, dict]:
+def on_rig(config, model, session: Path, start, target, choose_for, runs: int, max_plays: int,
+           tolerance_mm: float = 1.5) -> tuple[dict, dict]:
     from chladni_models.envs import PlateEnv
     from chladni_models.rig import open_rig
 
     with open_rig(config, session=session, plate_model=model) as rig:
-        env = PlateEnv(rig=rig, start=start, target=target, tolerance_mm=1.5)
+        env = PlateEnv(rig=rig, start=start, target=target, tolerance_mm=tolerance_mm)
         result = closed_loop(env, choose_for(), runs, max_plays)
         return result, latency_summary(rig)
+
+
+def policy_on_rig(run: Path, model, config, session: Path, runs: int, max_plays: int = 300,
+                  particles: int | None = None) -> dict:
+    """A policy trained in simulation: ``runs`` rollouts in simulation and closed-loop runs on the rig, same seeds.
+
+    The task (start, target, tolerance) is the run's own (``policy.json``); the plate of both is ``model`` (the
+    2020 real plate), and the run must have been trained on that plate: its model's mean fields must equal it.
+    """
+    from chladni_models.envs import PlateEnv
+    from chladni_models.plate_model import PlateModel
+    from chladni_models.policy import load_policy, run_model_path
+
+    learner, doc = load_policy(run)
+    env = doc["env"]
+    start, target, tolerance_mm = env["start"], env["target"], float(env["tolerance_mm"])
+    if particles is not None and len(start) != particles:
+        raise SystemExit(f"{run}: a policy for {len(start)} particle(s), not {particles}")
+    trained_on = PlateModel.read(run_model_path(run, doc))
+    same_plate = all(np.array_equal(trained_on.fields[k], model.fields[k])
+                     for k in ("dx_mm", "dy_mm", "std_x_mm", "std_y_mm"))
+    if not same_plate:
+        raise SystemExit(f"{run}: trained on {env['model']}, not on the 2020 real plate")
+
+    def choose_for():
+        return lambda xy: learner.act(np.asarray(xy, float), explore=False)
+
+    sim = closed_loop(PlateEnv(model=model, start=start, target=target, tolerance_mm=tolerance_mm), choose_for(),
+                      runs, max_plays)
+    t0 = time.perf_counter()
+    rig, latency = on_rig(config, model, session, start, target, choose_for, runs, max_plays, tolerance_mm)
+    ratio = (rig["mean_plays"] / sim["mean_plays"]) if rig["mean_plays"] and sim["mean_plays"] else None
+    return {"run": str(run), "algo": doc["algo"], "episodes": doc["episodes"], "seed": doc.get("seed"),
+            "start_mm": start, "target_mm": target, "tolerance_mm": tolerance_mm, "max_plays": max_plays,
+            "simulation": sim, "virtual_rig": rig, "rig_mean_plays_over_simulation": ratio,
+            "seeds_with_the_same_plays": int(sum(a == b for a, b in zip(sim["plays"], rig["plays"], strict=True))),
+            "rig_s": round(time.perf_counter() - t0, 1), "latency": latency}
 
 
 def chladni(*argv: str) -> None:
@@ -196,15 +259,35 @@ def gap(args: argparse.Namespace, work: Path) -> dict:
     return out
 
 
-def train_on_rig(config, model, work: Path, seeds: tuple[int, ...] = (0, 1, 2, 3, 4)) -> dict:
-    """The learner on the virtual rig for seeds 0-4, and an interrupted and resumed run; see the module's notes."""
+def greedy_policy_results(learner, task, config, model, session: Path) -> dict:
+    """A learner's greedy policy on the paper's task: 100 rollouts in simulation (``learning.loop.evaluate``, seeds
+    from 1000) and 5 closed-loop runs on the rig of ``config``."""
+    from chladni_models.envs import PlateEnv
+    from chladni_models.learning.loop import evaluate
+    from chladni_models.rig import open_rig
+
+    def act(xy):
+        return learner.act(np.asarray(xy, float), explore=False)
+
+    sim = evaluate(PlateEnv(model=model, start=START, target=TARGET, tolerance_mm=1.5), act, task, 100, 300,
+                   1000).summary()
+    with open_rig(config, session=session, plate_model=model) as rig:
+        on_rig_eval = closed_loop(PlateEnv(rig=rig, start=START, target=TARGET, tolerance_mm=1.5), act, 5, 300)
+    return {"simulated_success": sim.success_rate, "simulated_median_plays": sim.median_plays,
+            "rig_success": on_rig_eval["success_rate"], "rig_median_plays": on_rig_eval["median_plays"]}
+
+
+def train_on_rig(config, model, work: Path, seeds: tuple[int, ...] = (0, 1, 2, 3, 4),
+                 resume_seeds: tuple[int, ...] = (0,)) -> dict:
+    """The learner on the virtual rig for ``seeds``, and for ``resume_seeds`` an interrupted and resumed run; see the
+    module's notes."""
     import copy
 
     import torch
 
     from chladni_models.envs import PlateEnv
     from chladni_models.learning import config_from_dict
-    from chladni_models.learning.loop import evaluate, train
+    from chladni_models.learning.loop import train
     from chladni_models.rig import open_rig
     from chladni_models.task import Task
 
@@ -223,36 +306,88 @@ def train_on_rig(config, model, work: Path, seeds: tuple[int, ...] = (0, 1, 2, 3
     out: dict = {"seeds": {}}
     for seed in seeds:
         states: dict = {}
-        result, task, plays, seconds = run(seed, str(seed), keep=states if seed == 0 else None)
+        result, task, plays, seconds = run(seed, str(seed), keep=states if seed in resume_seeds else None)
 
-        def act(xy, learner=result.learner):
-            return learner.act(np.asarray(xy, float), explore=False)
-
-        sim = evaluate(PlateEnv(model=model, start=START, target=TARGET, tolerance_mm=1.5), act, task, 100, 300,
-                       1000).summary()
-        with open_rig(config, session=work / f"s-train-eval-{seed}", plate_model=model) as rig:
-            on_rig_eval = closed_loop(PlateEnv(rig=rig, start=START, target=TARGET, tolerance_mm=1.5),
-                                      lambda xy, a=act: a(xy), 5, 300)
-        out["seeds"][str(seed)] = {"training_plays": plays, "training_s": round(seconds, 1),
-                                   "simulated_success": sim.success_rate, "simulated_median_plays": sim.median_plays,
-                                   "rig_success": on_rig_eval["success_rate"],
-                                   "rig_median_plays": on_rig_eval["median_plays"]}
-        if seed == 0:
-            resumed, _, _, _ = run(0, "resumed", resume=states[10])
+        row = out["seeds"][str(seed)] = {"training_plays": plays, "training_s": round(seconds, 1),
+                                         **greedy_policy_results(result.learner, task, config, model,
+                                                                 work / f"s-train-eval-{seed}")}
+        if seed in resume_seeds:
+            resumed, _, _, _ = run(seed, f"resumed-{seed}", resume=states[10])
             same_log = [tuple(r) for r in resumed.log] == [tuple(r) for r in result.log]
             a, b = result.learner.state_dict(), resumed.learner.state_dict()
             same_weights = all(torch.equal(torch.as_tensor(a[k]), torch.as_tensor(b[k])) for k in a)
-            out["resumed_after_10_same_log"] = bool(same_log)
-            out["resumed_after_10_same_weights"] = bool(same_weights)
+            row["resumed_after_10_same_log"] = bool(same_log)
+            row["resumed_after_10_same_weights"] = bool(same_weights)
+    return out
+
+
+def train_cli(config, model, model_path: Path, work: Path, seeds: tuple[int, ...]) -> dict:
+    """``chladni train --rig`` itself, per seed: a run left alone, and the same run stopped by SIGTERM after its
+    checkpoint of episode 10 and continued by ``chladni train --resume``; the two must be the same run."""
+    import signal
+
+    import torch
+
+    from chladni_models.policy import load_policy
+    from chladni_models.task import Task
+
+    rig_json = config.path
+    options = ["--rig", rig_json, "--model", model_path, "--start", "10,10", "--target", "40,10", "--episodes", "20",
+               "--eval-every", "0", "--checkpoint-every", "5", "-q"]
+
+    def train(*argv) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "pipelines", "train", *map(str, argv)], cwd=REPO,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def episodes_played(session: Path) -> int:
+        try:
+            return int(pd.read_csv(session / "tracker.csv", usecols=["episode"])["episode"].max()) + 1
+        except (OSError, ValueError, pd.errors.EmptyDataError):
+            return 0
+
+    out: dict = {}
+    for seed in seeds:
+        whole, cut = work / f"cli-run-{seed}", work / f"cli-run-{seed}-resumed"
+        t0 = time.perf_counter()
+        if train(*options, "--seed", seed, "--out", whole, "--session", work / f"s-cli-{seed}").wait():
+            raise SystemExit(f"chladni train --rig failed for seed {seed}")
+        seconds = time.perf_counter() - t0
+        session = work / f"s-cli-{seed}-cut"
+        job = train(*options, "--seed", seed, "--out", cut, "--session", session)
+        # Episode 12 under way: the checkpoint of episode 10 is on disk (checkpoints every 5 episodes).
+        while job.poll() is None and episodes_played(session) < 13:
+            time.sleep(0.2)
+        job.send_signal(signal.SIGTERM)
+        stopped_rc = job.wait()
+        stopped_after = episodes_played(session)
+        rc = train("--resume", cut, "--rig", rig_json, "--session", work / f"s-cli-{seed}-rest", "-q").wait()
+        a = pd.read_parquet(whole / "learning_log.parquet")
+        b = pd.read_parquet(cut / "learning_log.parquet") if rc == 0 else None
+        wa = torch.load(whole / "policy.pt", weights_only=True)
+        wb = torch.load(cut / "policy.pt", weights_only=True) if rc == 0 else {}
+        learner, doc = load_policy(whole)
+        out[str(seed)] = {"training_s": round(seconds, 1), "training_plays": int(a["plays"].sum()),
+                          "training_episodes_successful": int(a["success"].sum()),
+                          **greedy_policy_results(learner, Task.from_dict(doc["task"]), config, model,
+                                                  work / f"s-cli-eval-{seed}"),
+                          "stopped_rc": stopped_rc, "stopped_in_episode": stopped_after, "resumed_rc": rc,
+                          "same_learning_log": bool(b is not None and a.equals(b)),
+                          "same_weights": bool(wb and wa.keys() == wb.keys()
+                                               and all(torch.equal(torch.as_tensor(wa[k]), torch.as_tensor(wb[k]))
+                                                       for k in wa))}
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", help="a policy trained by `chladni train` on the real plate (default: train one)")
+    parser.add_argument("--run3", action="append", default=[],
+                        help="policy3: a three-particle policy trained by `chladni train` on the real plate (repeat "
+                             "for several seeds)")
     parser.add_argument("--parts", default="policy,greedy3,latency,plays")
     parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--plays", type=int, default=1000)
+    parser.add_argument("--latency-plays", type=int, default=100, help="latency: plays per number of particles")
     parser.add_argument("--frame-px", type=int, default=1024)
     parser.add_argument("--truth", help="gap: the demo recording's truth plate")
     parser.add_argument("--fitted", help="gap: the model fitted from the demo recording")
@@ -261,6 +396,7 @@ def main() -> None:
     parser.add_argument("--work", help="the working folder (default: a new one; an old one's finished parts are "
                                        "reused)")
     parser.add_argument("--train-seeds", default="0,1,2,3,4")
+    parser.add_argument("--resume-seeds", default="0", help="train: the seeds also interrupted and resumed")
     parser.add_argument("--out", help="also write the JSON here")
     args = parser.parse_args()
 
@@ -281,15 +417,14 @@ def main() -> None:
     model.write(model_path)
     config = rig_config(work, model_path, args.frame_px)
     report: dict = {"plate": "2020 real plate (maps-2020-5.mat)", "frame_px": args.frame_px,
-                    "machine": "2 cores shared by six engineers' jobs"}
+                    "train_frame_px": args.train_frame_px, "cpus": os.cpu_count(),
+                    "load_average_1min": {"start": os.getloadavg()[0]}}
 
     def greedy_for(target):
         controller = GreedyController(model, target)
         return lambda: (lambda xy: int(controller.act(np.asarray(xy)[None])[0]))
 
     if "policy" in parts:
-        from chladni_models.policy import load_policy
-
         run = args.run
         if run is None:
             run = str(work / "run")
@@ -297,17 +432,14 @@ def main() -> None:
             subprocess.run([sys.executable, "-m", "pipelines", "train", "--model", str(model_path), "--start",
                             "10,10", "--target", "40,10", "--out", run, "--seed", "0"], check=True, cwd=REPO)
             report["train_s"] = round(time.perf_counter() - t0, 1)
-        learner, doc = load_policy(run)
-
-        def policy_for():
-            return lambda xy: learner.act(np.asarray(xy, float), explore=False)
-
-        sim = closed_loop(PlateEnv(model=model, start=START, target=TARGET, tolerance_mm=1.5), policy_for(),
-                          args.runs, 300)
-        t0 = time.perf_counter()
-        rig, latency = on_rig(config, model, work / "s-policy", START, TARGET, policy_for, args.runs, 300)
-        report["policy"] = {"run": run, "algo": doc["algo"], "episodes": doc["episodes"], "simulation": sim,
-                            "virtual_rig": rig, "rig_s": round(time.perf_counter() - t0, 1), "latency": latency}
+        report["policy"] = policy_on_rig(Path(run), model, config, work / "s-policy", args.runs)
+    if "policy3" in parts:
+        if not args.run3:
+            parser.error("policy3 needs --run3 RUN (a three-particle policy trained by `chladni train`)")
+        report["policy3"] = {}
+        for k, run in enumerate(args.run3):
+            report["policy3"][run] = policy_on_rig(Path(run), model, config, work / f"s-policy3-{k}", args.runs,
+                                                   particles=3)
     if "greedy3" in parts:
         sim = closed_loop(PlateEnv(model=model, start=START3, target=TARGET3, tolerance_mm=1.5),
                           greedy_for(TARGET3)(), args.runs, 300)
@@ -325,7 +457,7 @@ def main() -> None:
             with open_rig(config, session=work / f"s-latency-{p}", plate_model=model) as rig:
                 env = PlateEnv(rig=rig, start=start.tolist(), target=target.tolist(), tolerance_mm=0.2)
                 plays = 0
-                while plays < 100:
+                while plays < args.latency_plays:
                     _, info = env.reset(seed=plays)
                     xy = info["positions_mm"]
                     for _ in range(25):
@@ -366,9 +498,15 @@ def main() -> None:
                                "max_tracking_error_mm": worst, "latency": latency_summary(rig)}
     if "gap" in parts:
         report["gap"] = gap(args, work)
+    if "train-cli" in parts:
+        train_config = rig_config(work, model_path, args.train_frame_px)
+        report["train_cli"] = train_cli(train_config, model, model_path, work,
+                                        tuple(int(v) for v in args.resume_seeds.split(",") if v))
     if "train" in parts:
         report["train"] = train_on_rig(rig_config(work, model_path, args.train_frame_px), model, work,
-                                       tuple(int(v) for v in args.train_seeds.split(",")))
+                                       tuple(int(v) for v in args.train_seeds.split(",")),
+                                       tuple(int(v) for v in args.resume_seeds.split(",") if v))
+    report["load_average_1min"]["end"] = os.getloadavg()[0]
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:

@@ -4,11 +4,17 @@ Beside trackpy in the same process. For each scale (10 and 16 px/mm, 0.6 mm ball
 
 1. a realistic synthetic recording (``look="realistic"``, 5 % of the balls touching a neighbour, the camera's
    default dust) is written to a temporary folder;
-2. its first ``--frames`` frames are decoded into memory and both detectors run on them: frames per second,
-   recall, false detections and RMS error at rest against the truth (trackpy's ``locate`` with its minimum
-   mass tuned on the truth, the best it can do; chladni calibrated on the recording as ``chladni track`` does);
+2. its first ``--frames`` rest frames are decoded into memory and both detectors run on them ``--repeats``
+   times (the fastest pass of each is timed: a pass of 30 frames is short enough for one busy moment of the
+   machine to move it by a quarter): frames per second, recall, false detections and RMS error at rest against
+   the truth (trackpy's ``locate`` with its minimum mass tuned on the truth, the best it can do, untimed; chladni
+   calibrated on four frames of the recording as ``chladni track`` does, timed apart: the detection rate is over
+   the frames alone, and the rate with the calibration is given both within these frames and spread over the
+   whole recording, as ``track`` pays it once);
 3. ``track`` runs end to end (one core, decoding included) and ``samples`` on its tracks: the share of true
-   samples recovered, of displacements within 0.01 mm of the truth, the p99 error and the spurious samples.
+   samples recovered, of displacements within 0.01 mm of the truth, the p99 error and the spurious samples;
+   then ``chladni track`` as a command (start-up, decoding, linking and writing included) with ``--jobs 1``
+   and ``--jobs 2``.
 
 Then the dense clusters (50 balls packed in a 6 mm disc, shadowed by their neighbours): recall and RMS error;
 and, when ``../shared/real_footage`` is present, the ball count per frame of the real GIF.
@@ -21,6 +27,8 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import logging
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -52,10 +60,14 @@ def _score(found: list[np.ndarray], truth: list[np.ndarray], match_px: float) ->
             "rms_px": float(np.sqrt((e**2).sum(1).mean())) if len(e) else float("nan")}
 
 
-def _sample_figures(samples: pd.DataFrame, true_samples: pd.DataFrame) -> dict[str, float]:
+def _sample_figures(samples: pd.DataFrame, true_samples: pd.DataFrame, dust_mm: np.ndarray) -> dict[str, float]:
     from chladni_models.samples import displacement_errors
 
     err = displacement_errors(samples, true_samples, match_radius_mm=0.05)
+    # The errors come in the order of samples.groupby("play"); a spurious sample is "at dust" within 0.1 mm of a speck.
+    ordered = pd.concat([g for _, g in samples.groupby("play")]) if len(samples) else samples
+    wrong = ordered[~np.isfinite(err)][["x_mm", "y_mm"]].to_numpy()
+    at_dust = int((cKDTree(dust_mm).query(wrong)[0] < 0.1).sum()) if len(dust_mm) and len(wrong) else 0
     recovered = 0
     for play, t in true_samples.groupby("play"):
         s = samples[samples["play"] == play]
@@ -66,7 +78,7 @@ def _sample_figures(samples: pd.DataFrame, true_samples: pd.DataFrame) -> dict[s
     return {"true": len(true_samples), "recovered": recovered / max(len(true_samples), 1),
             "within_10um": float(np.mean(err <= 0.01)) if len(err) else float("nan"),
             "p99_um": 1000 * float(np.percentile(finite, 99)) if len(finite) else float("nan"),
-            "spurious": int((~np.isfinite(err)).sum()), "samples": len(samples)}
+            "spurious": int((~np.isfinite(err)).sum()), "at_dust": at_dust, "samples": len(samples)}
 
 
 def _recording(px_per_mm: float, args: argparse.Namespace, tmp: Path) -> tuple[dict, dict]:
@@ -76,7 +88,7 @@ def _recording(px_per_mm: float, args: argparse.Namespace, tmp: Path) -> tuple[d
     from chladni_models.recording import open_recording
     from chladni_models.reference_plate import reference_plate
     from chladni_models.samples import samples_from_recording
-    from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
+    from chladni_models.synth_recording import DUST_FILE, TRUTH_FILE, SynthRecordingParameters, synth_recording
     from chladni_models.tracking import calibrate, detection_parameters, track
     from chladni_models.tracking.detection import _plate_mask, make_detector
 
@@ -103,8 +115,13 @@ def _recording(px_per_mm: float, args: argparse.Namespace, tmp: Path) -> tuple[d
     t0 = time.perf_counter()
     p = calibrate(probe, p, mask, roi)
     det = make_detector(p, mask, roi)
-    ours = [np.column_stack(det.detect(images[k])[:2]) for k in rest]
-    ours_fps = len(rest) / (time.perf_counter() - t0)
+    calibration_s = time.perf_counter() - t0
+    detect_s = np.inf
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        ours = [np.column_stack(det.detect(images[k])[:2]) for k in rest]
+        detect_s = min(detect_s, time.perf_counter() - t0)
+    ours_fps = len(rest) / detect_s
     ours_score = _score(ours, true_xy, d_px / 2)
 
     trackpy.quiet()
@@ -115,21 +132,35 @@ def _recording(px_per_mm: float, args: argparse.Namespace, tmp: Path) -> tuple[d
     n0 = len(true_xy[0])
     # Tuned with the truth: halfway (geometric) between the dimmest ball and the brightest non-ball.
     minmass = float(np.sqrt(top[n0 - 1] * top[n0])) if len(top) > n0 else 0.0
-    t0 = time.perf_counter()
-    tp = [trackpy.locate(images[k], tp_d, minmass=minmass, engine=engine)[["x", "y"]].to_numpy() for k in rest]
-    tp_fps = len(rest) / (time.perf_counter() - t0)
+    tp_s = np.inf
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        tp = [trackpy.locate(images[k], tp_d, minmass=minmass, engine=engine)[["x", "y"]].to_numpy() for k in rest]
+        tp_s = min(tp_s, time.perf_counter() - t0)
+    tp_fps = len(rest) / tp_s
     tp_score = _score(tp, true_xy, d_px / 2)
 
     t0 = time.perf_counter()
     tracks, meta = track(rec, jobs=1, progress=False)
     e2e_fps = n / (time.perf_counter() - t0)
+    command_fps = {}
+    for jobs in (1, 2):
+        # The command as a user runs it: a fresh interpreter, its imports, decoding, linking, the Parquet file.
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "pipelines.cli", "track", str(folder), "--jobs", str(jobs), "--out",
+                        str(tmp / f"tracks_{px_per_mm:g}_{jobs}.parquet"), "-q"], check=True,
+                       cwd=Path(__file__).resolve().parents[1], stdout=subprocess.DEVNULL)
+        command_fps[jobs] = n / (time.perf_counter() - t0)
     samples, smeta = samples_from_recording(tracks, rec)
     true_samples, _ = samples_from_recording(truth, rec, average_rest=False)
-    figures = _sample_figures(samples, true_samples)
-    figures.update(e2e_fps=e2e_fps, frames=n, stuck=smeta["counts"]["stuck_particles"],
+    dust = pd.read_csv(folder / DUST_FILE)[["x_mm", "y_mm"]].to_numpy()
+    figures = _sample_figures(samples, true_samples, dust)
+    figures.update(e2e_fps=e2e_fps, frames=n, stuck=smeta["counts"]["stuck_particles"], command_fps=command_fps,
                    locate="geometry" if meta["detection"]["profile"] else "centroid")
     return ({"px_per_mm": px_per_mm, "d_px": d_px, "ours_fps": ours_fps, "tp_fps": tp_fps, "engine": engine,
-             "ours": ours_score, "tp": tp_score, "frames": len(rest)}, figures)
+             "ours": ours_score, "tp": tp_score, "frames": len(rest), "calibration_s": calibration_s,
+             "with_calibration_fps": len(rest) / (calibration_s + detect_s),
+             "amortised_fps": n / (calibration_s + n / ours_fps), "recording_frames": n}, figures)
 
 
 def _packed_disc(rng: np.random.Generator, centre: np.ndarray, n: int = 50, diameter_mm: float = 0.6,
@@ -199,6 +230,8 @@ def _real_footage() -> dict[str, float] | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=30, help="rest frames both detectors process (default: 30)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="passes of both detectors over those frames; the fastest is timed (default: 3)")
     parser.add_argument("--particles", type=int, default=100, help="balls on the plate (default: 100)")
     parser.add_argument("--notes", type=int, default=12, help="notes of the truth plate (default: 12)")
     parser.add_argument("--plays", type=int, default=2, help="plays per note (default: 2)")
@@ -215,6 +248,11 @@ def main() -> None:
             print(f"{'':34s}{'chladni':>12s}{'trackpy':>12s}")
             print(f"{'detection, frames/s':34s}{det['ours_fps']:12.1f}{det['tp_fps']:12.2f}   ratio "
                   f"{det['ours_fps'] / det['tp_fps']:.1f}x (trackpy engine {det['engine']})")
+            print(f"{'  calibration, s (once)':34s}{det['calibration_s']:12.3f}")
+            print(f"{'  with it, over these frames':34s}{det['with_calibration_fps']:12.1f}{'':12s}   ratio "
+                  f"{det['with_calibration_fps'] / det['tp_fps']:.1f}x")
+            print(f"{'  with it, over the recording':34s}{det['amortised_fps']:12.1f}{'':12s}   ratio "
+                  f"{det['amortised_fps'] / det['tp_fps']:.1f}x ({det['recording_frames']} frames)")
             print(f"{'RMS error at rest, mm':34s}{det['ours']['rms_px'] / px_per_mm:12.4f}"
                   f"{det['tp']['rms_px'] / px_per_mm:12.4f}")
             print(f"{'recall':34s}{det['ours']['recall']:12.4f}{det['tp']['recall']:12.4f}")
@@ -223,7 +261,10 @@ def main() -> None:
             print(f"chladni track end to end ({s['locate']}), 1 core: {s['e2e_fps']:.1f} frames/s over {s['frames']} "
                   f"frames; samples {s['samples']} of {s['true']} true: recovered {100 * s['recovered']:.2f} %, "
                   f"within 0.01 mm {100 * s['within_10um']:.2f} %, p99 {s['p99_um']:.1f} um, spurious "
-                  f"{s['spurious']} ({100 * s['spurious'] / max(s['samples'], 1):.3f} %), stuck tracks {s['stuck']}")
+                  f"{s['spurious']} ({100 * s['spurious'] / max(s['samples'], 1):.3f} %, {s['at_dust']} at dust), "
+                  f"stuck tracks {s['stuck']}")
+            print("chladni track command (start-up and writing included): "
+                  + ", ".join(f"--jobs {j}: {v:.1f} frames/s" for j, v in s["command_fps"].items()))
             c = _clusters(px_per_mm, args)
             print(f"dense clusters (50 balls in a 6 mm disc, {args.clusters} frames): recall "
                   f"{100 * c['recall']:.1f} %, RMS {c['rms_mm']:.4f} mm, false {c['false_per_frame']:.2f} per frame")

@@ -125,7 +125,7 @@ from .rig import (
 # --- Sweeps and batches of recordings on Dask
 from .sweep import (
     RESULTS_COLUMNS, RESULTS_FILE, Cell, Sweep, SweepOutcome, dask_client, map_ordered, pin_threads, read_sweep,
-    results_frame, run_cell, run_sweep,
+    restore_allocator, results_frame, run_cell, run_sweep,
 )
 
 __all__ = [
@@ -411,6 +411,7 @@ __all__ = [
     "refine_placement",
     "repair_session",
     "resolve_notes",
+    "restore_allocator",
     "results_frame",
     "rig_envs",
     "rig_plate_model",

@@ -117,3 +117,46 @@ def test_bad_options():
         LiveTracker(corners, (50.0, 50.0), 0.6, gate_mm=0.0)
     with pytest.raises(RuntimeError, match="start the tracker"):
         LiveTracker(corners, (50.0, 50.0), 0.6).update(np.zeros((100, 100), np.uint8))
+
+
+def blobs_frame(xy_mm: np.ndarray, brightness: list[float], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A 384 px frame of a 50 mm plate (square, untilted) with Gaussian balls of 0.6 mm of the given peak
+    brightness (0-1 of 200 grey levels) on a noisy background; returns the frame and its corners."""
+    px_per_mm = 384 / 50.0
+    yy, xx = np.mgrid[0:384, 0:384].astype(float)
+    image = 20.0 + np.random.default_rng(seed).normal(0.0, 2.0, (384, 384))
+    sigma_px = 0.6 * px_per_mm / 4
+    for (x, y), b in zip(np.asarray(xy_mm) * px_per_mm, brightness, strict=True):
+        image += 200.0 * b * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma_px ** 2))
+    corners = np.array([[0.0, 0.0], [384.0, 0.0], [384.0, 384.0], [0.0, 384.0]])
+    return np.clip(image, 0, 255).astype(np.uint8), corners
+
+
+def test_a_ball_dimmer_than_the_calibration_finds_is_found_at_the_start():
+    xy = np.array([[10.0, 10.0], [25.0, 25.0], [40.0, 40.0]])
+    frame, corners = blobs_frame(xy, [0.3, 1.0, 1.0])
+    tracker = LiveTracker(corners, (50.0, 50.0), 0.6)
+    tracker.calibrate([frame])
+    # The calibration's thresholds are set by the two bright balls: the dim one is below them.
+    assert len(tracker.detect(frame)) == 2
+    state = tracker.start(frame, xy)
+    assert state.seen.all()
+    np.testing.assert_allclose(state.xy_mm, xy, atol=0.1)
+
+
+def test_a_ball_that_dims_in_one_frame_is_looked_for_at_half_the_thresholds():
+    xy = np.array([[10.0, 10.0], [25.0, 25.0], [40.0, 40.0]])
+    frame, corners = blobs_frame(xy, [1.0, 1.0, 1.0])
+    tracker = LiveTracker(corners, (50.0, 50.0), 0.6)
+    tracker.start(frame, xy)
+    moved = xy + np.array([1.0, 0.5])
+    dim, _ = blobs_frame(moved, [0.3, 1.0, 1.0], seed=1)
+    assert len(tracker.detect(dim, tracker.xy_mm)) == 2  # not at the tracker's thresholds
+    state = tracker.update(dim)
+    assert state.seen.all() and (state.missed == 0).all()
+    np.testing.assert_allclose(state.xy_mm, moved, atol=0.1)
+    # Gone altogether, it is missed (and keeps its last position), while the others are followed.
+    gone, _ = blobs_frame(moved + 0.5, [0.0, 1.0, 1.0], seed=2)
+    state = tracker.update(gone)
+    assert state.seen.tolist() == [False, True, True] and state.missed.tolist() == [1, 0, 0]
+    np.testing.assert_allclose(state.xy_mm[0], moved[0], atol=0.1)

@@ -240,3 +240,79 @@ def test_an_unreachable_scheduler_is_one_line(folder):
 
     with pytest.raises(InputError, match=r"--scheduler tcp://127.0.0.1:9: cannot connect"):
         run_sweep(read_sweep(_sweep(folder)), folder / "out", scheduler="tcp://127.0.0.1:9", connect_timeout_s=1)
+
+
+_ALLOCATIONS = """
+import ctypes, sys
+import numpy as np
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+
+libc = ctypes.CDLL("libc.so.6")
+libc.mallinfo2.restype = MallInfo2
+if sys.argv[1] == "restore":
+    from chladni_models.sweep.cluster import restore_allocator
+    assert restore_allocator()
+for _ in range(3):
+    before = libc.mallinfo2().hblkhd  # bytes in chunks mapped on their own (not in the arena)
+    a = np.ones(2**20)  # 8 MB, made and freed: what a learner's refit does with its arrays
+    mapped = libc.mallinfo2().hblkhd - before
+    del a
+print(mapped)
+"""
+
+
+def _glibc_with_mallinfo2() -> bool:
+    import ctypes
+
+    try:
+        return hasattr(ctypes.CDLL("libc.so.6"), "mallinfo2")
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _glibc_with_mallinfo2(), reason="glibc's allocator only (mallinfo2: glibc 2.33 or later)")
+def test_workers_get_the_allocator_of_a_plain_process_back():
+    """Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536, which freezes glibc's mmap threshold at 128 kB: every
+    large array is then mapped anew (its pages faulted in each time). restore_allocator, run by the workers'
+    plugin, puts such arrays back in the arena, as a plain process does once it has freed one."""
+    import os
+    import subprocess
+    import sys
+
+    base = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+
+    def mapped_bytes(mode: str, **extra: str) -> int:
+        out = subprocess.run([sys.executable, "-c", _ALLOCATIONS, mode], env={**base, **extra},
+                             capture_output=True, text=True, check=True)
+        return int(out.stdout)
+
+    frozen = {"MALLOC_TRIM_THRESHOLD_": "65536"}  # what the nanny sets for its workers
+    assert mapped_bytes("keep", **frozen) >= 8 * 2**20  # the third array, too, mapped on its own
+    assert mapped_bytes("restore", **frozen) == 0
+    assert mapped_bytes("keep") == 0  # a plain process, for reference
+
+
+def _worker_environment(_: int) -> dict:
+    import os
+
+    return {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+
+
+def test_a_local_cluster_leaves_the_callers_environment_alone():
+    """Dask's nannies write their pre-spawn environment into the calling process; the engine puts it back, and
+    its workers start without the allocator setting that makes large arrays slow, one BLAS thread each."""
+    import os
+
+    import chladni_models  # noqa: F401  (its imports set variables of their own before the snapshot)
+    from chladni_models.sweep import dask_client
+
+    before = dict(os.environ)
+    with dask_client(workers=1) as client:
+        seen = client.submit(_worker_environment, 0).result()
+        assert dict(os.environ) == before
+    assert dict(os.environ) == before
+    assert seen == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}

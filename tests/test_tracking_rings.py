@@ -171,6 +171,7 @@ def _packed(rng: np.random.Generator, centre: np.ndarray, n: int = 50, a: float 
     return centre + lattice[np.argsort(np.hypot(*lattice.T))[:n]]
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_dense_cluster_of_the_realistic_camera():
     """50 balls packed in a 6 mm disc, shadowed by their neighbours, at 16 px/mm."""
     from chladni_models.recording import mm_to_px
@@ -190,9 +191,7 @@ def test_dense_cluster_of_the_realistic_camera():
     assert np.sqrt(np.mean(np.hypot(*err[ok].T) ** 2)) / cam.px_per_mm <= 0.01  # mm
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13 open: with the camera's final calibration (smaller, dimmer dust "
-                                      "specks and balls sprinkled in during the recording) 5 of 165 samples of this "
-                                      "recording are spurious (tracks near dust specks that pick up a passing ball)")
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # e.g. the square root of a negative mass on an empty gap
 def test_realistic_recording_end_to_end(tmp_path):
     """track + samples on a small realistic recording at 10 px/mm with touching balls and dust."""
     from chladni_models.recording import open_recording
@@ -208,8 +207,14 @@ def test_realistic_recording_end_to_end(tmp_path):
     rec = open_recording(folder)
     tracks, meta = track(rec, progress=False)
     assert meta["detection"]["locate"] == "auto" and meta["detection"]["profile"]
+    truth = pd.read_parquet(folder / TRUTH_FILE)
+    # One detection per ball in (nearly) every frame: the video's flat, noise-free background once gave
+    # thousands of candidates, thresholds learnt from them a hundredth of the balls', and 70 false detections
+    # per frame around the balls and at dust (a few of them linked into spurious samples).
+    extra = tracks.groupby("frame").size() - truth.groupby("frame").size()
+    assert extra.abs().max() <= 2 and (extra == 0).mean() >= 0.95
     samples, _ = samples_from_recording(tracks, rec)
-    true_samples, _ = samples_from_recording(pd.read_parquet(folder / TRUTH_FILE), rec, average_rest=False)
+    true_samples, _ = samples_from_recording(truth, rec, average_rest=False)
     err = displacement_errors(samples, true_samples, match_radius_mm=0.05)
     assert len(samples) >= 0.98 * len(true_samples)
     assert np.isfinite(err).all()  # no spurious sample (dust is never a ball)

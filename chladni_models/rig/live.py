@@ -5,16 +5,17 @@ window around the particles' last positions (the plate box grown by the largest 
 ``gate_mm``), the detections are mapped to plate mm through the homography of the plate's corners, and the
 identities of the P controlled particles are kept by an optimal assignment (minimum total squared distance,
 ``scipy.optimize.linear_sum_assignment``) of the detections to their last positions; a detection farther than
-``gate_mm`` from a particle is not that particle. A particle that is not found keeps its last position and counts
-a missed frame; after ``max_lost_frames`` missed frames in a row it is lost, which ends the episode (the safety
-rule of ``rig.json``).
+``gate_mm`` from a particle is not that particle. A particle that is not found is looked for again at half the
+thresholds near its last position; one still not found keeps its last position and counts a missed frame; after
+``max_lost_frames`` missed frames in a row it is lost, which ends the episode (the safety rule of ``rig.json``).
 
 Searching a window instead of the frame is what keeps the latency low: one particle at 1024 x 1024 px is a window
-of about 200 x 200 px. The detection threshold and minimum mass are calibrated once, on the first frames
-(:func:`chladni_models.tracking.calibrate`). Balls are located by their intensity centroid (the detector's
-``locate="centroid"``), not by fitting the learnt ring profile that ``chladni track`` uses: on 1024 px frames of the
-realistic synthetic camera the centroid is 1.5-2 ms per frame for 1-3 particles against 10-13 ms, and its error
-(0.016 mm, 0.3 px) is a hundredth of the arrival tolerance; the profile also needs several balls to be learnt.
+of about 200 x 200 px. The detection threshold and minimum mass are calibrated on the first frame
+(:func:`chladni_models.tracking.calibrate`) and tuned on the particles in it (:meth:`LiveTracker.tune`). Balls are
+located by their intensity centroid (the detector's ``locate="centroid"``), not by fitting the learnt ring profile
+that ``chladni track`` uses: on 1024 px frames of the realistic synthetic camera the centroid is 1.5-2 ms per frame
+for 1-3 particles against 10-13 ms, and its error (0.016 mm, 0.3 px) is a hundredth of the arrival tolerance; the
+profile also needs several balls to be learnt.
 """
 
 from __future__ import annotations
@@ -35,6 +36,12 @@ logger = logging.getLogger(__name__)
 
 #: Largest move of a particle in one play that the tracker follows, mm (the lab's balls move at most about 4 mm).
 DEFAULT_GATE_MM = 5.0
+
+
+def _scaled(params: DetectionParameters, factor: float) -> DetectionParameters:
+    """``params`` with the detection threshold, the coarse threshold and the minimum mass times ``factor``."""
+    return dataclasses.replace(params, threshold=params.threshold * factor, min_mass=params.min_mass * factor,
+                               coarse_threshold=params.coarse_threshold * factor)
 
 
 def _centroid(params: DetectionParameters) -> DetectionParameters:
@@ -147,28 +154,44 @@ class LiveTracker:
         self.tuned = False
 
     def tune(self, frame: np.ndarray, expected_mm: np.ndarray, radius_mm: float) -> float:
-        """Raise the calibrated thresholds as far as the particles at ``expected_mm`` allow, less a margin of 2.
+        """Scale the calibrated thresholds to the particles at ``expected_mm`` (half the highest level finding all).
 
         With one or two balls on the plate the calibration cannot tell balls from the texture's maxima and sets
         the thresholds at the texture: every frame then has hundreds of candidates to refine (36 ms instead of
-        1 ms at 1024 px). The thresholds and the minimum mass are doubled while every particle is still found
-        within ``radius_mm`` of where it is expected; half the last factor that finds them all is kept.
-        Returns that factor (1: unchanged).
+        1 ms at 1024 px). The other way round, a ball dimmer than the others (its look, the light) can be found
+        with hardly any margin, and lost after its next move. So the calibrated thresholds and minimum mass are
+        scaled by powers of 2 (up to 32, down to 1/8) to the highest factor at which every particle is still
+        found within ``radius_mm`` of where it is expected. Where that factor is 1 or more, half of it is kept:
+        the dimmest controlled ball stays a factor 2 above the thresholds. Below 1 (a ball the calibration does
+        not find) the factor itself is kept: half of it would reach the texture (30 ms frames at 1024 px), and
+        :meth:`update` looks again at half the thresholds for a particle it does not find. Returns the factor
+        kept (relative to the calibration).
         """
         expected = np.asarray(expected_mm, dtype=float).reshape(-1, 2)
         base = self.params
-        best = 1.0
-        for factor in (2.0, 4.0, 8.0, 16.0, 32.0):
-            self.params = dataclasses.replace(base, threshold=base.threshold * factor, min_mass=base.min_mass * factor,
-                                              coarse_threshold=base.coarse_threshold * factor)
-            if (self._assign(expected, self.detect(frame, expected), radius_mm) < 0).any():
-                break
-            best = factor
-        keep = max(1.0, best / 2)
-        self.params = dataclasses.replace(base, threshold=base.threshold * keep, min_mass=base.min_mass * keep,
-                                          coarse_threshold=base.coarse_threshold * keep)
+
+        def finds_all(factor: float) -> bool:
+            self.params = _scaled(base, factor)
+            return not (self._assign(expected, self.detect(frame, expected), radius_mm) < 0).any()
+
+        best: float | None = None
+        if finds_all(1.0):
+            best = 1.0
+            for factor in (2.0, 4.0, 8.0, 16.0, 32.0):
+                if not finds_all(factor):
+                    break
+                best = factor
+        else:
+            best = next((f for f in (0.5, 0.25, 0.125) if finds_all(f)), None)
+        keep = 1.0 if best is None else best / 2 if best >= 1 else best
+        self.params = _scaled(base, keep)
         self.tuned = True
-        logger.info("live tracker thresholds raised x%g (the particles stay found up to x%g)", keep, best)
+        if best is None:
+            logger.info("live tracker: not every particle is found near where it is expected, even at 1/8 of "
+                        "the calibrated thresholds; they are kept")
+        else:
+            logger.info("live tracker thresholds x%g of the calibration (every particle is found up to x%g)", keep,
+                        best)
         return keep
 
     def window(self, frame_shape: tuple[int, int], xy_mm: np.ndarray | None) -> tuple[slice, slice]:
@@ -188,15 +211,17 @@ class LiveTracker:
         y1 = min(height, int(np.ceil(pts_px[:, 1].max())) + m + 1)
         return slice(y0, max(y0 + 1, y1)), slice(x0, max(x0 + 1, x1))
 
-    def detect(self, frame: np.ndarray, near_mm: np.ndarray | None = None) -> np.ndarray:
+    def detect(self, frame: np.ndarray, near_mm: np.ndarray | None = None, *,
+               params: DetectionParameters | None = None) -> np.ndarray:
         """Balls in ``frame`` (in the window around ``near_mm``, else on the whole plate), plate mm (n, 2).
 
-        Balls more than a diameter off the plate (the mount, reflections) are left out.
+        Balls more than a diameter off the plate (the mount, reflections) are left out. ``params`` replaces the
+        tracker's detection parameters for this call.
         """
         if not self.calibrated:
             self.calibrate([frame])
         rows, cols = self.window(frame.shape, near_mm)
-        found = detect_frame(frame[rows, cols], self.params)
+        found = detect_frame(frame[rows, cols], params or self.params)
         if found.empty:
             return np.empty((0, 2))
         xy_px = np.column_stack([found["x_px"].to_numpy() + cols.start, found["y_px"].to_numpy() + rows.start])
@@ -240,7 +265,12 @@ class LiveTracker:
             match = self._assign(expected, found, gate)
             if (match >= 0).all():
                 self.tune(frame, found[match], self.particle_diameter_mm)
-                found = self.detect(frame, None)
+            else:
+                # A particle below the calibrated thresholds: the thresholds are lowered until a ball is found
+                # within a few diameters of where each particle is expected (no farther: lower thresholds find
+                # texture too).
+                self.tune(frame, expected, min(gate, 3 * self.particle_diameter_mm))
+            found = self.detect(frame, None)
         match = self._assign(expected, found, gate)
         self.xy_mm = expected.copy()
         self.missed = np.zeros(len(expected), np.int64)
@@ -251,7 +281,22 @@ class LiveTracker:
         if self.xy_mm is None:
             raise RuntimeError("start the tracker before updating it")
         found = self.detect(frame, self.xy_mm)
-        return self._apply(found, self._assign(self.xy_mm, found, self.gate_mm))
+        match = self._assign(self.xy_mm, found, self.gate_mm)
+        missing = match < 0
+        if missing.any():
+            # A ball can be dimmer in one frame than in the others (its look as it rolls, the light): looked for
+            # again at half the thresholds, near where the missing particles were, before it counts as missed.
+            again = self.detect(frame, self.xy_mm[missing], params=_scaled(self.params, 0.5))
+            # Only the balls no seen particle took: the seen ones keep theirs.
+            for xy in found[match[~missing]]:
+                again = again[np.hypot(*(again - xy).T) > 0.5 * self.particle_diameter_mm]
+            extra = self._assign(self.xy_mm[missing], again, self.gate_mm)
+            if (extra >= 0).any():
+                n_found = len(found)
+                found = np.concatenate([found, again])
+                match = match.copy()
+                match[np.flatnonzero(missing)[extra >= 0]] = n_found + extra[extra >= 0]
+        return self._apply(found, match)
 
     def _apply(self, found: np.ndarray, match: np.ndarray) -> TrackState:
         assert self.xy_mm is not None and self.missed is not None

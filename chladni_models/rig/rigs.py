@@ -44,9 +44,24 @@ if TYPE_CHECKING:
     from ..plate_model import PlateModel
     from .config import RigConfig
 
-__all__ = ["CameraRig", "VirtualRig", "ask_operator", "open_rig", "rig_plate_model"]
+__all__ = ["CameraRig", "VirtualRig", "ask_operator", "open_rig", "rig_plate_model", "runqueue_wait_ms"]
 
 logger = logging.getLogger(__name__)
+
+_SCHEDSTAT = Path("/proc/thread-self/schedstat")
+
+
+def runqueue_wait_ms() -> float:
+    """How long this thread has waited for a CPU so far (runnable, not running), ms; NaN where unknown.
+
+    Linux's ``/proc/thread-self/schedstat`` (its second field, ns). The difference over the loop's window is the
+    part of its wall time that belongs to other processes on a busy machine, not to the loop: the loop's own
+    time is the wall time less this wait. Reading it costs about 5 us.
+    """
+    try:
+        return int(_SCHEDSTAT.read_bytes().split()[1]) / 1e6
+    except (OSError, IndexError, ValueError):
+        return float("nan")
 
 
 def ask_operator(message: str) -> None:
@@ -100,6 +115,9 @@ class CameraRig:
     cpu_latencies_ms : list of float
         The same in this thread's CPU time (``time.thread_time``), ms: the latency on one core of its own, without
         the waits for other processes of a shared machine.
+    wait_latencies_ms : list of float
+        Of each latency, the time this thread waited for a CPU while other processes ran (:func:`runqueue_wait_ms`;
+        NaN off Linux), ms: ``latencies_ms - wait_latencies_ms`` is the loop's own wall time.
     plays, episode : int
         Plays so far, in this episode (``plays_in_episode``) and the episode's index (-1 before the first reset).
     state : TrackState or None
@@ -133,7 +151,9 @@ class CameraRig:
         self.home_controller_model = home_model
         self.latencies_ms: list[float] = []
         self.cpu_latencies_ms: list[float] = []
+        self.wait_latencies_ms: list[float] = []
         self._cpu_frame = 0.0
+        self._wait_frame = 0.0
         self.plays = 0
         self.plays_in_episode = 0
         self.episode = -1
@@ -156,6 +176,7 @@ class CameraRig:
         """A new frame from the camera (kept as the rig's current frame)."""
         frame, taken = self.camera.grab()
         self._cpu_frame = time.thread_time()
+        self._wait_frame = runqueue_wait_ms()
         self._frame_id += 1
         self._frame, self.frame_time_s = frame, taken
         return frame
@@ -244,11 +265,13 @@ class CameraRig:
         decided = time.perf_counter()
         latency_ms = (decided - self.frame_time_s) * 1000.0
         cpu_ms = (time.thread_time() - self._cpu_frame) * 1000.0
+        wait_ms = runqueue_wait_ms() - self._wait_frame
         if not 0 <= note < self.n_notes:
             raise ValueError(f"note index must be 0-{self.n_notes - 1}, got {note}")
         if phase == "control":
             self.latencies_ms.append(latency_ms)
             self.cpu_latencies_ms.append(cpu_ms)
+            self.wait_latencies_ms.append(wait_ms)
         self._write_pending()
         assert self.state is not None and self._frame is not None
         before = (self._frame_id, self._frame)

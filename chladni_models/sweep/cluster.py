@@ -19,7 +19,7 @@ from typing import Any
 
 from ..errors import InputError
 
-__all__ = ["THREAD_ENVIRONMENT", "dask_client", "map_ordered", "pin_threads"]
+__all__ = ["THREAD_ENVIRONMENT", "dask_client", "map_ordered", "pin_threads", "restore_allocator"]
 
 logger = logging.getLogger(__name__)
 
@@ -41,20 +41,48 @@ def pin_threads() -> None:
     threadpool_limits(limits=1)
 
 
+#: glibc's ``mallopt`` parameters (malloc.h) and the values a plain process's dynamic thresholds reach on a 64-bit
+#: machine (DEFAULT_MMAP_THRESHOLD_MAX, and twice that for trimming).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_BYTES = 32 * 2**20
+
+
+def restore_allocator() -> bool:
+    """Give this process the memory allocator's behaviour of a plain Python process (glibc only).
+
+    Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``:
+    hand freed memory back to the OS at once). Setting it also freezes glibc's mmap threshold at 128 kB, so every
+    array above that is mapped and unmapped anew: a learner that builds arrays of its transitions at every refit
+    then spends its time in the kernel (measured: a three-particle training of 1,500 episodes took 16 s of system
+    time in ``chladni train`` and 59 s in a sweep's worker, for the same 102-106 s of user time). Returns whether
+    the thresholds were set.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, Windows, musl without mallopt): nothing to undo
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_BYTES)) and bool(
+        mallopt(_M_TRIM_THRESHOLD, 2 * _MMAP_THRESHOLD_BYTES))
+
+
 def _plugin() -> Any:
     from distributed.diagnostics.plugin import WorkerPlugin
 
     class OneThread(WorkerPlugin):
-        """Pins each worker to one torch and BLAS thread when it starts (and on every worker that joins)."""
+        """Pins each worker to one torch and BLAS thread and restores the allocator's thresholds when it starts
+        (and on every worker that joins)."""
 
         name = "chladni-one-thread"
 
         def setup(self, worker: Any) -> None:
             pin_threads()
+            restore_allocator()
 
     return OneThread()
-
-
 
 
 def _client(scheduler: str | None, workers: int | None, timeout_s: float) -> tuple[Any, Any]:
@@ -70,10 +98,23 @@ def _client(scheduler: str | None, workers: int | None, timeout_s: float) -> tup
             return Client(scheduler, timeout=timeout_s, set_as_default=False), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise InputError(None, f"--scheduler {scheduler}: cannot connect ({' '.join(str(exc).split())})") from None
+    import dask
+
     n = workers or os.cpu_count() or 1
-    # The scheduler's HTTP server (health, metrics) on a free loopback port: 8787 may be another cluster's.
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=":0", silence_logs=logging.ERROR, env=dict(THREAD_ENVIRONMENT))
+    # The nannies write their pre-spawn environment into this process's os.environ before they spawn a worker
+    # (Dask's way of passing it on): without MALLOC_TRIM_THRESHOLD_ in it (None unsets it; see restore_allocator)
+    # and with this process's environment put back once the workers run, so what this process starts later
+    # (a fitting pool, a subprocess) gets the environment the user gave it.
+    environment = dict(os.environ)
+    try:
+        with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+            # The scheduler's HTTP server (health, metrics) on a free loopback port: 8787 may be another cluster's.
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=":0", silence_logs=logging.ERROR, env=dict(THREAD_ENVIRONMENT))
+    finally:
+        if dict(os.environ) != environment:
+            os.environ.clear()
+            os.environ.update(environment)
     try:
         return Client(cluster, set_as_default=False), cluster
     except BaseException:

@@ -32,7 +32,7 @@ detection
 calibration
     :func:`calibrate`: the balls' profile (rings), the detection thresholds and minimum mass from a few frames.
 geometry
-    Detection by geometry: the matched filter, the two-stage ray fit, the shape tests, :func:`learn_geometry`.
+    Detection by geometry: the matched filter, the ray fit, the shape tests, :func:`learn_geometry`.
 rings
     The radial profile of a ball and :class:`RingRefiner`, the vectorised ray fit of it.
 linking

@@ -4,13 +4,15 @@ The plate's background is removed by a grey opening over 1.5 diameters (it reads
 balls of a cluster, where a local mean would read their light). Candidates are the maxima of a matched filter,
 the learnt ring (dark centre, bright crest) made zero-mean over the ball's disc: it peaks once at a ring's
 centre, twice for two touching balls, and responds to a shadowed ball's own contrast inside a cluster. Each
-candidate is located in two stages: the profile of the image smoothed by ``noise_size_px`` (which converges from
-a pixel away), then the profile of the nearly unsmoothed image (smoothing mixes a ring's uneven brightness into
-its shape and would bias the centre). A candidate is a ball when its rays carry the profile with a median
-amplitude of at least ``min_amplitude`` (a dust speck lights one or two rays), its image correlates with the
-profile (``min_score``), its edge radius is near the profile's (``radius_tolerance_px``) and its mass passes
-``min_mass``. Before a profile is learnt (:func:`learn_geometry`), a Gaussian blur of a quarter diameter, which
-fills a ring's dark centre, stands in for the matched filter.
+candidate is located from the filter's sub-pixel peak (within a few tenths of a pixel of the centre) by fitting
+the profile of the nearly unsmoothed image (smoothing mixes a ring's uneven brightness into its shape and would
+bias the centre); the profile of the image smoothed by ``noise_size_px``, which converges from a pixel away,
+serves the calibration, whose balls start from a blurred map. A candidate is a ball when its rays carry the
+profile with a median amplitude of at least ``min_amplitude`` (a dust speck lights one or two rays), its image
+correlates with the profile (``min_score``), its edge radius is near the profile's (``radius_tolerance_px``) and
+its mass passes ``min_mass``; these thresholds are fractions of the balls' own medians, learnt by
+:func:`learn_geometry`. Before a profile is learnt, a Gaussian blur of a quarter diameter, which fills a ring's dark
+centre, stands in for the matched filter.
 
 Classes and functions
 ---------------------
@@ -42,7 +44,8 @@ FINE_NOISE_PX = 0.35
 class _Frame:
     """One frame prepared for detection: the plate region flattened (its background removed) and smoothed."""
 
-    def __init__(self, shape: tuple[int, ...], origin: tuple[int, int], smooth: np.ndarray, fine: np.ndarray) -> None:
+    def __init__(self, shape: tuple[int, ...], origin: tuple[int, int], smooth: np.ndarray | None,
+                 fine: np.ndarray) -> None:
         self.shape = shape
         self.origin = origin
         self.smooth_roi = smooth
@@ -95,48 +98,61 @@ class GeometryDetector:
         self.bg_box = k
         self.mask_small = None
         self.template = None
+        self.learning = learning
         #: Sub-pixel offsets (x, y) of the last candidates from their integer pixels, px.
         self.start: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))
         if learning:
             return
-        # The first stage only needs to bring the centre within the second stage's reach: a looser stop.
-        self.stage1 = RingRefiner(np.asarray(p.profile), d, iterations=4, tolerance_px=0.02)
-        self.stage2 = RingRefiner(np.asarray(p.fine_profile), d, iterations=3)
-        self.edge_px = float(self.stage2.shape["edge_px"])
+        # One fit from the matched filter's peak: a first fit of the smoothed profile (which converges from a pixel
+        # away) before it changed the RMS error at rest by less than 0.1 um on the realistic look at 10 and
+        # 16 px/mm, and cost as much again. A ball leaves the iterations once its centre moves less than 0.01 px
+        # (0.005 px: the same RMS error to 0.01 um, a third more iterations).
+        self.refiner = RingRefiner(np.asarray(p.fine_profile), d, iterations=4, tolerance_px=0.01)
+        self.edge_px = float(self.refiner.shape["edge_px"])
         self.tolerance_px = p.radius_tolerance_px or max(0.6, 0.3 * self.edge_px)
         # The matched filter: the fine profile (a ring's dark centre and its bright crest), zero-mean over the
         # ball's disc and half a pixel beyond, at full resolution. Its response peaks sharply at a ball's centre,
         # so touching balls give two peaks and a ring one, and it reads a ring's own contrast, which a shadowed
         # ball keeps inside a cluster (measured on 50 balls packed in a 6 mm disc at 16 px/mm: recall 100 %
         # against 96 % on the 2x-downsampled image).
-        reach = self.stage2.shape["edge_px"] + 0.5
+        reach = self.refiner.shape["edge_px"] + 0.5
         m = math.ceil(reach)
         k = np.arange(-m, m + 1, dtype=float)
         r = np.hypot(k[None, :], k[:, None])
         inside = r <= reach
-        template = np.interp(r, self.stage2.radii, self.stage2.profile)
+        template = np.interp(r, self.refiner.radii, self.refiner.profile)
         template = np.where(inside, template - template[inside].mean(), 0.0)
         self.template = (template / np.abs(template).sum()).astype(np.float32)
 
     def prepare(self, image: np.ndarray) -> _Frame:
-        """The plate region of a frame without its background, smoothed for the two stages of the fit."""
+        """The plate region of a frame without its background, nearly unsmoothed for the fit (and smoothed by
+        ``noise_size_px`` for the calibration's blurred map and first fits)."""
         import cv2
 
         roi = self.base.roi
         sub = image[roi] if roi is not None else image
-        sub = sub.astype(np.float32)
-        if self.p.dark:
-            sub = 255.0 - sub
-        h, w = sub.shape
         f = self.bg_factor
-        small = cv2.resize(sub, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA) if f > 1 else sub
+        if sub.dtype == np.uint8 and f == 1:
+            # 8-bit frames: the grey opening of the integers is exact in 8 bits and three times faster there; the
+            # mean over the box is taken in float.
+            sub8 = cv2.bitwise_not(sub) if self.p.dark else sub
+            sub = sub8.astype(np.float32)
+            small = sub8
+        else:
+            sub = sub.astype(np.float32)
+            if self.p.dark:
+                sub = 255.0 - sub
+            small = sub
+        h, w = sub.shape
+        if f > 1:
+            small = cv2.resize(sub, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
         bg = cv2.dilate(cv2.erode(small, self.bg_kernel, borderType=cv2.BORDER_REPLICATE), self.bg_kernel,
                         borderType=cv2.BORDER_REPLICATE)
-        bg = cv2.blur(bg, (self.bg_box, self.bg_box), borderType=cv2.BORDER_REPLICATE)
+        bg = cv2.boxFilter(bg, cv2.CV_32F, (self.bg_box, self.bg_box), borderType=cv2.BORDER_REPLICATE)
         if f > 1:
             bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
         flat = cv2.subtract(sub, bg)
-        smooth = cv2.GaussianBlur(flat, (0, 0), self.p.noise_size_px)
+        smooth = cv2.GaussianBlur(flat, (0, 0), self.p.noise_size_px) if self.learning else None
         fine = cv2.GaussianBlur(flat, (0, 0), FINE_NOISE_PX)
         origin = (roi[0].start, roi[1].start) if roi is not None else (0, 0)
         return _Frame(image.shape, origin, smooth, fine)
@@ -204,15 +220,12 @@ class GeometryDetector:
 
     def locate(self, frame: _Frame, iy: np.ndarray, ix: np.ndarray,
                start: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-        """Both stages of the fit for candidates at integer ``(iy, ix)`` (from sub-pixel offsets ``start``, px);
-        adds ``mass`` and ``size``."""
-        p1 = frame.patches("smooth", iy, ix, self.stage1.big_half)
-        o1 = self.stage1.refine_patches(p1, *(start if start is not None else (None, None)), score=False)
-        p2 = frame.patches("fine", iy, ix, self.stage2.big_half)
-        o2 = self.stage2.refine_patches(p2, o1["dx"], o1["dy"])
-        mass, size = _mass_size(p1, o2["dx"], o2["dy"], self.edge_px + 1.0)
-        o2["mass"], o2["size"] = mass, size
-        return o2
+        """The fit for candidates at integer ``(iy, ix)`` (from sub-pixel offsets ``start``, px); adds ``mass``
+        and ``size``."""
+        patches = frame.patches("fine", iy, ix, self.refiner.big_half)
+        o = self.refiner.refine_patches(patches, *(start if start is not None else (None, None)))
+        o["mass"], o["size"] = _mass_size(patches, o["dx"], o["dy"], self.edge_px + 1.0)
+        return o
 
     def detect(self, image: np.ndarray, threshold: float | None = None,
                min_mass: float | None = None) -> tuple[np.ndarray, ...]:
@@ -225,21 +238,21 @@ class GeometryDetector:
         if not len(iy):
             return empty, empty, empty, empty, empty
         o = self.locate(frame, iy, ix, self.start)
+        # Rays: a ball's fit uses 87-100 % of its rays on the realistic look, a shadowed one in a cluster fewer; a
+        # candidate beside a touching pair, fitted to parts of both rings, 42 %.
         keep = ((o["score"] >= p.min_score) & (np.abs(o["radius"] - self.edge_px) <= self.tolerance_px)
-                & (o["rays"] >= 0.4) & (o["amplitude"] >= p.min_amplitude)
+                & (o["rays"] >= 0.45) & (o["amplitude"] >= p.min_amplitude)
                 & (o["mass"] >= (p.min_mass if min_mass is None else min_mass)))
         x, y = ix[keep] + o["dx"][keep], iy[keep] + o["dy"][keep]
         mass, size, peak, score = o["mass"][keep], o["size"][keep], peak[keep], o["score"][keep]
         if len(x) > 1:
-            # Two candidates of one ball converge to the same place: keep the one that fits better.
-            from scipy.spatial import cKDTree
-
-            pairs = cKDTree(np.column_stack([x, y])).query_pairs(0.4 * p.diameter_px, output_type="ndarray")
-            if len(pairs):
-                drop = np.where(score[pairs[:, 0]] >= score[pairs[:, 1]], pairs[:, 1], pairs[:, 0])
-                ok = np.ones(len(x), bool)
-                ok[drop] = False
-                x, y, mass, size, peak = x[ok], y[ok], mass[ok], size[ok], peak[ok]
+            # Two balls' centres are a diameter apart at least. Much closer ones are two candidates of one ball, or
+            # a candidate beside a touching pair or inside a cluster fitted to parts of its neighbours: from the
+            # best fit down, each is kept unless a kept one lies within 0.6 diameters (greedy, so a dropped
+            # candidate drops nothing). Not closer to a diameter: a recording's stated diameter may be too large
+            # (the shared footage's touching rings are 0.67 of the 6 px it is tracked with).
+            ok = _suppress(x, y, score, 0.6 * p.diameter_px)
+            x, y, mass, size, peak = x[ok], y[ok], mass[ok], size[ok], peak[ok]
         return x, y, mass, size, peak
 
 
@@ -258,20 +271,34 @@ def _suppress(x: np.ndarray, y: np.ndarray, value: np.ndarray, radius: float) ->
         return keep
     rank = np.empty(len(x), np.int64)
     rank[np.argsort(-value, kind="stable")] = np.arange(len(x))
-    # Only points with a neighbour need the greedy pass: walk them from the largest down.
+    # The greedy pass in rounds over all pairs at once: a point all of whose larger neighbours are settled is
+    # kept unless one of them was kept. Each round settles at least the largest unsettled point; chains of
+    # side lobes are a few points long, so it takes a few rounds (a loop over the pairs took 0.2-0.4 ms per frame).
     a, b = pairs[:, 0], pairs[:, 1]
     hi = np.where(rank[a] < rank[b], a, b)
     lo = np.where(rank[a] < rank[b], b, a)
-    order = np.argsort(rank[hi], kind="stable")
-    hi, lo = hi[order], lo[order]
-    for h, low in zip(hi.tolist(), lo.tolist(), strict=True):
-        if keep[h]:
-            keep[low] = False
-    return keep
+    state = np.zeros(len(x), np.int8)  # 0 unsettled, 1 kept, -1 dropped
+    while True:
+        unsettled = state == 0
+        if not unsettled.any():
+            break
+        blocked = np.zeros(len(x), bool)
+        blocked[lo[state[hi] == 1]] = True
+        waiting = np.zeros(len(x), bool)
+        waiting[lo[state[hi] == 0]] = True
+        state[unsettled & blocked] = -1
+        state[unsettled & ~blocked & ~waiting] = 1
+    return state == 1
 
 
 def _mass_size(patches: np.ndarray, cx: np.ndarray, cy: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """Integrated band-pass in an anti-aliased disc of ``radius`` about each centre, and its radius of gyration."""
+    """Integrated band-pass in an anti-aliased disc of ``radius`` about each centre, and its radius of gyration.
+
+    The flattened frame dips below zero where the smoothed background overshoots a dark gap; those pixels hold
+    no light of a ball and count as zero (as the centroid's band-pass is clipped at zero), so the mass is never
+    negative and the radius of gyration is a real number even for a candidate on an empty gap.
+    """
+    patches = np.maximum(patches, 0.0)
     side = patches.shape[1]
     k = np.arange(side, dtype=np.float32) - side // 2
     dx = k[None, None, :] - cx[:, None, None].astype(np.float32)
@@ -292,21 +319,39 @@ def _isolated(x: np.ndarray, y: np.ndarray, distance: float) -> np.ndarray:
     return d[:, 1] > distance
 
 
-def _candidates(det: GeometryDetector, images: list[np.ndarray], k_sigma: float) -> tuple[list[tuple], float]:
-    """Candidates above ``k_sigma`` times the blob map's noise in each image, and that noise (median)."""
+def _candidates(det: GeometryDetector, frames: list[_Frame], k_sigma: float,
+                maps: list[tuple[np.ndarray, int]] | None = None, floor: float = 0.0) -> tuple[list[tuple], float]:
+    """Candidates above ``k_sigma`` times the blob map's noise (and above ``floor``) in each prepared frame, and
+    that noise (median); ``maps`` are the frames' blob maps when already computed."""
     found = []
     noises = []
-    for image in images:
-        frame = det.prepare(image)
-        blob, scale = det.blob_map(frame)
+    for k, frame in enumerate(frames):
+        blob, scale = maps[k] if maps is not None else det.blob_map(frame)
         plate = det.plate(blob)
         region = blob[plate.astype(bool)] if plate is not None else blob.ravel()
-        sample = np.abs(region[:: max(1, region.size // 200_000)])
+        sample = np.abs(region[:: max(1, region.size // 50_000)])
         # The map is clipped or signed: its noise is read from the median absolute value of the background.
-        noises.append(float(np.percentile(sample, 50)) / 0.6745 + 1e-6)
-        iy, ix, value = det.candidates(frame, blob, scale, k_sigma * noises[-1])
+        noises.append(float(np.median(sample)) / 0.6745 + 1e-6)
+        iy, ix, value = det.candidates(frame, blob, scale, max(k_sigma * noises[-1], floor))
         found.append((frame, iy, ix, value, det.start))
     return found, float(np.median(noises))
+
+
+def _teacher_value(det: GeometryDetector, maps: list[tuple[np.ndarray, int]],
+                   teachers: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    """Median blob-map value at the balls the profile was learnt from (full-frame pixels ``teachers``; the
+    largest within a pixel, as the maps' peaks and the learning map's differ by up to one), 0 without any."""
+    roi = det.base.roi
+    y0, x0 = (roi[0].start, roi[1].start) if roi is not None else (0, 0)
+    values = [np.empty(0)]
+    for (blob, scale), (ty, tx) in zip(maps, teachers, strict=True):
+        if len(ty):
+            h, w = blob.shape
+            y = np.clip((ty - y0) // scale, 1, h - 2)
+            x = np.clip((tx - x0) // scale, 1, w - 2)
+            values.append(np.max([blob[y + a, x + b] for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0))
+    values = np.concatenate(values)
+    return float(np.median(values)) if values.size else 0.0
 
 
 def learn_geometry(images: list[np.ndarray], p: DetectionParameters, mask: np.ndarray | None,
@@ -331,7 +376,9 @@ def learn_geometry(images: list[np.ndarray], p: DetectionParameters, mask: np.nd
         or ``p`` unchanged when too few balls are seen to learn from.
     """
     d = p.diameter_px
-    found, noise = _candidates(GeometryDetector(p, mask, roi, learning=True), images, 5.0)
+    learner = GeometryDetector(p, mask, roi, learning=True)
+    frames = [learner.prepare(image) for image in images]
+    found, noise = _candidates(learner, frames, 5.0)
     values = np.concatenate([f[3] for f in found]) if found else np.empty(0)
     if values.size < 3:
         return p
@@ -341,8 +388,10 @@ def learn_geometry(images: list[np.ndarray], p: DetectionParameters, mask: np.nd
     half = math.ceil(0.75 * d + 2) + RingRefiner.SHIFT + 2
     p1s, p2s = [], []
     starts = []
+    teachers = []
     for frame, iy, ix, value, (sx, sy) in found:
         sel = (value > 0.5 * ref) & _isolated(ix.astype(float), iy.astype(float), 1.6 * d)
+        teachers.append((iy[sel], ix[sel]))
         if sel.any():
             p1s.append(frame.patches("smooth", iy[sel], ix[sel], half))
             p2s.append(frame.patches("fine", iy[sel], ix[sel], half))
@@ -369,32 +418,47 @@ def learn_geometry(images: list[np.ndarray], p: DetectionParameters, mask: np.nd
     learnt = dataclasses.replace(p, profile=tuple(float(v) for v in profile),
                                  fine_profile=tuple(float(v) for v in fine))
     full = GeometryDetector(learnt, mask, roi)
-    found, noise = _candidates(full, images, 5.0)
-    values = np.concatenate([f[3] for f in found])
-    cut = split(values)
-    ref = float(np.median(values[values > cut])) if cut is not None else float(np.median(values))
-    # Thresholds from every candidate of the frames, located with the learnt profiles.
-    full = GeometryDetector(learnt, mask, roi)
-    scores, masses, amplitudes = [], [], []
+    # The learning frames serve again: the fit reads their nearly unsmoothed image, which is the same.
+    maps = [full.blob_map(frame) for frame in frames]
+    # A compressed video's flat background gives thousands of maxima above five times the map's noise; locating
+    # them all would take most of the calibration. Only those above a thirtieth of the learning balls' value
+    # are candidates, a quarter of the lowest threshold that can follow from them.
+    found, noise = _candidates(full, frames, 5.0, maps, 0.03 * _teacher_value(full, maps, teachers))
+    # Every candidate located with the learnt profiles. The balls among them are the ones the profile fits on
+    # (nearly) every ray; the thresholds are fractions of the balls' own medians. Not of all the candidates
+    # above a split of their values: on a sparse plate the texture's candidates outnumber the balls many times
+    # (40 balls on 582 px: 8000 candidates), the split then falls inside the texture, and thresholds a
+    # hundredth of the balls' let the matched filter's side lobes around every ball through as balls.
+    values, scores, masses, amplitudes, rays = [], [], [], [], []
     for frame, iy, ix, value, (sx, sy) in found:
-        sel = value > (cut if cut is not None else 0.0)
-        if sel.any():
-            o = full.locate(frame, iy[sel], ix[sel], (sx[sel], sy[sel]))
+        if len(iy):
+            o = full.locate(frame, iy, ix, (sx, sy))
+            values.append(value)
             scores.append(o["score"])
             masses.append(o["mass"])
             amplitudes.append(o["amplitude"])
-    score = np.concatenate(scores)
-    mass = np.concatenate(masses)
-    amplitude = np.concatenate(amplitudes)
-    good = score > 0.5
-    med_score = float(np.median(score[good])) if good.any() else 0.9
+            rays.append(o["rays"])
+    value, score, mass, amplitude, used = (np.concatenate(v) if v else np.empty(0)
+                                           for v in (values, scores, masses, amplitudes, rays))
+    good = (score >= 0.8) & (used >= 0.8)
+    cut = split(value[good]) if good.sum() >= 4 else None
+    if cut is not None:
+        # A few texture candidates fit by chance, with a value orders of magnitude below the balls'.
+        good &= value > cut
+    if good.sum() < 3:
+        logger.info("the learnt profile fits too few candidates: located by their intensity centroid")
+        return p
+    ref = float(np.median(value[good]))
+    med_score = float(np.median(score[good]))
     # Balls correlate with their profile at 0.95-1; a dust speck or a scratch far less.
     min_score = p.min_score or min(0.6, med_score - 0.3)
     shape = profile_shape(fine, d)
-    logger.debug("geometry: profile %s, noise %.2f, ball peak %.1f, score %.3f, mass %.0f", shape, noise, ref,
-                 med_score, float(np.median(mass[good])) if good.any() else 0.0)
+    logger.debug("geometry: profile %s, noise %.2f, %d balls of %d candidates, ball peak %.1f, score %.3f, "
+                 "mass %.0f, amplitude %.1f", shape, noise, int(good.sum()), len(value), ref, med_score,
+                 float(np.median(mass[good])), float(np.median(amplitude[good])))
+    # Low fractions of the balls' medians: a ball shadowed inside a cluster keeps about a third of its light.
     return dataclasses.replace(
         learnt, min_score=min_score,
         threshold=p.threshold or max(6 * noise, 0.12 * ref),
-        min_mass=p.min_mass or 0.08 * float(np.median(mass[good] if good.any() else mass)),
-        min_amplitude=p.min_amplitude or 0.12 * float(np.median(amplitude[good] if good.any() else amplitude)))
+        min_mass=p.min_mass or 0.08 * float(np.median(mass[good])),
+        min_amplitude=p.min_amplitude or 0.12 * float(np.median(amplitude[good])))

@@ -145,32 +145,64 @@ class RingRefiner:
         # p = a T + c T' + b per ray, with c = -a s: one pseudo-inverse serves every ray of every ball.
         design = np.column_stack([t, dt, np.ones_like(t)])
         self.pinv = np.linalg.pinv(design)  # (3, J)
+        self.pinv_t = np.ascontiguousarray(self.pinv.T)
         self.design = design
+        self.gram = design.T @ design  # a fit's squared norm is coef' gram coef
+        # The circle fit's basis (3, K): 1, cos, sin of each ray, and its products (K, 9) for the normal equations.
+        self.basis = np.stack([np.ones(rays), self.cos, self.sin])
+        self.basis_products = (self.basis[:, None, :] * self.basis[None, :, :]).reshape(9, rays).T
         self.t_all = np.interp(self.r_all, self.radii, self.profile)
         self.edge_px = edge
         self.m = math.ceil(r_hi) + 1
+        self._offset_cache: dict[tuple[int, float, float], tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def big_half(self) -> int:
         """Half-size of the patches :meth:`refine_patches` takes."""
         return self.m + self.SHIFT + 1
 
-    def _sample(self, patches: np.ndarray, cx: np.ndarray, cy: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """Bilinear samples (n, N_RAYS, len(r)) of the patches on rays from (cx, cy) (patch-centre offsets)."""
+    def _sample(self, patches: np.ndarray, cx: np.ndarray, cy: np.ndarray, r: np.ndarray,
+                rows: np.ndarray | None = None) -> np.ndarray:
+        """Bilinear samples (m, N_RAYS, len(r)) of the patches on rays from (cx, cy) (patch-centre offsets, px) of
+        the balls ``rows`` (default: all of them)."""
+        import cv2
+
         n, side, _ = patches.shape
         half = side // 2
-        ux = (self.cos[:, None] * r[None, :]).astype(np.float32)
-        uy = (self.sin[:, None] * r[None, :]).astype(np.float32)
+        ux, uy = self._offsets(r)
         x = np.clip((half + cx.astype(np.float32))[:, None, None] + ux[None], 0, side - 1.001)
         y = np.clip((half + cy.astype(np.float32))[:, None, None] + uy[None], 0, side - 1.001)
-        x0 = x.astype(np.int32)  # floor: x >= 0
-        y0 = y.astype(np.int32)
-        fx = x - x0
-        fy = y - y0
-        # The four neighbours in one gather: patch offset of the ball + row-major offset of the pixel.
-        base = (np.arange(n, dtype=np.int64) * side * side)[:, None, None] + y0 * side + x0
-        v = patches.reshape(-1)[base[..., None] + np.array([0, 1, side, side + 1])]
-        return ((v[..., 0] * (1 - fx) + v[..., 1] * fx) * (1 - fy) + (v[..., 2] * (1 - fx) + v[..., 3] * fx) * fy)
+        # The patches stacked into one image, each ball's rows offset by its index: OpenCV's remap (exact,
+        # float bilinear weights) samples them all at once, about five times faster than a numpy gather. The
+        # clip above keeps every sample inside its own patch.
+        m, k, j = x.shape
+        ids = np.arange(n) if rows is None else np.asarray(rows)
+        # remap takes images of fewer than 32,767 rows (SHRT_MAX), the source and the map alike: a frame with more
+        # balls than that allows is sampled in chunks of balls, each of its own patches (the same samples).
+        chunk = (32_766 // max(side, k))
+        if n <= chunk and m <= chunk:
+            y += (ids.astype(np.float32) * side)[:, None, None]
+            out = cv2.remap(patches.reshape(n * side, side), x.reshape(m * k, j), y.reshape(m * k, j),
+                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            return out.reshape(m, k, j)
+        out = np.empty((m, k, j), np.float32)
+        for a in range(0, m, chunk):
+            sel = ids[a:a + chunk]
+            yy = y[a:a + chunk] + (np.arange(len(sel), dtype=np.float32) * side)[:, None, None]
+            out[a:a + chunk] = cv2.remap(np.ascontiguousarray(patches[sel]).reshape(len(sel) * side, side),
+                                         x[a:a + chunk].reshape(-1, j), yy.reshape(-1, j), cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_REPLICATE).reshape(len(sel), k, j)
+        return out
+
+    def _offsets(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ray sample offsets (N_RAYS, len(r)) from a centre, px (float32, cached per radii)."""
+        key = (len(r), float(r[0]), float(r[-1]))
+        cached = self._offset_cache.get(key)
+        if cached is None:
+            cached = ((self.cos[:, None] * r[None, :]).astype(np.float32),
+                      (self.sin[:, None] * r[None, :]).astype(np.float32))
+            self._offset_cache[key] = cached
+        return cached
 
     def refine_patches(self, patches: np.ndarray, cx: np.ndarray | None = None,
                        cy: np.ndarray | None = None, *, score: bool = True) -> dict[str, np.ndarray]:
@@ -193,38 +225,41 @@ class RingRefiner:
             the image with the profile around the final centre, -1 to 1), ``rays`` (share of rays used).
         """
         n = len(patches)
-        patches = patches.astype(np.float32, copy=False)
+        patches = np.ascontiguousarray(patches, dtype=np.float32)
         cx = np.zeros(n) if cx is None else np.asarray(cx, float).copy()
         cy = np.zeros(n) if cy is None else np.asarray(cy, float).copy()
-        c, s_ = self.cos[None, :], self.sin[None, :]
         d_r = np.zeros(n)
         used = np.zeros(n)
         amp = np.zeros(n)
+        j = len(self.r)
         # Balls whose centre has settled leave the iterations (most do after two).
         active = np.arange(n)
         for _ in range(self.iterations):
             if not len(active):
                 break
-            rays = self._sample(patches[active], cx[active], cy[active], self.r)  # (m, K, J)
-            coef = rays @ self.pinv.T  # (m, K, 3): a, c, b
+            # In double precision: the residual below is a difference of two sums of squares.
+            rays = self._sample(patches, cx[active], cy[active], self.r, active).astype(np.float64)  # (m, K, J)
+            coef = rays @ self.pinv_t  # (m, K, 3): a, c, b
             a = coef[..., 0]
-            fit = coef @ self.design.T
-            resid = np.sqrt(((rays - fit) ** 2).mean(axis=2))
-            a_med = np.median(np.maximum(a, 0), axis=1, keepdims=True)
+            # The residual of each ray's least-squares fit: what the fit (a projection) leaves of the ray.
+            flat_rays, flat_coef = rays.reshape(-1, j), coef.reshape(-1, 3)
+            resid = np.sqrt(np.maximum(np.einsum("ij,ij->i", flat_rays, flat_rays)
+                                       - np.einsum("ij,ij->i", flat_coef @ self.gram, flat_coef), 0.0) / j
+                            ).reshape(a.shape)
+            a_med = _row_median(np.maximum(a, 0))[:, None]
             with np.errstate(invalid="ignore", divide="ignore"):
                 shift = -coef[..., 1] / a
             # A ray is used where it holds a clear piece of the ball: a third of the median amplitude, a
             # modest shift and a residual not far above the ball's typical one (else a neighbour or a gap).
-            ok = (a > 0.33 * a_med) & (np.abs(shift) < 1.5) & (resid <= 2.5 * np.median(resid, axis=1,
-                                                                                       keepdims=True) + 1e-6)
+            ok = (a > 0.33 * a_med) & (np.abs(shift) < 1.5) & (resid <= 2.5 * _row_median(resid)[:, None] + 1e-6)
             w = np.where(ok, np.minimum(a, 2 * a_med) ** 2, 0.0)
             shift = np.where(ok, shift, 0.0)
-            sol = self._circle(shift, w, c, s_)
+            sol = self._circle(shift, w)
             # One robust round: drop rays whose shift is far from the fitted circle.
-            e = shift - (sol[:, :1] + sol[:, 1:2] * c + sol[:, 2:3] * s_)
+            e = shift - sol @ self.basis
             mad = np.sqrt((w * e * e).sum(1, keepdims=True) / np.maximum(w.sum(1, keepdims=True), 1e-12))
             w = np.where(np.abs(e) <= np.maximum(2.5 * mad, 0.15), w, 0.0)
-            sol = self._circle(shift, w, c, s_)
+            sol = self._circle(shift, w)
             step = np.clip(sol[:, 1:], -1.0, 1.0)
             cx[active] = np.clip(cx[active] + step[:, 0], -self.SHIFT, self.SHIFT)
             cy[active] = np.clip(cy[active] + step[:, 1], -self.SHIFT, self.SHIFT)
@@ -242,15 +277,22 @@ class RingRefiner:
         return {"dx": cx, "dy": cy, "radius": self.edge_px + d_r, "amplitude": amp, "score": corr,
                 "rays": used}
 
-    @staticmethod
-    def _circle(shift: np.ndarray, w: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    def _circle(self, shift: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Weighted least squares of ``shift = dR + dx cos + dy sin`` per ball: (n, 3) of dR, dx, dy."""
-        basis = np.stack([np.ones_like(c[0]), c[0], s[0]])  # (3, K)
-        wb = w[:, None, :] * basis[None]  # (n, 3, K)
-        ata = wb @ basis.T  # (n, 3, 3)
-        atb = (wb * shift[:, None, :]).sum(2)
+        n = len(w)
+        # The normal equations' entries are weighted sums of the products of the basis rows: one product each.
+        ata = (w @ self.basis_products).reshape(n, 3, 3)
+        atb = (w * shift) @ self.basis.T
         bad = (w > 0).sum(1) < 6
         ata[bad] = np.eye(3)
         atb[bad] = 0.0
         ata += np.eye(3)[None] * (1e-9 * ata[:, :1, :1] + 1e-12)
         return np.linalg.solve(ata, atb[..., None])[..., 0]
+
+
+def _row_median(x: np.ndarray) -> np.ndarray:
+    """Median of each row of a 2-D array (``np.median(x, axis=1)`` without its overhead; no NaN expected)."""
+    k = x.shape[1]
+    lo, hi = (k - 1) // 2, k // 2
+    part = np.partition(x, (lo, hi), axis=1)
+    return 0.5 * (part[:, lo] + part[:, hi])
