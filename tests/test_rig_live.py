@@ -94,36 +94,6 @@ def test_the_window_holds_the_gate_around_every_particle(camera):
     assert full[1].stop - full[1].start > 0.85 * 384
 
 
-def test_particles_far_apart_are_searched_in_windows_of_their_own(camera):
-    tracker = tracker_for(camera, gate_mm=3.0)
-    spread = np.array([[8.0, 8.0], [42.0, 8.0], [8.0, 42.0], [42.0, 42.0], [25.0, 25.0], [26.0, 27.0]])
-    windows = tracker.windows((384, 384), spread)
-    one = tracker.window((384, 384), spread)
-
-    def area(w):
-        return (w[0].stop - w[0].start) * (w[1].stop - w[1].start)
-
-    assert len(windows) == 5  # the two particles near the centre share one
-    assert sum(area(w) for w in windows) < 0.4 * area(one)  # a third here (the margins weigh at 384 px)
-    for i, a in enumerate(windows):  # disjoint: no ball is searched twice
-        for b in windows[i + 1:]:
-            assert a[0].stop <= b[0].start or b[0].stop <= a[0].start or a[1].stop <= b[1].start \
-                or b[1].stop <= a[1].start
-    for xy in spread:  # each particle's own window lies inside one of them
-        r, c = tracker.window((384, 384), xy[None])
-        assert any(w[0].start <= r.start and r.stop <= w[0].stop and w[1].start <= c.start and c.stop <= w[1].stop
-                   for w in windows)
-    # Particles close together: one window, as before.
-    assert tracker.windows((384, 384), spread[4:]) == [tracker.window((384, 384), spread[4:])]
-    # The same particles are followed either way.
-    rng = np.random.default_rng(11)
-    state = tracker.start(camera.render(spread, rng=rng), spread)
-    moved = spread + np.array([0.8, -0.5])
-    state = tracker.update(camera.render(moved, rng=rng))
-    assert state.seen.all()
-    np.testing.assert_allclose(state.xy_mm, moved, atol=0.05)
-
-
 def test_tuning_raises_the_thresholds_above_the_texture(camera):
     rng = np.random.default_rng(6)
     xy = np.array([[15.0, 15.0]])

@@ -1,11 +1,11 @@
 """Live tracking: each frame to the positions of the P controlled particles on the plate, in mm.
 
-A frame is searched for balls with the project's detector (:func:`chladni_models.tracking.detect_frame`) in windows
-around the particles' last positions (each particle's box grown by the largest move of a play, ``gate_mm``;
-overlapping ones merged into one), the detections are mapped to plate mm through the homography of the plate's
-corners, and the identities of the P controlled particles are kept by an optimal assignment (minimum total squared
-distance, ``scipy.optimize.linear_sum_assignment``) of the detections to their last positions; a detection farther
-than ``gate_mm`` from a particle is not that particle. A particle that is not found is looked for again at half the
+A frame is searched for balls with the project's detector (:func:`chladni_models.tracking.detect_frame`) in one
+window around the particles' last positions (the plate box grown by the largest move of a play,
+``gate_mm``), the detections are mapped to plate mm through the homography of the plate's corners, and the
+identities of the P controlled particles are kept by an optimal assignment (minimum total squared distance,
+``scipy.optimize.linear_sum_assignment``) of the detections to their last positions; a detection farther than
+``gate_mm`` from a particle is not that particle. A particle that is not found is looked for again at half the
 thresholds near its last position; one still not found keeps its last position and counts a missed frame; after
 ``max_lost_frames`` missed frames in a row it is lost, which ends the episode (the safety rule of ``rig.json``).
 
@@ -211,38 +211,6 @@ class LiveTracker:
         y1 = min(height, int(np.ceil(pts_px[:, 1].max())) + m + 1)
         return slice(y0, max(y0 + 1, y1)), slice(x0, max(x0 + 1, x1))
 
-    def windows(self, frame_shape: tuple[int, int], xy_mm: np.ndarray | None) -> list[tuple[slice, slice]]:
-        """Disjoint frame regions that together hold the window of every particle last seen at ``xy_mm`` (None:
-        the whole plate), px slices.
-
-        Particles whose windows overlap share one window (their bounding box, grown until no two regions
-        overlap), so a ball is searched once; particles far apart get a window each, which keeps the searched
-        area, and the latency, near that of one particle per particle (ten spread over the plate: a fifth of
-        the plate instead of nearly all of it).
-        """
-        if xy_mm is None or len(xy_mm) <= 1:
-            return [self.window(frame_shape, xy_mm)]
-        boxes = [self.window(frame_shape, xy[None]) for xy in np.asarray(xy_mm, dtype=float)]
-        box = np.array([[r.start, r.stop, c.start, c.stop] for r, c in boxes])
-        merged = True
-        while merged and len(box) > 1:
-            merged = False
-            for i in range(len(box)):
-                over = ((box[:, 0] < box[i, 1]) & (box[i, 0] < box[:, 1]) & (box[:, 2] < box[i, 3])
-                        & (box[i, 2] < box[:, 3]))
-                over[i] = False
-                if over.any():
-                    group = np.flatnonzero(over | (np.arange(len(box)) == i))
-                    union = [box[group, 0].min(), box[group, 1].max(), box[group, 2].min(), box[group, 3].max()]
-                    box = np.vstack([np.delete(box, group, axis=0), union])
-                    merged = True
-                    break
-        one = self.window(frame_shape, xy_mm)
-        area = sum((b[1] - b[0]) * (b[3] - b[2]) for b in box)
-        if area >= 0.8 * (one[0].stop - one[0].start) * (one[1].stop - one[1].start):
-            return [one]  # hardly smaller: one detector call costs less than several over the same pixels
-        return [(slice(int(b[0]), int(b[1])), slice(int(b[2]), int(b[3]))) for b in box]
-
     def detect(self, frame: np.ndarray, near_mm: np.ndarray | None = None, *,
                params: DetectionParameters | None = None) -> np.ndarray:
         """Balls in ``frame`` (in the window around ``near_mm``, else on the whole plate), plate mm (n, 2).
@@ -252,15 +220,12 @@ class LiveTracker:
         """
         if not self.calibrated:
             self.calibrate([frame])
-        parts = []
-        for rows, cols in self.windows(frame.shape, near_mm):
-            found = detect_frame(frame[rows, cols], params or self.params)
-            if not found.empty:
-                parts.append(np.column_stack([found["x_px"].to_numpy() + cols.start,
-                                              found["y_px"].to_numpy() + rows.start]))
-        if not parts:
+        rows, cols = self.window(frame.shape, near_mm)
+        found = detect_frame(frame[rows, cols], params or self.params)
+        if found.empty:
             return np.empty((0, 2))
-        xy = px_to_mm(self.h_px_to_mm, np.concatenate(parts))
+        xy_px = np.column_stack([found["x_px"].to_numpy() + cols.start, found["y_px"].to_numpy() + rows.start])
+        xy = px_to_mm(self.h_px_to_mm, xy_px)
         d = self.particle_diameter_mm
         inside = (xy[:, 0] >= -d) & (xy[:, 0] <= self.plate_size_mm[0] + d) & (xy[:, 1] >= -d) \
             & (xy[:, 1] <= self.plate_size_mm[1] + d)
