@@ -1,13 +1,14 @@
 """Tracking benchmark: chladni's detection + linking against trackpy's batch + link on the same frames.
 
-A synthetic 1024 x 1024 recording with 40 balls (truth plate seed 0, one play per note) is written to a
+A synthetic 1024 x 1024 recording with 40 balls (truth plate seed 0, one play per note; the clean look of
+filled discs unless ``--look realistic``, which ``benchmarks/track_real.py`` measures in full) is written to a
 temporary folder; its frames are decoded once into memory, then both trackers run on the same frames in
 this process. Printed for each: frames per second of detection + linking, RMS localisation error, recall
 and false-positive rate against the truth (at rest and during plays). Then ``chladni track`` runs end to
 end on the video on one core (decoding included) and ``chladni samples`` on its tracks, giving the share
 of per-play displacements within 0.01 mm of the truth.
 
-Run: ``.venv/bin/python benchmarks/track.py [--frames N] [--size PX] [--particles N]``
+Run: ``.venv/bin/python benchmarks/track.py [--frames N] [--size PX] [--particles N] [--look clean|realistic]``
 """
 
 from __future__ import annotations
@@ -58,6 +59,9 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=1024, help="frame side, px (default: 1024)")
     parser.add_argument("--particles", type=int, default=40, help="balls on the plate (default: 40)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--look", choices=("clean", "realistic"), default="clean",
+                        help="the synthetic camera's look (default: clean, the figures of docs/benchmarks.md's "
+                             "clean-look table; the realistic look is benchmarks/track_real.py's)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -78,7 +82,7 @@ def main() -> None:
         t0 = time.perf_counter()
         synth_recording(reference_plate(args.seed), folder,
                         SynthRecordingParameters(n_particles=args.particles, plays_per_note=1, size_px=args.size,
-                                                 seed=args.seed), progress=False)
+                                                 seed=args.seed, look=args.look), progress=False)
         print(f"synthetic recording {args.size}x{args.size}, {args.particles} balls: "
               f"{time.perf_counter() - t0:.1f} s to write")
         rec = open_recording(folder)

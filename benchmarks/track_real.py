@@ -207,24 +207,39 @@ def _clusters(px_per_mm: float, args: argparse.Namespace) -> dict[str, float]:
     return {"recall": s["recall"], "rms_mm": s["rms_px"] / cam.px_per_mm, "false_per_frame": s["false_per_frame"]}
 
 
-def _real_footage() -> dict[str, float] | None:
-    """Ball counts per frame of the shared GIF (the logo and speed are outside the plate's square; the coloured
-    overlays are painted over), and the detections that sit still through every frame (dust would)."""
+def _real_footage() -> dict | None:
+    """Ball counts per frame of the shared GIF: the balls seen (the logo and speed are outside the plate's square;
+    the coloured overlays are painted over) and the balls present (seen, or hidden under an overlay:
+    ``tracking.footage.ball_counts``); the detections that sit still through every frame (dust would); and the
+    pair of frames 132 / 133, the same balls with the outline of the shape and without any overlay."""
     if not REAL_GIF.exists():
         return None
     from chladni_models.tracking import DetectionParameters, calibrate, detect_frame, link_video
-    from chladni_models.tracking.footage import overlay_free_frames
+    from chladni_models.tracking.footage import ball_counts, read_footage
 
-    images = [frame[:, 130:468] for frame in overlay_free_frames(REAL_GIF)]
+    frames, overlays = read_footage(REAL_GIF)
+    images = [frame[:, 130:468] for frame in frames]
+    overlays = [mask[:, 130:468] for mask in overlays]
     p = calibrate([images[0], images[len(images) // 2], images[-1]], DetectionParameters(diameter_px=6.0))
     found = [detect_frame(img, p).assign(frame=k) for k, img in enumerate(images)]
-    counts = np.array([len(f) for f in found])
+    xy = [f[["x_px", "y_px"]].to_numpy() for f in found]
+    counts = ball_counts(xy, overlays, 6.0)
     tracks = link_video(pd.concat(found, ignore_index=True), 3.0)
     per = tracks.groupby("particle").agg(n=("frame", "size"), sx=("x_px", "std"), sy=("y_px", "std"))
     still = per[(per["n"] >= 0.9 * len(images)) & (np.hypot(per["sx"], per["sy"]) < 0.5)]
-    return {"median": float(np.median(counts)), "min": int(counts.min()), "max": int(counts.max()),
-            "frames": {k: int(counts[k]) for k in (0, len(images) // 2, len(images) - 1)}, "still_tracks": len(still),
-            "locate": "geometry" if p.geometry else "centroid"}
+    pair = {}
+    if len(images) > 133:
+        a, b = xy[132], xy[133]
+        pair = {"with_outline": len(a), "without": len(b), "false": int((cKDTree(b).query(a)[0] >= 1.5).sum()),
+                "hidden": int((cKDTree(a).query(b)[0] >= 1.5).sum()), "balls_132": int(counts["balls"][132])}
+
+    def stats(v: pd.Series) -> tuple[float, int, int, float, float]:
+        return (float(v.median()), int(v.min()), int(v.max()), float(v.quantile(0.05)), float(v.quantile(0.95)))
+
+    picks = (0, 70, 90, len(images) - 1)
+    return {"seen": stats(counts["seen"]), "balls": stats(counts["balls"]),
+            "frames": {k: (int(counts["seen"][k]), int(counts["balls"][k])) for k in picks},
+            "still_tracks": len(still), "pair": pair, "locate": "geometry" if p.geometry else "centroid"}
 
 
 def main() -> None:
@@ -272,10 +287,17 @@ def main() -> None:
     if real is None:
         print(f"\nreal footage: {REAL_GIF} absent, skipped")
     else:
-        print(f"\nreal footage ({real['locate']}): balls per frame median {real['median']:.0f}, min {real['min']}, "
-              f"max {real['max']}; by frame {real['frames']}; tracks that sit still through 90 % of the frames "
+        for name, label in (("seen", "balls seen per frame"), ("balls", "balls present (seen + under an overlay)")):
+            med, lo, hi, p5, p95 = real[name]
+            print(f"real footage ({real['locate']}), {label}: median {med:.0f}, min {lo}, max {hi} (5-95 %: "
+                  f"{p5:.0f}-{p95:.0f})")
+        print(f"  by frame (seen, present): {real['frames']}; tracks that sit still through 90 % of the frames "
               f"(dust would): {real['still_tracks']}")
-
+        if real["pair"]:
+            q = real["pair"]
+            print(f"  frames 132 / 133 (same balls, outline / none): seen {q['with_outline']} / {q['without']}, "
+                  f"{q['false']} in 132 not in 133, {q['hidden']} of 133 hidden in 132; present in 132: "
+                  f"{q['balls_132']}")
 
 if __name__ == "__main__":
     main()

@@ -52,8 +52,8 @@ from .synth_recording import (
     DUST_FILE, TRUTH_FILE, SynthRecordingParameters, camera_options, frame_size_px, synth_recording,
 )
 from .tracking import (
-    TRACK_COLUMNS, DetectionParameters, detect_frame, detect_frames, detection_parameters, link_pairs, link_video,
-    make_detector, track, track_recording,
+    TRACK_COLUMNS, DetectionParameters, ball_counts, detect_frame, detect_frames, detection_parameters, link_pairs,
+    link_video, make_detector, predictive_match, read_footage, track, track_recording,
 )
 from .samples import (
     SAMPLE_COLUMNS, STILL_MM, STILL_PLAYS, displacement_errors, extract_samples, pool_samples, samples_from_recording,
@@ -306,6 +306,7 @@ __all__ = [
     "atomic_folder",
     "atomic_path",
     "atomic_paths",
+    "ball_counts",
     "best_placement",
     "blas_threads",
     "builtin_mask",
@@ -389,6 +390,7 @@ __all__ = [
     "plate_statistics",
     "plot_fields",
     "pool_samples",
+    "predictive_match",
     "probe_states",
     "process_pool",
     "progress_reward",
@@ -397,6 +399,7 @@ __all__ = [
     "q_targets_paper",
     "reached",
     "read_evaluation",
+    "read_footage",
     "read_mask",
     "read_mat_maps",
     "read_mode_info",

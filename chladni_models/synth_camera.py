@@ -2,7 +2,7 @@
 
 :class:`SyntheticCamera` draws one 8-bit grey frame of balls at given plate positions (mm). It owns the scene
 that does not move: the plate's corners in the frame (a slight perspective tilt), the plate's texture, the
-illumination and, in the realistic look, dust specks. Two looks:
+illumination and, in the realistic look, dust specks. Two looks (:data:`DEFAULT_LOOK` is the realistic one):
 
 ``"clean"``
     The project's original renderer: anti-aliased, sphere-shaded filled discs on a grey plate.
@@ -40,7 +40,7 @@ __all__ = ["DEFAULT_LOOK", "LOOKS", "POLARITIES", "REALISTIC_NOISE", "SHADOWED_L
 logger = logging.getLogger(__name__)
 
 #: The look ``chladni synth-recording`` draws unless told otherwise.
-DEFAULT_LOOK = "clean"
+DEFAULT_LOOK = "realistic"
 #: The looks a :class:`SyntheticCamera` can draw.
 LOOKS = ("realistic", "clean")
 #: Balls brighter than the plate (the lab's camera) or darker.
@@ -541,11 +541,12 @@ class SyntheticCamera:
         if n < 2 or self.options.shadow <= 0:
             return np.zeros((n, 1)), np.zeros((n, 1))
         kk = min(k + 1, n)
-        dist, idx = cKDTree(xy).query(xy, kk)
-        dist, idx = dist[:, 1:], idx[:, 1:]
+        # A neighbour at contact casts the full shadow; it fades out by 2 diameters, so none further is looked up
+        # (a missing neighbour, distance inf, gets weight 0 as one at 2 diameters does).
+        dist, idx = cKDTree(xy).query(xy, kk, distance_upper_bound=2.0 * float(d.max()))
+        dist, idx = dist[:, 1:], np.minimum(idx[:, 1:], n - 1)
         vec = xy[idx] - xy[:, None, :]
         ang = np.arctan2(vec[..., 1], vec[..., 0])
-        # A neighbour at contact casts the full shadow; it fades out by 2 diameters.
         dd = d[:, None]
         weight = self.options.shadow * np.clip((2.0 * dd - dist) / dd, 0.0, 1.0)
         return ang, weight
@@ -553,13 +554,23 @@ class SyntheticCamera:
     @staticmethod
     def _light_at(theta: np.ndarray, ang: np.ndarray, weight: np.ndarray) -> np.ndarray:
         """Light at angles ``theta`` (broadcast against (P, ...)) given neighbours (P, k)."""
-        out = np.ones(np.broadcast_shapes(theta.shape, ang.shape[:1] + (1,) * (theta.ndim - 1)), np.float32)
+        out = np.ones(np.broadcast_shapes(theta.shape, ang.shape[:1] + (1,) * (theta.ndim - 1)))
         extra = (1,) * (theta.ndim - 1)
+        # Only the balls with a neighbour near enough to shade them: the others stay at exactly 1 (most balls of a
+        # spread-out plate; a factor 1 - 0 * facing**2 is exactly 1, so this changes no value).
+        shaded = np.flatnonzero((weight > 0).any(axis=1))
+        if not len(shaded):
+            return out
+        th = theta if theta.shape[0] == 1 else theta[shaded]
+        part = out[shaded]
         for j in range(ang.shape[1]):
-            a = ang[:, j].reshape((-1, *extra))
-            w = weight[:, j].reshape((-1, *extra))
-            facing = np.maximum(np.cos(theta - a), 0.0)
-            out = out * (1.0 - w * facing**2)
+            w = weight[shaded, j]
+            if not (w > 0).any():
+                continue
+            a = ang[shaded, j].reshape((-1, *extra))
+            facing = np.maximum(np.cos(th - a), 0.0)
+            part = part * (1.0 - w.reshape((-1, *extra)) * facing**2)
+        out[shaded] = part
         return out
 
     def _draw_realistic(self, xy_px: np.ndarray, radius_px: np.ndarray, bright: np.ndarray, ids: np.ndarray,

@@ -1,10 +1,11 @@
 """Write a synthetic camera recording of a truth plate, with the true ball positions beside it.
 
 What the lab's camera would see: the plate from above with a slight perspective tilt, sensor noise, motion
-blur while a note plays and lossy compression; --look realistic draws the balls as the lab's camera shows them
-(rings with a dark centre and an uneven side that turns as they roll, shadowed balls in clusters, dust specks
-that never move, a dark textured plate with a gradient of light; calibrated to real footage, see
-docs/recording-format.md), --look clean the former sphere-shaded filled discs on a grey plate.
+blur while a note plays and lossy compression; the balls as the lab's camera shows them (--look realistic, the
+default: rings with a dark centre and an uneven side that turns as they roll, shadowed balls in clusters, dust
+specks that never move, a dark textured plate with a gradient of light; calibrated to real footage, see
+docs/recording-format.md; made for 8-16 px/mm), or --look clean, the former default: sphere-shaded filled discs
+on a grey plate.
 --touching-fraction keeps a share of the balls touching a neighbour. Balls follow the truth plate's mean
 field plus its noise during each play and rest between plays; balls that leave the plate are gone, fresh ones
 are sprinkled between plays, and the plate is swept and re-sprinkled every --reset-every plays. The true
@@ -13,7 +14,7 @@ another and whether it is shadowed), the dust specks to truth_dust.csv.
 
 The defaults (600 balls, 6 plays per note, 512 px video, swept every 4 plays) give 187,000 samples (3,600 per
 note) in 7,490 frames: a LOESS fit of them recovers reference plate 0 with a median relative RMSE of 0.13, while
-`make demo` stays fast (about 1-2 min to write, 1 min to track on 2 cores).
+`make demo` stays within a few minutes (docs/benchmarks.md has the time of each stage).
 """
 
 from __future__ import annotations

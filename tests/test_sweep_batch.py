@@ -19,13 +19,18 @@ from pipelines.cli import main
 
 @pytest.fixture(scope="module")
 def recordings(tmp_path_factory):
-    """Two small synthetic video recordings of one reference plate (seeds 1 and 2) in one folder."""
+    """Two small synthetic video recordings of one reference plate (seeds 1 and 2) in one folder.
+
+    The clean look: 320 px puts 5.4 px on a mm, where the realistic look's rings are 3 px across, below the
+    lab's camera (10-16 px/mm) and what the ring tracker is made for (measured: 9-11 % spurious samples and
+    a median error of 17-19 um there, against 0-1 % and 8 um on the clean look); the pooling is the subject here.
+    """
     folder = tmp_path_factory.mktemp("batch")
     reference_plate(1, grid=26, n_notes=2).write(folder / "truth.parquet")
     for seed in (1, 2):
         assert main(["synth-recording", "--truth", str(folder / "truth.parquet"), "--out",
                      str(folder / "recs" / f"r{seed}"), "--particles", "80", "--plays-per-note", "3", "--size",
-                     "320", "--seed", str(seed)]) == 0
+                     "320", "--seed", str(seed), "--look", "clean"]) == 0
     return folder
 
 
@@ -77,7 +82,8 @@ def test_a_recording_of_another_plate_departs_from_the_pool(recordings, tmp_path
     reference_plate(2, grid=26, n_notes=2).write(tmp_path / "other.parquet")
     odd = tmp_path / "odd"
     assert main(["synth-recording", "--truth", str(tmp_path / "other.parquet"), "--out", str(odd), "--particles",
-                 "80", "--plays-per-note", "3", "--size", "320", "--seed", "3"]) == 0
+                 "80", "--plays-per-note", "3", "--size", "320", "--seed", "3", "--look",
+                 "clean"]) == 0  # the look of the pool (see the fixture)
     recs = recordings / "recs"
     assert main(["fit-video", str(recs), str(odd), "--out", str(tmp_path / "pooled.parquet"), "--grid", "26",
                  "--jobs", "2"]) == 0

@@ -18,11 +18,14 @@ from pipelines.cli import main
 # SHA-256 of the raw uint8 frames (in order) and of the truth's original columns of a tiny clean recording, taken
 # with the renderer as it was before SyntheticCamera existed (reference plate 0 on an 11-node grid, 3 notes; 25
 # balls, one play per note, 96 px, seed 7). Exact equality of floating-point work: an upgrade of numpy or OpenCV
-# that changes their rounding changes these too, and is the one reason to re-take them.
+# that changes their rounding changes these too, and is the one reason to re-take them. The truth is hashed rounded
+# to 1e-6 (px, mm): its last bits differ between CPUs (numpy's SIMD paths; an AMD EPYC without AVX-512 gave other
+# bits than the machine the hashes were first taken on, with the same frames), and no value of it lies within 1e-10
+# of a rounding boundary.
 CLEAN_FRAMES = {"video": "c74b9df5365449086a32376680d3e46177bfc08b5d00569ec7ec9d90a6452020",
                 "pairs": "25076937dbd6e69aa572d7a219d8d3f56d75d26f547210507c677369a67dd3f6"}
-CLEAN_TRUTH = {"video": "d5fd27854b77b49cb44a570383057c3cefa63c8eaddef140fc4d877db2a90ba5",
-               "pairs": "931d00222fa7e610e1b02467e211c8a130d745a479866a6a4a8e8c97d71a033c"}
+CLEAN_TRUTH = {"video": "d7d4e05fbea5cc9108dc88ceeb622faafb3965cc205e9660427d3ec1d66562d2",
+               "pairs": "05412998e2299ac83a2a987a175b2dc32cdd9df96d2334e7802ad87101e51b1a"}
 TRUTH_COLUMNS = ["frame", "particle", "x_px", "y_px", "x_mm", "y_mm", "diameter_mm", "moving", "play"]
 
 
@@ -85,7 +88,7 @@ def test_clean_look_is_the_original_renderer(plate, tmp_path, monkeypatch, layou
                     progress=False)
     assert hashlib.sha256(b"".join(frames)).hexdigest() == CLEAN_FRAMES[layout]
     truth = pd.read_parquet(tmp_path / "rec" / TRUTH_FILE)
-    values = np.ascontiguousarray(truth[TRUTH_COLUMNS].to_numpy(float)).tobytes()
+    values = np.ascontiguousarray(np.round(truth[TRUTH_COLUMNS].to_numpy(float), 6)).tobytes()
     assert hashlib.sha256(values).hexdigest() == CLEAN_TRUTH[layout]
     assert not truth["shadowed"].any()
     assert len(pd.read_csv(tmp_path / "rec" / DUST_FILE)) == 0

@@ -257,3 +257,77 @@ def test_real_footage_ring_profile_and_counts():
     for xy in positions:
         present += cKDTree(xy).query(first)[0] < 0.5 if len(xy) else 0
     assert (present >= len(frames)).sum() == 0
+
+
+def _grid_balls(n_side: int = 4, pitch_px: float = 20.0) -> np.ndarray:
+    i, j = np.meshgrid(np.arange(n_side), np.arange(n_side))
+    return np.column_stack([i.ravel(), j.ravel()]).astype(float) * pitch_px + 30.0
+
+
+def test_ball_counts_through_an_overlay():
+    from chladni_models.tracking.footage import ball_counts
+
+    balls = _grid_balls()
+    shape = (140, 140)
+    detections, overlays = [], []
+    hidden_ball = 5
+    for k in range(6):
+        # A play between frames 2 and 3 moves every ball 4 px right (the hidden one with them).
+        xy = balls + np.array([4.0 * (k >= 3), 0.0])
+        mask = np.zeros(shape, bool)
+        seen = np.ones(len(xy), bool)
+        if 2 <= k <= 4:
+            x, y = np.round(xy[hidden_ball]).astype(int)
+            mask[y - 2:y + 3, x - 4:x + 5] = True  # a bar over most of the ball (6 px across)
+            seen[hidden_ball] = False
+        if k == 4:
+            seen[0] = False  # missed, not under an overlay: not counted
+        detections.append(xy[seen])
+        overlays.append(mask)
+    counts = ball_counts(detections, overlays, 6.0)
+    assert counts["seen"].tolist() == [16, 16, 15, 15, 14, 16]
+    assert counts["hidden"].tolist() == [0, 0, 1, 1, 1, 0]
+    assert counts["balls"].tolist() == [16, 16, 16, 16, 15, 16]
+
+
+def test_ball_counts_from_where_a_ball_comes_out():
+    from chladni_models.tracking.footage import ball_counts
+
+    balls = _grid_balls()
+    shape = (140, 140)
+    mask = np.zeros(shape, bool)
+    x, y = np.round(balls[3]).astype(int)
+    mask[y - 3:y + 4, x - 3:x + 4] = True
+    detections = [np.delete(balls, 3, axis=0)] * 3 + [balls] * 2
+    overlays = [mask] * 3 + [np.zeros(shape, bool)] * 2
+    counts = ball_counts(detections, overlays, 6.0)
+    # Under the overlay from the first frame: known from the frames after it comes out, and counted once.
+    assert counts["balls"].tolist() == [16] * 5 and counts["hidden"].tolist() == [1, 1, 1, 0, 0]
+    # Half a disc is the rule: a corner of the overlay over the ball does not hide it.
+    corner = np.zeros(shape, bool)
+    corner[y + 2:y + 4, x + 2:x + 4] = True
+    counts = ball_counts(detections[:3] + detections[3:], [corner] * 3 + overlays[3:], 6.0)
+    assert counts["hidden"].tolist() == [0] * 5
+    with pytest.raises(ValueError, match="overlays"):
+        ball_counts(detections, overlays[:2], 6.0)
+
+
+@pytest.mark.skipif(not REAL_GIF.exists(), reason="../shared/real_footage is absent")
+def test_real_footage_counts_through_the_overlays():
+    from chladni_models.tracking.footage import ball_counts, read_footage
+
+    frames, overlays = read_footage(REAL_GIF)
+    frames = [f[:, 130:468] for f in frames]
+    overlays = [m[:, 130:468] for m in overlays]
+    p = calibrate([frames[0], frames[len(frames) // 2], frames[-1]], DetectionParameters(diameter_px=6.0))
+    found = [detect_frame(f, p)[["x_px", "y_px"]].to_numpy() for f in frames]
+    # Frames 132 and 133 show the same balls, with the outline of the shape and without any overlay.
+    with_outline, without = found[132], found[133]
+    assert (overlays[132].sum() > 1000) and not overlays[133].any()
+    assert (cKDTree(without).query(with_outline)[0] < 1.5).all()  # nothing false next to the outline
+    assert (cKDTree(with_outline).query(without)[0] < 1.5).mean() >= 0.8  # most balls next to it kept
+    counts = ball_counts(found, overlays, 6.0)
+    assert abs(int(counts["balls"][132]) - len(without)) <= 2  # the balls under the outline counted
+    balls = counts["balls"].to_numpy()
+    assert balls.min() >= 0.85 * np.median(balls) and balls.max() <= 1.15 * np.median(balls)
+    assert counts["seen"].min() < 0.75 * np.median(balls)  # what the overlays hide

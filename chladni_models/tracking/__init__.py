@@ -36,7 +36,11 @@ geometry
 rings
     The radial profile of a ball and :class:`RingRefiner`, the vectorised ray fit of it.
 linking
-    :func:`link_video` and :func:`link_pairs`, the two linkers.
+    :func:`link_video` and :func:`link_pairs`, the two linkers, and :func:`predictive_match`, the match of two
+    images where balls move far.
+footage
+    :func:`read_footage`, the lab's published GIFs with their overlays painted over, and :func:`ball_counts`, the
+    balls per frame with those an opaque overlay hides.
 core
     :data:`TRACK_COLUMNS`, :func:`track` and :func:`track_recording`: calibration, detection and linking of a
     whole recording into the tracks table.
@@ -45,17 +49,21 @@ core
 from .calibration import calibrate as calibrate
 from .core import TRACK_COLUMNS, track, track_recording
 from .detection import DetectionParameters, detect_frame, detect_frames, detection_parameters, make_detector
-from .linking import link_pairs, link_video
+from .footage import ball_counts, read_footage
+from .linking import link_pairs, link_video, predictive_match
 
 __all__ = [
     "TRACK_COLUMNS",
     "DetectionParameters",
+    "ball_counts",
     "detect_frame",
     "detect_frames",
     "detection_parameters",
     "link_pairs",
     "link_video",
     "make_detector",
+    "predictive_match",
+    "read_footage",
     "track",
     "track_recording",
 ]

@@ -17,7 +17,7 @@ import logging
 import numpy as np
 import pandas as pd
 
-__all__ = ["link_pairs", "link_video"]
+__all__ = ["link_pairs", "link_video", "predictive_match"]
 
 logger = logging.getLogger(__name__)
 
@@ -93,48 +93,71 @@ def link_video(detections: pd.DataFrame, search_range_px: float, memory: int = 3
     return out
 
 
+def predictive_match(a: np.ndarray, b: np.ndarray, max_step_px: float,
+                     neighbours: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Match balls ``a`` (n x 2, px) to balls ``b`` (m x 2, px) of a later image, where they may have moved far.
+
+    A first Hungarian assignment on squared distances (pairs further than ``max_step_px`` apart are not
+    matched) gives the local motion; each ball's expected position is then its position plus the median motion
+    of its ``neighbours`` nearest matched neighbours (its own match left out), and the assignment is repeated
+    on the distances to the expected positions, within ``max_step_px / 2``.
+
+    Returns
+    -------
+    match_a, match_b : numpy.ndarray of int
+        Indices into ``a`` and ``b`` of the matched pairs.
+    expected : numpy.ndarray
+        n x 2, each ball of ``a`` moved by the median motion of its neighbours' final matches (``a`` itself
+        when fewer than 3 matched).
+    """
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial import cKDTree
+
+    a = np.asarray(a, float).reshape(-1, 2)
+    b = np.asarray(b, float).reshape(-1, 2)
+    match_a = np.empty(0, np.int64)
+    match_b = np.empty(0, np.int64)
+    pred = a.copy()
+    if not len(a) or not len(b):
+        return match_a, match_b, pred
+    big = 1e12
+    for it in range(2):
+        d2 = ((pred[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+        limit = max_step_px**2 if it == 0 else (max_step_px / 2) ** 2
+        cost = np.where(d2 <= limit, d2, big)
+        ra, rb = linear_sum_assignment(cost)
+        good = cost[ra, rb] < big
+        match_a, match_b = ra[good], rb[good]
+        if len(match_a) < 3:
+            break
+        motion = b[match_b] - a[match_a]
+        nn = min(neighbours + 1, len(match_a))
+        _, idx = cKDTree(a[match_a]).query(a, k=nn)
+        idx = np.asarray(idx).reshape(len(a), nn)
+        # Leave each ball's own match out of its prediction.
+        pred = a + np.median(motion[idx[:, 1:]] if nn > 1 else motion[idx], axis=1)
+    return match_a, match_b, pred
+
+
 def link_pairs(detections: pd.DataFrame, max_step_px: float, neighbours: int = 6) -> pd.DataFrame:
     """Match the balls of each before/after image pair (frames ``2k`` and ``2k + 1``); adds ``particle``.
 
     A first Hungarian assignment on squared distances (pairs further than ``max_step_px`` apart are not
     matched) gives the local motion; each ball's expected position after the play is then its position plus
     the median motion of its ``neighbours`` nearest matched neighbours, and the assignment is repeated on the
-    distances to the expected positions, which resolves most crossings where balls move far.
+    distances to the expected positions, which resolves most crossings where balls move far
+    (:func:`predictive_match`).
     """
-    from scipy.optimize import linear_sum_assignment
-    from scipy.spatial import cKDTree
-
     out = detections.copy()
     out["particle"] = -1
     next_id = 0
     frames = out["frame"].to_numpy()
-    big = 1e12
     for k in np.unique(frames // 2):
         ia = np.flatnonzero(frames == 2 * k)
         ib = np.flatnonzero(frames == 2 * k + 1)
         a = out[["x_px", "y_px"]].to_numpy()[ia]
         b = out[["x_px", "y_px"]].to_numpy()[ib]
-        match_a = np.empty(0, np.int64)
-        match_b = np.empty(0, np.int64)
-        if len(a) and len(b):
-            pred = a.copy()
-            for it in range(2):
-                d2 = ((pred[:, None, :] - b[None, :, :]) ** 2).sum(-1)
-                limit = max_step_px**2 if it == 0 else (max_step_px / 2) ** 2
-                cost = np.where(d2 <= limit, d2, big)
-                ra, rb = linear_sum_assignment(cost)
-                good = cost[ra, rb] < big
-                match_a, match_b = ra[good], rb[good]
-                if len(match_a) < 3:
-                    break
-                motion = b[match_b] - a[match_a]
-                tree = cKDTree(a[match_a])
-                nn = min(neighbours + 1, len(match_a))
-                _, idx = tree.query(a, k=nn)
-                idx = np.asarray(idx).reshape(len(a), nn)
-                # Leave each ball's own match out of its prediction.
-                local = np.median(motion[idx[:, 1:]] if nn > 1 else motion[idx], axis=1)
-                pred = a + local
+        match_a, match_b, _ = predictive_match(a, b, max_step_px, neighbours)
         ids_a = np.arange(next_id, next_id + len(ia))
         next_id += len(ia)
         ids_b = np.empty(len(ib), np.int64)
