@@ -9,11 +9,18 @@ complete; an existing one only with --force): trajectories.parquet, cost.csv, su
 cost.png, animation.gif and index.html. Prints the final RMS distance to the aligned targets, the plays until it
 first fell to 1 mm and the path of the page. The same --seed gives the same run, and both controllers the same
 start and plate noise.
+
+With --rig RIG.json the plays go to that rig (docs/rig.md: the virtual rig, or a camera and a signal output)
+instead of the simulator: the rig places the particles at the start (a real rig homes them with greedy on
+--model, or asks the operator), the controller plans on --model and sees the tracked positions after each play,
+a particle the tracker loses leaves the shape, and the session is recorded into --session (a recording that
+`chladni fit-video` refits the plate from). --plays is then at most the rig's safety.max_plays_per_episode.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import shlex
 
@@ -35,13 +42,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", metavar="START.csv",
                         help="start positions, a CSV with columns x_mm,y_mm (default: uniform over the inner 80 %% "
                              "of the plate, drawn from --seed)")
-    parser.add_argument("--plays", type=int, default=1500, metavar="MAX", help="plays of the run (default: 1500)")
+    parser.add_argument("--plays", type=int, default=None, metavar="MAX",
+                        help="plays of the run (default: 1500; on a rig its safety.max_plays_per_episode)")
     parser.add_argument("--controller", choices=ASSEMBLY_CONTROLLERS, default="planner",
                         help="acoshape: the published method; planner: the project's planner (default: planner)")
     parser.add_argument("--size-mm", type=positive_float, default=DEFAULT_SIZE_MM,
                         help=f"larger side of the shape on the plate, mm (default: {DEFAULT_SIZE_MM:g})")
     parser.add_argument("--noise", choices=("gaussian", "none"), default="gaussian",
                         help="simulated noise (default: gaussian, the model's per-axis std)")
+    parser.add_argument("--rig", metavar="RIG.json",
+                        help="play on this rig instead of simulating --model (docs/rig.md); the controller still "
+                             "plans on --model")
+    parser.add_argument("--session", default=None, metavar="SESSION_DIR",
+                        help="with --rig: record the session into this new folder (default: "
+                             "rig-sessions/assemble-<UTC time>)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     parser.add_argument("--frames", type=int, default=ANIMATION_FRAMES,
                         help=f"frames of the animation at most (default: {ANIMATION_FRAMES})")
@@ -73,7 +87,8 @@ def _shape(text: str):
 
 def _command(args: argparse.Namespace) -> str:
     words = ["chladni", "assemble", "--model", args.model, "--shape", args.shape]
-    for option in ("particles", "start", "plays", "controller", "size_mm", "noise", "seed", "frames"):
+    for option in ("particles", "start", "plays", "controller", "size_mm", "noise", "rig", "session", "seed",
+                   "frames"):
         value = getattr(args, option)
         if value is not None:
             words += [f"--{option.replace('_', '-')}", str(value)]
@@ -93,6 +108,22 @@ def run(args: argparse.Namespace) -> int:
 
     check_minimums(("--plays", args.plays, 1), ("--particles", args.particles, 2), ("--frames", args.frames, 2))
     out = check_output_folder(args.out, force=args.force)
+    config = session = None
+    if args.rig is not None:
+        import datetime
+
+        from chladni_models.rig import check_session_folder, read_rig_config
+
+        config = read_rig_config(args.rig)
+        limit = config.safety.max_plays_per_episode
+        if args.plays is not None and args.plays > limit:
+            raise InputError(None, f"--plays {args.plays} is above the rig's safety.max_plays_per_episode {limit}")
+        args.plays = args.plays or limit
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
+        session = check_session_folder(args.session or f"rig-sessions/assemble-{stamp}")
+    elif args.session is not None:
+        raise InputError(None, "--session records a rig's session: give --rig too")
+    args.plays = args.plays or 1500
     shape = _shape(args.shape)
     start = None
     if args.start is not None:
@@ -109,6 +140,12 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise InputError(shape if not isinstance(shape, str) else None, f"--shape {args.shape}: {exc}") from None
     plate = PlateModel.read(args.model)
+    if config is not None:
+        if plate.n_notes != len(config.notes):
+            raise InputError(args.model, f"has {plate.n_notes} notes but the rig plays {len(config.notes)}")
+        if not np.allclose(plate.plate_size_mm, config.plate_size_mm):
+            raise InputError(args.model, f"is of a {plate.plate_size_mm[0]:g} x {plate.plate_size_mm[1]:g} mm plate, "
+                                         f"the rig's is {config.plate_size_mm[0]:g} x {config.plate_size_mm[1]:g} mm")
     if start is not None:
         w, h = plate.plate_size_mm
         outside = ~((start >= 0) & (start <= [w, h])).all(1)
@@ -119,10 +156,25 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    with tqdm(total=args.plays, desc=f"assemble ({args.controller})", unit="play", disable=None, leave=False) as bar:
+    with contextlib.ExitStack() as stack:
+        rig = None
+        if config is not None:
+            import cv2
+
+            from chladni_models.rig import open_rig
+
+            cv2.setNumThreads(1)  # the loop's latency on one core
+            rig = stack.enter_context(open_rig(config, session=session, home_model=plate))
+        bar = stack.enter_context(tqdm(total=args.plays, desc=f"assemble ({args.controller})", unit="play",
+                                       disable=None, leave=False))
         result = run_assembly(plate, shape, n, controller=args.controller, max_plays=args.plays, seed=args.seed,
                               size_mm=args.size_mm, start_xy=start, noise=args.noise, progress=bar.update,
-                              shape_name=args.shape)
+                              shape_name=args.shape, rig=rig)
+    if rig is not None:
+        latencies = np.asarray(rig.latencies_ms)
+        result.parameters.update({"rig": str(args.rig), "session": str(session),
+                                  "session_plays": rig.session.plays if rig.session is not None else 0,
+                                  "latency_ms_p99": float(np.percentile(latencies, 99)) if latencies.size else None})
     with atomic_folder(out, force=args.force) as tmp:
         summary = write_assembly_outputs(result, plate, tmp, model_path=str(args.model), command=_command(args),
                                          frames=args.frames, status=logger.info)
@@ -135,5 +187,9 @@ def run(args: argparse.Namespace) -> int:
           f"{summary['final_rms_mm']:.2f} mm (start {summary['start_rms_mm']:.2f} mm), "
           f"{summary['within_1mm_fraction']:.0%} within 1 mm, RMS <= 1 mm {reached}, {summary['dropped']} dropped "
           f"({summary['lost']} off the plate), planning {summary['plan_ms_median']:.1f} ms per play (median)")
+    if rig is not None:
+        print(f"on the rig {args.rig}: loop latency (frame to note) p99 {result.parameters['latency_ms_p99'] or 0:.2f} "
+              f"ms; session recorded in {session} ({result.parameters['session_plays']} plays; chladni fit-video "
+              f"{session} refits the plate from it)")
     print(out / "index.html")
     return 0

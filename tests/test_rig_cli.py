@@ -246,3 +246,86 @@ def test_control_on_a_camera_that_cannot_open_leaves_no_session(tmp_path, capsys
                            "10,10", "--target", "40,10", "--session", tmp_path / "s")
     one_line_error(err, code, "rig.json: camera 7: OpenCV cannot open it")
     assert not (tmp_path / "s").exists()
+
+
+# ---------------------------------------------------------------------------------------------- assemble --rig
+def test_assemble_on_a_virtual_rig_writes_the_run_and_the_session(tmp_path, capsys, plate):
+    rig = write_rig(tmp_path)
+    runs = []
+    for name in ("a", "b"):
+        session = tmp_path / f"session_{name}"
+        code, text, err = run_cli(capsys, "assemble", "--rig", rig, "--model", plate, "--shape", "ring",
+                                  "--particles", 8, "--plays", 6, "--frames", 3, "--session", session, "--out",
+                                  tmp_path / f"run_{name}", "--json")
+        assert code == 0, err
+        summary = json.loads(text)
+        assert summary["rig"] == str(rig) and summary["session"] == str(session) and summary["noise"] == "the rig's"
+        assert summary["session_plays"] == 6 == len(open_recording(session).plays)
+        assert summary["latency_ms_p99"] > 0
+        traj = pd.read_parquet(tmp_path / f"run_{name}" / "trajectories.parquet")
+        assert sorted(traj["play"].unique()) == list(range(7)) and traj["particle"].nunique() == 8
+        runs.append(traj)
+    # The same seed on the same virtual rig gives the same run; the plays are the rig's, not the simulator's.
+    pd.testing.assert_frame_equal(runs[0], runs[1])
+    code, _, _ = run_cli(capsys, "assemble", "--model", plate, "--shape", "ring", "--particles", 8, "--plays", 6,
+                         "--frames", 3, "--out", tmp_path / "simulated")
+    assert code == 0
+    simulated = pd.read_parquet(tmp_path / "simulated" / "trajectories.parquet")
+    assert np.allclose(simulated[simulated["play"] == 0][["x_mm", "y_mm"]], runs[0][runs[0]["play"] == 0][["x_mm",
+                       "y_mm"]], atol=0.15)  # the rig placed them at the seed's start (as tracked at 7.7 px/mm)
+    assert not np.allclose(simulated[["x_mm", "y_mm"]], runs[0][["x_mm", "y_mm"]], atol=1e-3)
+
+
+@pytest.mark.parametrize(("extra", "parts"), [
+    (["--plays", "301"], ["--plays 301", "safety.max_plays_per_episode 300"]),
+    (["--session", "s"], ["--session", "give --rig"]),
+])
+def test_assemble_on_a_rig_bad_options(tmp_path, capsys, plate, extra, parts):
+    rig = [] if "--session" in extra else ["--rig", write_rig(tmp_path)]
+    code, _, err = run_cli(capsys, "assemble", *rig, "--model", plate, "--shape", "ring", "--particles", 8,
+                           "--out", tmp_path / "run", *extra)
+    one_line_error(err, code, *parts)
+    assert not (tmp_path / "run").exists() and not (tmp_path / "s").exists()
+
+
+def test_assemble_on_a_rig_refuses_a_model_of_other_notes_and_an_existing_session(tmp_path, capsys):
+    from chladni_models.reference_plate import reference_plate
+
+    rig = write_rig(tmp_path)
+    small = tmp_path / "small.parquet"
+    reference_plate(0, grid=11, n_notes=6).write(small)
+    code, _, err = run_cli(capsys, "assemble", "--rig", rig, "--model", small, "--shape", "ring", "--particles", 8,
+                           "--out", tmp_path / "run", "--session", tmp_path / "s")
+    one_line_error(err, code, "small.parquet", "6 notes", "the rig plays 52")
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    code, _, err = run_cli(capsys, "assemble", "--rig", rig, "--model", small, "--shape", "ring", "--particles", 8,
+                           "--out", tmp_path / "run", "--session", taken)
+    one_line_error(err, code, "taken: exists")
+    assert not (tmp_path / "run").exists() and list(taken.iterdir()) == []
+
+
+def test_assemble_on_a_rig_interrupted_keeps_the_old_run_and_the_session_to_the_last_play(tmp_path, capsys, plate,
+                                                                                          monkeypatch):
+    from chladni_models.rig.virtual import VirtualOutput
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "index.html").write_text("the old run")
+    original = VirtualOutput.play
+    count = {"n": 0}
+
+    def interrupted(self, note_index):
+        count["n"] += 1
+        if count["n"] == 4:
+            raise KeyboardInterrupt
+        original(self, note_index)
+
+    monkeypatch.setattr(VirtualOutput, "play", interrupted)
+    session = tmp_path / "s"
+    code, _, _ = run_cli(capsys, "assemble", "--rig", write_rig(tmp_path), "--model", plate, "--shape", "ring",
+                         "--particles", 8, "--plays", 6, "--session", session, "--out", out, "--force")
+    assert code == 130
+    assert len(open_recording(session).plays) == 3
+    assert [p.name for p in out.iterdir()] == ["index.html"] and (out / "index.html").read_text() == "the old run"
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # nothing left aside

@@ -257,7 +257,8 @@ def rollout_assembly(simulator: Simulator, controller: Any, start_xy: Any, max_p
     Parameters
     ----------
     simulator : Simulator
-        The transition model (its own random stream draws the noise).
+        The transition model (its own random stream draws the noise); anything with its ``step(xy (1, P, 2),
+        notes (1,)) -> (xy (1, P, 2), off (1, P))`` does, e.g. a rig's plays (:func:`.run.run_assembly`).
     controller : AcoShapeController or AssemblyPlanner
         Picks the notes (``act``, ``place``, ``exclude``, ``targets_mm``, ``dropped``); it keeps its state, so
         use a fresh one per rollout.

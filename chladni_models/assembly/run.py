@@ -5,7 +5,9 @@ same start, the same plate noise and the same random notes for either controller
 ``planner`` are compared on identical draws. :func:`assembly_frame` is the trajectories table (one row per
 particle and time) and :func:`assembly_summary` the measures of issue 15: final RMS distance to the aligned
 targets, the fraction within 1 mm, particles dropped or lost, plays until the RMS first falls to 1 mm, planning
-time per play.
+time per play. With ``rig=`` the plays go to a rig (:mod:`chladni_models.rig`, a virtual one or a camera and a
+signal output) instead of the simulator: the controller plans on the model as before and sees the tracked
+positions after each play.
 """
 
 from __future__ import annotations
@@ -89,11 +91,23 @@ class AssemblyRun:
     parameters: dict[str, Any] = field(default_factory=dict)
 
 
+class _RigPlays:
+    """A rig in the place of the simulator of :func:`rollout_assembly`: ``step`` plays the note on the rig and
+    returns the tracked positions; a particle the tracker lost counts as off the plate (it leaves the shape)."""
+
+    def __init__(self, rig: Any) -> None:
+        self.rig = rig
+
+    def step(self, xy: np.ndarray, notes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        new, off = self.rig.play(int(notes[0]))
+        return np.asarray(new, float)[None], np.asarray(off, bool)[None]
+
+
 def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_particles: int, *, controller: str,
                  max_plays: int, seed: int = 0, size_mm: float = DEFAULT_SIZE_MM, start_xy: Any = None,
                  noise: str = "gaussian", progress: Any = None, options: dict[str, Any] | None = None,
-                 shape_name: str | None = None) -> AssemblyRun:
-    """Assemble ``n_particles`` into ``shape`` on a simulated plate with one controller.
+                 shape_name: str | None = None, rig: Any = None) -> AssemblyRun:
+    """Assemble ``n_particles`` into ``shape`` on a simulated plate (or on a rig) with one controller.
 
     Parameters
     ----------
@@ -123,6 +137,10 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
         Keyword arguments of the controller.
     shape_name : str, optional
         How the parameters name the shape (default: ``str(shape)``).
+    rig : chladni_models.envs.Rig, optional
+        Play on this rig (its ``reset`` places or homes the particles at the start, its ``play`` returns the
+        tracked positions) instead of simulating ``model``; ``noise`` is then not used. The rig's
+        ``max_plays_per_episode`` safety limit applies to the whole run.
     """
     plate = load_model(model)
     start_seed, sim_seed, ctrl_seed, shape_seed = np.random.SeedSequence(int(seed)).spawn(4)
@@ -137,10 +155,16 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
     ctrl = make_assembly_controller(controller, predictor, targets, shape, size_mm,
                                     seed=int(np.random.default_rng(ctrl_seed).integers(2**31)),
                                     **(options or {}))
-    simulator = Simulator(plate, seed=np.random.default_rng(sim_seed), noise=noise)
-    result = rollout_assembly(simulator, ctrl, start, max_plays, np.random.default_rng(ctrl_seed), progress)
+    if rig is None:
+        plays: Any = Simulator(plate, seed=np.random.default_rng(sim_seed), noise=noise)
+    else:
+        # Where the rig could put the particles (a real rig homes them, or the operator places them) is the start.
+        start = np.asarray(rig.reset(start, np.random.default_rng(sim_seed)), float).reshape(-1, 2)
+        plays = _RigPlays(rig)
+    result = rollout_assembly(plays, ctrl, start, max_plays, np.random.default_rng(ctrl_seed), progress)
     parameters = {"controller": controller, "shape": shape_name or str(shape), "particles": int(n_particles),
-                  "size_mm": size_mm, "max_plays": int(max_plays), "seed": int(seed), "noise": noise,
+                  "size_mm": size_mm, "max_plays": int(max_plays), "seed": int(seed),
+                  "noise": noise if rig is None else "the rig's",
                   "start": "given" if start_xy is not None else f"uniform over the inner {INNER_FRACTION:.0%}",
                   "controller_options": {k: list(v) if isinstance(v, tuple) else v
                                          for k, v in (options or {}).items()}}
