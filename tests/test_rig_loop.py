@@ -279,3 +279,22 @@ def test_training_on_the_virtual_rig_records_every_play(tmp_path):
         plays = rig.plays
     assert result is not None and plays > 3
     assert len(pd.read_csv(tmp_path / "session" / "plays.csv")) == plays
+
+
+def test_the_virtual_plate_s_balls_collide_instead_of_overlapping():
+    from scipy.spatial.distance import pdist
+
+    from chladni_models.reference_plate import reference_plate
+
+    plate = VirtualPlate(reference_plate(0, grid=11, n_notes=4), seed=0, particle_diameter_mm=0.6)
+    plate.place([[20.0, 20.0], [20.1, 20.0], [20.0, 20.05], [30.0, 30.0]])
+    assert pdist(plate.xy_mm[:3]).min() >= 0.6 - 1e-3  # placed on top of each other: pushed to contact
+    assert np.allclose(plate.xy_mm[3], [30.0, 30.0])  # a ball clear of the others stays where it was put
+    # Balls sent to one place by the plays stay a diameter apart (the simulator alone would overlap them).
+    plate.place(np.column_stack([np.linspace(24.0, 26.0, 12), np.full(12, 25.0)]))
+    for note in [0, 1, 2, 3] * 5:
+        plate.play(note)
+        xy, _ = plate.visible()
+        assert len(xy) < 2 or pdist(xy).min() >= 0.6 - 1e-3
+    with pytest.raises(ValueError, match="particle_diameter_mm"):
+        VirtualPlate(reference_plate(0, grid=11, n_notes=4), particle_diameter_mm=0)

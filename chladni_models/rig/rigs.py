@@ -364,7 +364,7 @@ class VirtualRig(CameraRig):
         synthetic = SyntheticCamera(plate_size_mm=config.plate_size_mm, frame_px=cam.frame_px,
                                     particle_diameter_mm=config.particle_diameter_mm, look=cam.look,
                                     corners_px=config.corners_px, seed=cam.seed, **options)
-        self.plate = VirtualPlate(plate_model, seed=cam.seed)
+        self.plate = VirtualPlate(plate_model, seed=cam.seed, particle_diameter_mm=config.particle_diameter_mm)
         assert cam.fps is not None
         camera = VirtualCamera(self.plate, synthetic, cam.fps, realtime=cam.realtime, seed=cam.seed)
         output = VirtualOutput(config.signal, config.notes, plate=self.plate, realtime=cam.realtime)

@@ -45,6 +45,10 @@ class VirtualPlate:
         Seed of the plate's noise.
     noise : str
         The simulator's noise model (``"gaussian"``: the model's per-axis std).
+    particle_diameter_mm : float
+        The balls' diameter: balls closer than that after a play (or where they are placed) are pushed apart to
+        contact, as they collide on the real plate (the simulator moves each alone; without it two balls sent to
+        the same place overlap, and the camera sees one).
 
     Attributes
     ----------
@@ -56,9 +60,13 @@ class VirtualPlate:
         The balls' identities for the camera (a ball's looks and roll follow its id).
     """
 
-    def __init__(self, model: PlateModel, seed: int | np.random.Generator = 0, noise: str = "gaussian") -> None:
+    def __init__(self, model: PlateModel, seed: int | np.random.Generator = 0, noise: str = "gaussian", *,
+                 particle_diameter_mm: float = 0.6) -> None:
+        if not particle_diameter_mm > 0:
+            raise ValueError(f"particle_diameter_mm must be positive, got {particle_diameter_mm}")
         self.simulator = Simulator(model, seed=seed, noise=noise, dtype=np.float64)
         self.model = model
+        self.particle_diameter_mm = float(particle_diameter_mm)
         self.plate_size_mm = model.plate_size_mm
         self.xy_mm = np.empty((0, 2))
         self.on_plate = np.empty(0, bool)
@@ -73,15 +81,27 @@ class VirtualPlate:
         self.xy_mm = np.array(xy_mm, dtype=float).reshape(-1, 2)
         self.on_plate = np.ones(len(self.xy_mm), bool)
         self.ids = int(first_id) + np.arange(len(self.xy_mm), dtype=np.int64)
+        self._collide()
+
+    def _collide(self) -> None:
+        """Push the balls on the plate that overlap apart to contact."""
+        from ..synth_camera import separate_balls
+
+        on = np.flatnonzero(self.on_plate)
+        if len(on) > 1:
+            # Rounds until no pair overlaps (a chain of balls needs several; it stops as soon as none does).
+            self.xy_mm[on] = separate_balls(self.xy_mm[on], self.particle_diameter_mm, iterations=100)
 
     def play(self, note: int) -> None:
-        """Move every ball on the plate by one play of ``note``; balls that leave the plate fall off."""
+        """Move every ball on the plate by one play of ``note``; balls that leave the plate fall off, and balls
+        that overlap are pushed apart."""
         on = np.flatnonzero(self.on_plate)
         if not len(on):
             return
         new, off = self.simulator.step(self.xy_mm[on], int(note))
         self.xy_mm[on] = new
         self.on_plate[on[off]] = False
+        self._collide()
 
     def visible(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions (m, 2) mm and ids (m,) of the balls on the plate."""
