@@ -105,7 +105,8 @@ from .report import DIVERGENCE_FACTOR, PAPER, write_report
 # --- Assembly of many particles into a shape
 from .assembly import (
     ANIMATION_FRAMES, ASSEMBLY_CONTROLLERS, ASSEMBLY_ENV_ID, ASSEMBLY_MAX_PLAYS, BUILTIN_SHAPES, DEFAULT_SIZE_MM,
-    INNER_FRACTION, AcoShapeController, AssemblyPlanner, AssemblyResult, AssemblyRun, Placement, ShapeAssemblyEnv,
+    INNER_FRACTION, RIG_LOST_PLAYS, AcoShapeController, AssemblyPlanner, AssemblyResult, AssemblyRun, Placement,
+    ShapeAssemblyEnv,
     aligned_cost, assembly_frame, assembly_summary, assign, best_placement, builtin_mask, drop_strays,
     feasible_rotations, kabsch, kabsch_cost, kabsch_fit, make_assembly_controller, read_mask, read_points_csv,
     refine_placement, rollout_assembly, rotation_matrix, run_assembly, target_points, uniform_start,
@@ -191,6 +192,7 @@ __all__ = [
     "RESULTS_COLUMNS",
     "RESULTS_FILE",
     "RIG_FORMAT_VERSION",
+    "RIG_LOST_PLAYS",
     "ROBUST_CUTOFF",
     "SAMPLES",
     "SAMPLES_TABLE_COLUMNS",

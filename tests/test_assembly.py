@@ -306,3 +306,36 @@ def test_a_short_rollout_on_a_hand_made_field_lowers_the_cost():
     assert np.all(np.diff(result.cost_mm2[:5]) < 0)
     assert result.cost_mm2[-1] < 0.5 * result.cost_mm2[0]
     assert not result.dropped.any() and not result.off_plate.any()
+
+
+def test_on_a_rig_a_particle_leaves_the_shape_when_lost_for_plays_in_a_row_or_seen_off_the_plate():
+    from types import SimpleNamespace
+
+    from chladni_models.assembly.run import RIG_LOST_PLAYS, _RigPlays
+
+    # Per play: which of 3 particles the tracker reports lost, and which off the plate.
+    script = [([0, 1, 0], [0, 0, 0]), ([0, 0, 0], [0, 0, 0]), ([0, 1, 0], [0, 0, 0]), ([0, 1, 0], [0, 0, 0]),
+              ([0, 1, 0], [0, 0, 1])]
+
+    class FakeRig:
+        def __init__(self):
+            self.plays = 0
+            self.state = None
+
+        def play(self, note):
+            lost, off = script[self.plays]
+            self.plays += 1
+            xy = np.full((3, 2), float(self.plays))
+            self.state = SimpleNamespace(lost=np.array(lost, bool), off_plate=np.array(off, bool), xy_mm=xy)
+            return xy, np.array(lost, bool) | np.array(off, bool)
+
+    plays = _RigPlays(FakeRig())
+    offs = []
+    for _ in script:
+        xy, off = plays.step(np.zeros((1, 3, 2)), np.array([0]))
+        assert xy.shape == (1, 3, 2)
+        offs.append(off[0].tolist())
+    assert RIG_LOST_PLAYS == 3
+    # Lost for one play and found again: stays; lost for 3 plays in a row: leaves; seen off the plate: leaves at once.
+    assert offs == [[False, False, False], [False, False, False], [False, False, False], [False, False, False],
+                    [False, True, True]]

@@ -30,6 +30,7 @@ __all__ = [
     "ASSEMBLY_CONTROLLERS",
     "DEFAULT_SIZE_MM",
     "INNER_FRACTION",
+    "RIG_LOST_PLAYS",
     "AssemblyRun",
     "assembly_frame",
     "assembly_summary",
@@ -91,16 +92,31 @@ class AssemblyRun:
     parameters: dict[str, Any] = field(default_factory=dict)
 
 
+#: Plays in a row a particle may stay lost by a rig's tracker before it leaves the shape.
+RIG_LOST_PLAYS = 3
+
+
 class _RigPlays:
     """A rig in the place of the simulator of :func:`rollout_assembly`: ``step`` plays the note on the rig and
-    returns the tracked positions; a particle the tracker lost counts as off the plate (it leaves the shape)."""
+    returns the tracked positions. A particle seen off the plate leaves the shape, and so does one the tracker
+    has lost (``TrackState.lost``) after each of ``lost_plays`` plays in a row: in a crowd a ball is missed for a
+    play's frames where it touches another and found again after the next play (measured on the virtual rig: 25
+    particles into a ring, every loss of 300 plays lasted one play), while the simulation's off-plate flag is for
+    good."""
 
-    def __init__(self, rig: Any) -> None:
+    def __init__(self, rig: Any, lost_plays: int = RIG_LOST_PLAYS) -> None:
         self.rig = rig
+        self.lost_plays = int(lost_plays)
+        self._lost_in_a_row: np.ndarray | None = None
 
     def step(self, xy: np.ndarray, notes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        new, off = self.rig.play(int(notes[0]))
-        return np.asarray(new, float)[None], np.asarray(off, bool)[None]
+        new, _ = self.rig.play(int(notes[0]))
+        state = self.rig.state
+        lost = np.asarray(state.lost, bool)
+        before = self._lost_in_a_row if self._lost_in_a_row is not None else np.zeros(len(lost), np.int64)
+        self._lost_in_a_row = np.where(lost, before + 1, 0)
+        off = np.asarray(state.off_plate, bool) | (self._lost_in_a_row >= self.lost_plays)
+        return np.asarray(new, float)[None], off[None]
 
 
 def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_particles: int, *, controller: str,
@@ -140,7 +156,8 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
     rig : chladni_models.envs.Rig, optional
         Play on this rig (its ``reset`` places or homes the particles at the start, its ``play`` returns the
         tracked positions) instead of simulating ``model``; ``noise`` is then not used. The rig's
-        ``max_plays_per_episode`` safety limit applies to the whole run.
+        ``max_plays_per_episode`` safety limit applies to the whole run. A particle leaves the shape when the
+        tracker sees it off the plate or has lost it after :data:`RIG_LOST_PLAYS` plays in a row.
     """
     plate = load_model(model)
     start_seed, sim_seed, ctrl_seed, shape_seed = np.random.SeedSequence(int(seed)).spawn(4)
