@@ -187,7 +187,8 @@ def test_control_refuses_both_choosers_and_an_existing_session(tmp_path, capsys,
     one_line_error(err, code, "rig.json: is a file")
 
 
-def test_control_interrupted_keeps_the_session_to_the_last_play(tmp_path, capsys, plate, monkeypatch):
+def interrupt_play(monkeypatch, at: int) -> None:
+    """Ctrl-C during the virtual rig's ``at``-th play (1-based)."""
     from chladni_models.rig.virtual import VirtualOutput
 
     original = VirtualOutput.play
@@ -195,11 +196,15 @@ def test_control_interrupted_keeps_the_session_to_the_last_play(tmp_path, capsys
 
     def interrupted(self, note_index):
         count["n"] += 1
-        if count["n"] == 6:
+        if count["n"] == at:
             raise KeyboardInterrupt
         original(self, note_index)
 
     monkeypatch.setattr(VirtualOutput, "play", interrupted)
+
+
+def test_control_interrupted_keeps_the_session_to_the_last_play(tmp_path, capsys, plate, monkeypatch):
+    interrupt_play(monkeypatch, 6)
     session = tmp_path / "s"
     code, _, _ = run_cli(capsys, "control", "--rig", write_rig(tmp_path), "--controller", "greedy", "--model", plate,
                          "--start", "10,10", "--target", "40,10", "--session", session)
@@ -307,21 +312,10 @@ def test_assemble_on_a_rig_refuses_a_model_of_other_notes_and_an_existing_sessio
 
 def test_assemble_on_a_rig_interrupted_keeps_the_old_run_and_the_session_to_the_last_play(tmp_path, capsys, plate,
                                                                                           monkeypatch):
-    from chladni_models.rig.virtual import VirtualOutput
-
     out = tmp_path / "run"
     out.mkdir()
     (out / "index.html").write_text("the old run")
-    original = VirtualOutput.play
-    count = {"n": 0}
-
-    def interrupted(self, note_index):
-        count["n"] += 1
-        if count["n"] == 4:
-            raise KeyboardInterrupt
-        original(self, note_index)
-
-    monkeypatch.setattr(VirtualOutput, "play", interrupted)
+    interrupt_play(monkeypatch, 4)
     session = tmp_path / "s"
     code, _, _ = run_cli(capsys, "assemble", "--rig", write_rig(tmp_path), "--model", plate, "--shape", "ring",
                          "--particles", 8, "--plays", 6, "--session", session, "--out", out, "--force")
