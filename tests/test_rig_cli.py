@@ -267,6 +267,8 @@ def test_assemble_on_a_virtual_rig_writes_the_run_and_the_session(tmp_path, caps
         assert summary["rig"] == str(rig) and summary["session"] == str(session) and summary["noise"] == "the rig's"
         assert summary["session_plays"] == 6 == len(open_recording(session).plays)
         assert summary["latency_ms_p99"] > 0
+        page = (tmp_path / f"run_{name}" / "index.html").read_text()
+        assert "played on the rig" in page and str(session) in page
         traj = pd.read_parquet(tmp_path / f"run_{name}" / "trajectories.parquet")
         assert sorted(traj["play"].unique()) == list(range(7)) and traj["particle"].nunique() == 8
         runs.append(traj)

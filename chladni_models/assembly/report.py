@@ -192,6 +192,12 @@ def _page(run: AssemblyRun, summary: dict[str, Any], figures: dict[str, Path], m
             ("planning time per play (ms)", f"median {s['plan_ms_median']:.1f}, mean {s['plan_ms_mean']:.1f}, "
                                             f"95th percentile {s['plan_ms_p95']:.1f} (wall); CPU median "
                                             f"{s['plan_cpu_ms_median']:.1f}, mean {s['plan_cpu_ms_mean']:.1f}")]
+    if p.get("rig"):
+        # A run on a rig (chladni assemble --rig): where it played, where its session is, the loop's latency.
+        latency = p.get("latency_ms_p99")
+        rows[1:1] = [("played on the rig", p["rig"]),
+                     ("session", f"{p.get('session')} ({p.get('session_plays', 0)} plays recorded)"),
+                     ("loop latency, frame to note (ms)", "-" if latency is None else f"p99 {latency:.1f}")]
     table = "<table>" + "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
                                 for k, v in rows) + "</table>"
     figs = [("configurations", "Start, intermediate and final configuration over the plate: particles (dots) and "
