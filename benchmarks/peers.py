@@ -158,6 +158,7 @@ def _run(job: tuple) -> dict:
     env = CountPlays(gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=EPISODE_PLAYS,
                                     start_mode="box", **kw))
     ev = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=EVAL_MAX_PLAYS, start_mode="fixed", **kw)
+    on_reset = None  # the project's learners: a policy that remembers its episode starts each rollout afresh
     task = Task.from_env(env, target, tol, start_mm=start)
     shape = env.observation_space.shape
     extra: dict[str, Any] = {}
@@ -183,8 +184,10 @@ def _run(job: tuple) -> dict:
 
         def policy(xy: np.ndarray) -> int:
             return result.learner.act(xy, explore=False)
+        on_reset = getattr(result.learner, "begin_rollout", None)
     train_s = time.perf_counter() - t0
-    final = learning.evaluate(ev, policy, task, rollouts, EVAL_MAX_PLAYS, seed=10_000 + seed).summary().as_dict()
+    final = learning.evaluate(ev, policy, task, rollouts, EVAL_MAX_PLAYS, seed=10_000 + seed,
+                              on_reset=on_reset).summary().as_dict()
     return {"plate": name, "agent": agent, "seed": seed, "budget": budget, "plays": env.plays,
             "train_s": train_s, "final": final, **extra}
 

@@ -232,7 +232,8 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
             return learner.act(xy, explore=False)
 
         # One rollout at a time (reset seeds seed, seed+1, ...: the same rollouts as one call), to show progress.
-        parts = [evaluate(env, act, learner.task, 1, max_plays, seed + i)
+        begin = getattr(learner, "begin_rollout", None)  # a policy that remembers its episode starts afresh
+        parts = [evaluate(env, act, learner.task, 1, max_plays, seed + i, on_reset=begin)
                  for i in tqdm(range(rollouts), desc="policy", unit="rollout", leave=False,
                                disable=None if progress else True)]
         policy = EvaluationResult(*(np.concatenate([getattr(p, f) for p in parts])

@@ -52,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _chooser(args: argparse.Namespace, n_notes: int):
-    """The note chooser ``xy (P, 2) -> note``, the plate model it plans on (or None), and its task's defaults."""
+    """The note chooser ``xy (P, 2) -> note``, the plate model it plans on (or None), its task's defaults (start,
+    tolerance), and what to call at the start of each episode (a policy that remembers its episode; or None)."""
     import numpy as np
 
     from chladni_models.errors import InputError
@@ -79,7 +80,7 @@ def _chooser(args: argparse.Namespace, n_notes: int):
         def choose(xy):
             return learner.act(xy, explore=False)
 
-        return choose, model, env.get("start"), float(env["tolerance_mm"])
+        return choose, model, env.get("start"), float(env["tolerance_mm"]), getattr(learner, "begin_rollout", None)
     from chladni_models.controllers import make_controller
 
     if model is None:
@@ -99,7 +100,7 @@ def _chooser(args: argparse.Namespace, n_notes: int):
     def choose(xy):
         return int(controller.act(np.asarray(xy, float)[None], rng)[0])
 
-    return choose, model, None, tolerance
+    return choose, model, None, tolerance, None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -127,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_plays is not None and args.max_plays > limit:
         raise InputError(None, f"--max-plays {args.max_plays} is above the rig's safety.max_plays_per_episode {limit}")
     max_plays = args.max_plays or limit
-    choose, model, policy_start, tolerance = _chooser(args, len(config.notes))
+    choose, model, policy_start, tolerance, begin_episode = _chooser(args, len(config.notes))
     if args.tolerance_mm is not None:
         tolerance = args.tolerance_mm
     start = args.start if args.start is not None else policy_start
@@ -148,6 +149,8 @@ def run(args: argparse.Namespace) -> int:
         bar = tqdm(total=args.episodes, desc="control", unit="episode", leave=False, disable=None)
         for episode in range(args.episodes):
             _, info = env.reset(seed=args.seed + episode)
+            if begin_episode is not None:
+                begin_episode()
             xy = info["positions_mm"]
             rewards: list[float] = []
             arrived = gone = False

@@ -225,3 +225,82 @@ def test_chladni_train_offers_the_plan_algorithm(tmp_path, reference0, capsys):
     assert code == 0, capsys.readouterr().err
     learner, doc = load_policy(out)
     assert doc["algo"] == "plan" and isinstance(learner, PlanLearner) and doc["config"]["lattice_mm"] == 1.0
+
+
+def test_the_fast_lookahead_gives_the_numbers_of_the_plain_one():
+    # The play's lookahead interpolates from cell tables, coordinate first; the plan's matrices and the tests
+    # above use weights/interpolate/outside_mm: the same numbers, bit for bit.
+    from chladni_models.learning.lattice import sigma_coordinates, sigma_points
+    from chladni_models.learning.rbf import RBFNetwork
+
+    lat = Lattice(np.array([2.0, 4.0]), np.array([10.0, 8.5]), 0.75)
+    rng = np.random.default_rng(3)
+    value = rng.uniform(0, 50, lat.size)
+    mean, spread = rng.uniform(0, 12, (5, 7, 2)), rng.uniform(0, 0.5, (5, 7, 2))   # partly beyond the box
+    points = sigma_points(mean, spread)                                             # (5, 7, 4, 2)
+    coordinate_first = sigma_coordinates(mean, spread)                              # (2, 4, 5, 7)
+    np.testing.assert_array_equal(coordinate_first, points.transpose(3, 2, 0, 1))
+    plain = lat.interpolate(value, points) + 50.0 * lat.outside_mm(points)
+    assert np.any(lat.outside_mm(points) > 0) and np.any(lat.outside_mm(points) == 0)
+    np.testing.assert_array_equal(lat.walled_values(lat.corners(value), coordinate_first, 50.0),
+                                  plain.transpose(2, 0, 1))
+    learner = PlanLearner(TASK, len(MOVES), PlanConfig(**FAST), seed=0)
+    xy = rng.uniform(0, 50, (9, 2))
+    np.testing.assert_array_equal(learner.stats.features(xy), RBFNetwork.features(learner.stats, xy))
+
+
+def test_the_greedy_policy_stops_counting_on_a_move_its_episode_saw_fail():
+    config = PlanConfig(**FAST, memory_radius_mm=1.0, memory_prior_plays=0.2)
+    learner = PlanLearner(TASK, len(MOVES), config, seed=0)
+    learner.add_episode(_uniform_plays(TASK))
+    plain = PlanLearner(TASK, len(MOVES), PlanConfig(**FAST), seed=0)
+    plain.add_episode(_uniform_plays(TASK))
+    xy = np.array([[15.0, 25.0]])
+    assert learner.act(xy, explore=False) == 0 == plain.act(xy, explore=False)          # right, to the target
+    # Note 0 took the particle left instead (a spot where the learnt move is wrong): the policy that remembers
+    # its episode no longer counts on it there; the memoryless one (a function of the position) plays it again.
+    back = xy - [[0.4, 0.0]]
+    assert learner.act(back, explore=False) != 0 and plain.act(back, explore=False) == 0
+    # The training episodes keep a memory of their own (the greedy rollouts must not change the training).
+    assert len(learner._memory[False].xy) == 1 and not learner._memory[True].xy
+    # A position that no play can have led to starts a new episode (a reset): the memory is forgotten.
+    far = np.array([[30.0, 10.0]])
+    assert learner.act(far, explore=False) == plain.act(far, explore=False) and not learner._memory[False].xy
+    assert learner.act(back, explore=False) == 0
+    # So does the end of a training episode.
+    learner.act(far, explore=False)
+    learner.add_episode(_uniform_plays(TASK, n=50, seed=1))
+    assert not learner._memory[False].xy and learner._memory[False]._last is None
+
+
+def test_greedy_training_episodes_play_the_evaluated_policy():
+    config = PlanConfig(**FAST, greedy_fraction=1.0, greedy_from_episode=0, start_fraction=0.0)
+    learner = PlanLearner(TASK, len(MOVES), config, seed=0)
+    learner.add_episode(_uniform_plays(TASK))
+    xy = np.random.default_rng(5).uniform(8, 32, (20, 1, 2))
+    assert [learner.act(p, explore=True) for p in xy] == [learner.act(p, explore=False) for p in xy]
+    optimistic = PlanLearner(TASK, len(MOVES), PlanConfig(**FAST, start_fraction=0.0), seed=0)
+    optimistic.add_episode(_uniform_plays(TASK))
+    assert [optimistic.act(p, explore=True) for p in xy] != [optimistic.act(p, explore=False) for p in xy]
+
+
+def test_a_greedy_rollout_starts_without_the_memory_of_the_one_before():
+    config = PlanConfig(**FAST, memory_radius_mm=1.0, memory_prior_plays=0.2)
+    learner = PlanLearner(TASK, len(MOVES), config, seed=0)
+    learner.add_episode(_uniform_plays(TASK))
+    xy = np.array([[15.0, 25.0]])
+    learner.act(xy, explore=False)
+    learner.act(xy - [[0.4, 0.0]], explore=False)  # note 0 went the wrong way: remembered, within the reset rule
+    assert len(learner._memory[False].xy) == 1
+    learner.begin_rollout()
+    assert not learner._memory[False].xy and learner._memory[False]._last is None
+    assert learner.act(xy - [[0.4, 0.0]], explore=False) == 0  # the next rollout counts on the learnt move again
+    # The evaluations call it after each reset: rollouts of one evaluation are those of separate evaluations.
+    calls = []
+    env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)], box=False)
+    together = learning.evaluate(env, lambda p: learner.act(p, explore=False), TASK, 3, 40, seed=5,
+                                 on_reset=lambda: (calls.append(1), learner.begin_rollout()))
+    apart = [learning.evaluate(env, lambda p: learner.act(p, explore=False), TASK, 1, 40, seed=5 + i,
+                               on_reset=learner.begin_rollout) for i in range(3)]
+    assert len(calls) == 3
+    assert together.plays.tolist() == [int(a.plays[0]) for a in apart]

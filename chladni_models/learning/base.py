@@ -221,6 +221,9 @@ class Learner(Protocol):
         Every transition observed so far.
     episode : int
         Episodes learnt from so far.
+
+    A learner whose greedy policy remembers its episode's plays also has ``begin_rollout()``, which the greedy
+    rollouts call after each reset (``on_reset`` of :func:`~chladni_models.learning.loop.run_episode`).
     """
 
     algo: str

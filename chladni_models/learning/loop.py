@@ -42,7 +42,7 @@ logger = logging.getLogger(__name__)
 
 
 def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_plays: int,
-            seed: int | None = None) -> tuple[Transitions, bool]:
+            seed: int | None = None, on_reset: Callable[[], None] | None = None) -> tuple[Transitions, bool]:
     """Play one episode of at most ``max_plays`` notes chosen by ``policy(xy_mm)`` (positions (P, 2) mm).
 
     The environment's own play limit (Gymnasium's ``TimeLimit``) is respected; ``max_plays`` adds one of ours.
@@ -58,6 +58,9 @@ def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_p
         Plays at most.
     seed : int, optional
         Seed of ``env.reset``.
+    on_reset : callable, optional
+        Called after ``env.reset``, before the first play: a policy that remembers its episode's plays (the
+        ``plan`` learner's greedy policy, ``begin_rollout``) starts a new one.
 
     Returns
     -------
@@ -68,6 +71,8 @@ def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_p
         Whether the episode ended with every particle within tolerance of its target.
     """
     obs, _ = env.reset(seed=seed)
+    if on_reset is not None:
+        on_reset()
     p = task.n_particles
     goal = np.asarray(task.target_mm, float).reshape(p, 2)
     xy = np.asarray(obs, dtype=float).reshape(p, 2)
@@ -121,15 +126,15 @@ class EvaluationResult(NamedTuple):
 
 
 def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_plays: int,
-             seed: int) -> EvaluationResult:
+             seed: int, on_reset: Callable[[], None] | None = None) -> EvaluationResult:
     """``rollouts`` episodes of ``policy`` from reset seeds ``seed, seed + 1, ...``, at most ``max_plays`` plays
-    each: the per-rollout results."""
+    each: the per-rollout results. ``on_reset`` is called at the start of each (see :func:`run_episode`)."""
     success = np.zeros(rollouts, bool)
     plays = np.zeros(rollouts, np.int64)
     ret60 = np.zeros(rollouts)
     off = np.zeros(rollouts, bool)
     for i in range(rollouts):
-        batch, ok = run_episode(env, policy, task, max_plays, seed=seed + i)
+        batch, ok = run_episode(env, policy, task, max_plays, seed=seed + i, on_reset=on_reset)
         success[i], plays[i] = ok, len(batch)
         ret60[i] = batch.reward[:RETURN_PLAYS].sum()
         off[i] = bool(batch.terminal[-1]) and not ok if len(batch) else False
@@ -308,7 +313,7 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
             result.q_snapshots[episode] = learner.state_dict()
         if eval_env is not None and eval_every > 0 and (episode % eval_every == 0 or episode == episodes):
             ev = evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, eval_rollouts,
-                          eval_max_plays, seed=seed * 1000 + 7)
+                          eval_max_plays, seed=seed * 1000 + 7, on_reset=getattr(learner, "begin_rollout", None))
             result.checkpoints[episode] = ev.summary()
             bar.set_postfix(success=f"{result.checkpoints[episode].success_rate:.2f}")
             logger.debug("episode %d: greedy success %.2f", episode, result.checkpoints[episode].success_rate)

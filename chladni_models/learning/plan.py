@@ -21,11 +21,20 @@ the plan's way to the target (``optimism_mm * prior / (prior + n_a(s))``), in th
 iteration as well as in the choice of the play. The optimism thus propagates along the plan: a region is
 visited only when untried notes there could shorten the way to the target, so the plays concentrate around the
 route and the start rather than covering the box. The evaluated (greedy) policy plans on the learnt statistics
-alone. Training episodes can also first steer back to the nominal start (``start_fraction``), so that the route
-from the evaluation start is what gets explored.
+alone, corrected near where its episode has played by what those plays did (``memory_radius_mm``: where the RBF
+units blur a field that turns within a unit's width, it stops counting on a wrong move after a play or two
+instead of stalling). Training episodes can also first steer back to the nominal start (``start_fraction``), so
+that the route from the evaluation start is what gets explored, and some play the greedy policy
+(``greedy_fraction``), so that its mistakes become data where they matter.
 
-Read top to bottom: :class:`PlanConfig`, :class:`MoveStatistics` (the regression), :class:`PlanLearner`
-(planning, acting, learning, persistence); the lattice and the value iteration are :mod:`.lattice`.
+Read top to bottom: :class:`PlanConfig`, :class:`MoveStatistics` (the regression), :class:`EpisodeMemory` (the
+greedy policy's memory of its episode), :class:`PlanLearner` (planning, acting, learning, persistence); the
+lattice and the value iteration are :mod:`.lattice`.
+
+Why this module is long: it is one algorithm, read top to bottom as the project's learners are (one per file);
+its configuration documents every field, and the three plans (greedy, optimistic, the way back to the start)
+share the statistics and the lookahead. The seam along which it would split is the memory, which the learner
+alone uses.
 """
 
 from __future__ import annotations
@@ -48,7 +57,7 @@ from .base import (
     task_goals,
     to_tensor,
 )
-from .lattice import Lattice, sigma_points, solve_values
+from .lattice import Lattice, sigma_coordinates, sigma_points, solve_values
 from .rbf import RBFConfig, RBFNetwork
 
 __all__ = ["MoveStatistics", "PlanConfig", "PlanLearner"]
@@ -80,7 +89,7 @@ class PlanConfig:
     max_value_plays: float = 400.0
     #: Optimism while training: the extra move, mm, towards the target (along the plan) that a note never played
     #: near the particle might make; it shrinks as ``prior_plays / (prior_plays + n)`` after n plays nearby.
-    optimism_mm: float = 0.3
+    optimism_mm: float = 0.15
     #: Soft count of plays near a position at which a note's optimism is halved.
     prior_plays: float = 2.0
     #: Pessimism of the greedy (evaluated) policy: a note's learnt move counts ``n / (n + greedy_prior_plays)``
@@ -94,6 +103,28 @@ class PlanConfig:
     #: Probability that a training episode first steers back to the nominal start (see ``start_plan``) before it
     #: plans towards the target: the route from the evaluation start is what gets explored.
     start_fraction: float = 0.5
+    #: Probability that a training episode plays the greedy (evaluated) policy, after its way back to the start
+    #: if it has one, instead of the optimistic one: where the learnt moves the greedy plan counts on are wrong,
+    #: its plays there become data (0 = never).
+    greedy_fraction: float = 0.25
+    #: Greedy training episodes only from this episode on: before, the plan knows too little for its route to be
+    #: worth the plays (at 0: real plate, 20 episodes, 2 of 5 seeds at 0 %), and optimism explores instead.
+    greedy_from_episode: int = 20
+    #: The greedy policy remembers the plays of its episode and corrects the learnt moves by them near where they
+    #: were made: note a's move at s becomes ``(memory_prior_plays m_a(s) + sum_j k_j d_j) / (memory_prior_plays
+    #: + sum_j k_j)`` over the episode's plays j of a, moves d_j observed at s_j, ``k_j = exp(-|s - s_j|^2 / 2
+    #: r^2)``, r = ``memory_radius_mm``: where the learnt move is wrong (a field that turns within a unit's
+    #: width) the policy stops counting on it after a play or two instead of stalling (0 = no memory).
+    memory_radius_mm: float = 1.0
+    #: Weight of the learnt move against the episode's plays, plays (see ``memory_radius_mm``).
+    memory_prior_plays: float = 1.0
+    #: Only surprises are remembered: plays whose observed move differs from the learnt one by more than this
+    #: many times the learnt spread (at least 0.1 mm); where the learnt moves are right, the policy is then
+    #: what it is without memory (0 = every play is remembered).
+    memory_surprise: float = 0.0
+    #: A position that differs from the last one plus the move expected of the last note by more than this, mm,
+    #: starts a new episode for the memory (a reset: the policy is not told of them).
+    memory_reset_mm: float = 2.0
     #: Plays at most of the way back to the nominal start (the episode then plans towards the target).
     start_plays: int = 40
     #: Distance to the nominal start at which the way back ends, mm.
@@ -140,6 +171,19 @@ class MoveStatistics(RBFNetwork):
                                                   rbf_margin_mm=config.rbf_margin_mm, rbf_ridge=config.rbf_ridge,
                                                   objective="progress"))
         self.counts = np.zeros((n_notes, self.n_features))
+        self._centre_x, self._centre_y = self.centres[:, 0].copy(), self.centres[:, 1].copy()
+
+    def features(self, xy_mm: np.ndarray) -> np.ndarray:
+        """:meth:`RBFNetwork.features` (the same numbers) in fewer numpy calls: a play's lookahead computes them
+        at one position, where numpy's per-call overhead is most of the cost."""
+        xy = np.asarray(xy_mm, float).reshape(-1, 2)
+        dx = xy[:, 0:1] - self._centre_x
+        dy = xy[:, 1:2] - self._centre_y
+        logits = -0.5 * (dx * dx + dy * dy) / self.width ** 2
+        logits -= logits.max(axis=1, keepdims=True)
+        phi = np.exp(logits)
+        phi /= phi.sum(axis=1, keepdims=True)
+        return phi
 
     def _regressands(self, move_mm: np.ndarray, lost_share: np.ndarray) -> np.ndarray:
         return np.concatenate([move_mm, lost_share[:, None], move_mm ** 2], axis=1)
@@ -172,9 +216,70 @@ class MoveStatistics(RBFNetwork):
         out = (phi @ self._flat).reshape(len(xy), self.n_notes, self.n_outputs)
         move = out[..., :2]
         spread = np.sqrt(np.maximum(out[..., 3:5] - move ** 2, 0.0))
-        risk = np.clip(out[..., 2], 0.0, 1.0)
+        risk = np.minimum(np.maximum(out[..., 2], 0.0), 1.0)                  # np.clip's numbers, faster
         plays = (phi @ self.counts.T) / (phi * phi).sum(axis=1, keepdims=True)
         return move, spread, risk, plays
+
+
+class EpisodeMemory:
+    """The plays of the current episode (positions, notes, observed moves), which correct the learnt moves near
+    where they were made (``PlanConfig.memory_radius_mm``). Episodes are told apart by :meth:`clear` (training)
+    or by a position that the last play cannot have led to (greedy rollouts, whose resets the policy does not
+    see)."""
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget the episode."""
+        self.xy: list[np.ndarray] = []
+        self.note: list[int] = []
+        self.move: list[np.ndarray] = []
+        self._last: tuple[np.ndarray, int, np.ndarray, np.ndarray] | None = None
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def observe(self, xy_mm: np.ndarray, reset_mm: float, surprise: float) -> None:
+        """The particles are now at ``xy_mm`` (P, 2): the outcome of the last play, remembered where it differs
+        from the expected move by more than ``surprise`` times the expected spread (at least 0.1 mm), or (if no
+        play can have led there, by more than ``reset_mm``) the start of a new episode."""
+        if self._last is not None:
+            last_xy, note, expected, spread = self._last
+            move = xy_mm - last_xy
+            miss = np.sqrt(((move - expected) ** 2).sum(-1))                  # (P,) mm
+            if miss.max() > reset_mm:
+                self.clear()
+                return
+            limit = np.full_like(miss, -1.0)                  # without a threshold every play is remembered
+            if surprise > 0:
+                limit = surprise * np.maximum(np.sqrt((spread ** 2).sum(-1)), 0.1)
+            for p in np.flatnonzero(miss > limit):       # each particle's move is a sample of the note's field
+                self.xy.append(last_xy[p])
+                self.note.append(note)
+                self.move.append(move[p])
+            self._arrays = None
+
+    def played(self, xy_mm: np.ndarray, note: int, expected_mm: np.ndarray, spread_mm: np.ndarray) -> None:
+        """Note ``note`` is played at ``xy_mm`` (P, 2), its expected moves ``expected_mm`` (P, 2) and their
+        spread ``spread_mm`` (P, 2)."""
+        self._last = (np.array(xy_mm, float), int(note), np.array(expected_mm, float), np.array(spread_mm, float))
+
+    def correct(self, xy_mm: np.ndarray, move: np.ndarray, radius_mm: float, prior_plays: float) -> np.ndarray:
+        """The learnt moves (m, A, 2) at positions (m, 2) corrected by the episode's plays near them."""
+        if not self.xy:
+            return move
+        if self._arrays is None:
+            self._arrays = (np.array(self.xy), np.array(self.note), np.array(self.move))
+        xy, note, seen = self._arrays
+        d2 = ((xy_mm[:, None, :] - xy[None]) ** 2).sum(-1)                     # (m, K)
+        k = np.exp(-0.5 * d2 / radius_mm ** 2)
+        n_notes = move.shape[1]
+        weight = np.zeros((len(xy_mm), n_notes))
+        total = np.zeros((len(xy_mm), n_notes, 2))
+        for i in range(len(xy_mm)):
+            weight[i] = np.bincount(note, k[i], n_notes)
+            total[i, :, 0] = np.bincount(note, k[i] * seen[:, 0], n_notes)
+            total[i, :, 1] = np.bincount(note, k[i] * seen[:, 1], n_notes)
+        return (prior_plays * move + total) / (prior_plays + weight)[..., None]
 
 
 class PlanLearner:
@@ -221,6 +326,10 @@ class PlanLearner:
         self._update_gradients()
         self._returning = False                      # the episode is on its way back to the nominal start
         self._return_left = 0
+        self._greedy_episode = False                 # the episode plays the greedy policy (``greedy_fraction``)
+        # The greedy policy's memory of its episode (``memory_radius_mm``): one for the training episodes (told
+        # apart by add_episode) and one for the greedy rollouts, which must not leak into the training.
+        self._memory = {True: EpisodeMemory(), False: EpisodeMemory()}
         self._plans = 0
         self._planned_at = 0                         # the episode after which the plans were last made
 
@@ -262,14 +371,16 @@ class PlanLearner:
         c = self.config
         # Beyond the box (pushed out by noise) the moves are trusted as extrapolated: the way back is all that
         # matters there, and what was seldom seen is all there is.
-        inside = (self.lattice.outside_mm(xy_mm) == 0)[:, None, None]           # (m, 1, 1)
         trusted = move
         if c.greedy_prior_plays > 0:
             trusted = trusted * (plays / (plays + c.greedy_prior_plays))[..., None]
         if c.greedy_spread > 0:
             way = self._descent(xy_mm, self._grad_greedy[particle], self.targets[particle])      # (m, 2)
             trusted = trusted - c.greedy_spread * np.linalg.norm(spread, axis=-1, keepdims=True) * way[:, None, :]
-        return np.where(inside, trusted, move)
+        beyond = xy_mm - np.minimum(np.maximum(xy_mm, self.lattice.lo), self.lattice.hi)
+        if not beyond.any():                                                    # (the usual case: all inside)
+            return trusted
+        return np.where(self.lattice.inside(xy_mm)[:, None, None], trusted, move)
 
     def _descent(self, xy_mm: np.ndarray, grad: np.ndarray | None, target_mm: np.ndarray) -> np.ndarray:
         """Unit vectors (m, 2) down a plan's gradient ``grad`` (S, 2) at positions (m, 2), straight to the target
@@ -277,8 +388,8 @@ class PlanLearner:
         direction = np.asarray(target_mm, float).reshape(1, 2) - xy_mm
         if grad is not None:
             down = -self._gradient_at(grad, xy_mm)
-            direction = np.where((np.linalg.norm(down, axis=1) > 1e-6)[:, None], down, direction)
-        norm = np.linalg.norm(direction, axis=1, keepdims=True)
+            direction = np.where((np.sqrt((down * down).sum(1)) > 1e-6)[:, None], down, direction)
+        norm = np.sqrt((direction * direction).sum(1, keepdims=True))
         return np.divide(direction, norm, out=np.zeros_like(direction), where=norm > 0)
 
     def _optimistic_shift(self, xy_mm: np.ndarray, grad: np.ndarray | None, target_mm: np.ndarray,
@@ -319,23 +430,31 @@ class PlanLearner:
         self._update_gradients()
 
     def _update_gradients(self) -> None:
-        """The optimistic plans' gradients (P, S, 2), the direction of the optimism (derived from their values)."""
-        self._grad_explore = np.stack([self.lattice.gradient(v) for v in self.values_explore])
-        self._grad_start = np.stack([self.lattice.gradient(v) for v in self.values_start])
-        self._grad_greedy = np.stack([self.lattice.gradient(v) for v in self.values_greedy])
+        """What acting reads from the plans, derived from their values whenever they change: the gradients
+        (P, S, 2), the direction of the optimism, and the cell tables (P, 4, S) of :meth:`Lattice.walled_values`
+        (a play's lookahead interpolates the plan at 4 A points: gathered once per plan, not per play)."""
+        lat = self.lattice
+        self._grad_explore = np.stack([lat.gradient(v) for v in self.values_explore])
+        self._grad_start = np.stack([lat.gradient(v) for v in self.values_start])
+        self._grad_greedy = np.stack([lat.gradient(v) for v in self.values_greedy])
+        self._corners = {name: np.stack([lat.corners(v) for v in values]) for name, values in
+                         (("greedy", self.values_greedy), ("explore", self.values_explore),
+                          ("start", self.values_start))}
 
     # -- acting
-    def _expected_costs(self, xy_mm: np.ndarray, values: np.ndarray, optimism_mm: float,
-                        grads: np.ndarray | None = None, goals: np.ndarray | None = None) -> np.ndarray:
+    def _expected_costs(self, xy_mm: np.ndarray, plan: str,
+                        stats: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
         """Cost of every note at the states (n, P, 2) mm: the loss risk plus the combined expected plays still to
-        go after the play, (n, A), on the plan ``values`` (P, S); with optimism, along the plan's gradients
-        ``grads`` (default the optimistic plan's, towards the targets) or straight to ``goals`` (P, 2) where it
-        is flat."""
-        grads = self._grad_explore if grads is None else grads
-        goals = self.targets if goals is None else goals
+        go after the play, (n, A), on the plan ``plan``: "greedy" (the learnt statistics alone), "explore" (the
+        optimistic plan towards the targets) or "start" (the optimistic way back to the nominal start); the
+        optimistic ones add ``optimism_mm`` along their plan's gradient (straight to its goals where it is
+        flat). ``stats``: the learnt statistics at the states (``MoveStatistics.statistics``), if known."""
         c = self.config
+        corners = self._corners[plan]
+        optimism_mm = 0.0 if plan == "greedy" else c.optimism_mm
+        grads, goals = (self._grad_start, self.start) if plan == "start" else (self._grad_explore, self.targets)
         n, p_count = xy_mm.shape[:2]
-        move, spread, risk, plays = self.stats.statistics(xy_mm)               # (n P, A, 2), ..., (n P, A)
+        move, spread, risk, plays = self.stats.statistics(xy_mm) if stats is None else stats   # (n P, A, 2), ...
         shape = (n, p_count, self.n_notes)
         move, spread = move.reshape(*shape, 2), spread.reshape(*shape, 2)
         plays = plays.reshape(shape)
@@ -347,9 +466,9 @@ class PlanLearner:
                 mean = xy_mm[:, p, None] + self._trusted(xy_mm[:, p], move[:, p], spread[:, p], plays[:, p], p)
             if optimism_mm > 0:
                 mean = mean + self._optimistic_shift(xy_mm[:, p], grads[p], goals[p], plays[:, p], optimism_mm)
-            points = sigma_points(mean, spread[:, p])                          # (n, A, 4, 2)
-            after = (self.lattice.interpolate(values[p], points)
-                     + c.wall_plays_per_mm * self.lattice.outside_mm(points)).mean(-1)              # (n, A)
+            points = sigma_coordinates(mean, spread[:, p])                     # (2, 4, n, A)
+            walled = self.lattice.walled_values(corners[p], points, c.wall_plays_per_mm)           # (4, n, A)
+            after = (walled[0] + walled[1] + walled[2] + walled[3]) / 4          # the mean, in numpy's order
             total += after ** 2 if c.combine == "squared" and p_count > 1 else after
         return total + c.loss_plays * risk.reshape(shape).sum(1)
 
@@ -360,19 +479,28 @@ class PlanLearner:
         xy_mm = np.asarray(xy_mm, float)
         if goal_mm is not None and not np.array_equal(np.asarray(goal_mm, float), task_goals(self.task, xy_mm)):
             return self.stats.q(xy_mm, np.asarray(goal_mm, float))
-        return -self._expected_costs(xy_mm.reshape(-1, self.task.n_particles, 2), self.values_greedy, 0.0)
+        return -self._expected_costs(xy_mm.reshape(-1, self.task.n_particles, 2), "greedy")
 
     def exploration(self) -> float:
         """Probability of a random note in the current episode (``epsilon``; optimism explores besides)."""
         return float(self.config.epsilon)
 
+    def begin_rollout(self) -> None:
+        """A greedy rollout starts: the greedy policy forgets the plays of the one before (the evaluations of
+        :func:`~chladni_models.learning.train`, ``chladni evaluate`` and ``chladni control`` call it after each
+        reset; a caller that does not is covered by the reset rule of ``memory_reset_mm``)."""
+        self._memory[False].clear()
+
     def act(self, xy_mm: np.ndarray, explore: bool) -> int:
-        """The note to play at ``xy_mm`` (P, 2) mm: least expected plays on the greedy plan, or while training on
-        the optimistic plan (after a way back to the nominal start, see ``start_fraction``)."""
+        """The note to play at ``xy_mm`` (P, 2) mm: least expected plays on the greedy plan (the learnt moves
+        corrected by the episode's plays, ``memory_radius_mm``: successive calls are taken as one episode until
+        :meth:`begin_rollout` or a position no play can have led to), or while training on the optimistic plan
+        (after a way back to the nominal start, see ``start_fraction``; or the greedy plan in a
+        ``greedy_fraction`` of the episodes)."""
         xy_mm = np.asarray(xy_mm, float).reshape(-1, 2)
         c = self.config
         if not explore:
-            return int(np.argmin(self._expected_costs(xy_mm[None], self.values_greedy, 0.0)[0]))
+            return self._greedy(xy_mm, self._memory[False])
         if c.epsilon > 0 and self.rng.random() < c.epsilon:
             return int(self.rng.integers(self.n_notes))
         if self._returning:
@@ -382,12 +510,26 @@ class PlanLearner:
                 self._return_left -= 1
                 if not c.start_plan:
                     return self._towards_start(xy_mm)
-                cost = self._expected_costs(xy_mm[None], self.values_start, c.optimism_mm, self._grad_start,
-                                            self.start)[0]
+                cost = self._expected_costs(xy_mm[None], "start")[0]
                 return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
-        cost = self._expected_costs(xy_mm[None], self.values_explore, c.optimism_mm)[0]
+        if self._greedy_episode:
+            return self._greedy(xy_mm, self._memory[True])
+        cost = self._expected_costs(xy_mm[None], "explore")[0]
         # Ties (every note unknown and as promising) are broken at random, not towards the lowest note.
         return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
+
+    def _greedy(self, xy_mm: np.ndarray, memory: EpisodeMemory) -> int:
+        """The greedy policy's note at ``xy_mm`` (P, 2), its learnt moves corrected by the episode's ``memory``
+        (``memory_radius_mm``; without, a function of the position alone)."""
+        c = self.config
+        if c.memory_radius_mm <= 0:
+            return int(np.argmin(self._expected_costs(xy_mm[None], "greedy")[0]))
+        memory.observe(xy_mm, c.memory_reset_mm, c.memory_surprise)
+        move, spread, risk, plays = self.stats.statistics(xy_mm)
+        move = memory.correct(xy_mm, move, c.memory_radius_mm, c.memory_prior_plays)
+        note = int(np.argmin(self._expected_costs(xy_mm[None], "greedy", (move, spread, risk, plays))[0]))
+        memory.played(xy_mm, note, move[:, note], spread[:, note])
+        return note
 
     def _towards_start(self, xy_mm: np.ndarray) -> int:
         """The note of largest optimistic progress towards the nominal start (summed over particles)."""
@@ -405,6 +547,8 @@ class PlanLearner:
         c = self.config
         self.data = self.data.concat(episode)
         self.episode += 1
+        for memory in self._memory.values():          # the next episode is a new one; the policy changes
+            memory.clear()
         lost = episode.terminal & ~reached(episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
         self.stats.add(episode.state_mm, episode.action, episode.next_state_mm, lost)
         gap = max(c.plan_every, 1, int(np.ceil(c.plan_fraction * self.episode)))
@@ -412,6 +556,9 @@ class PlanLearner:
             self.plan()
         self._returning = self.start is not None and bool(self.rng.random() < c.start_fraction)
         self._return_left = c.start_plays
+        # Drawn only when used, so that without it the generator's stream is what it was.
+        self._greedy_episode = (c.greedy_fraction > 0 and self.episode >= c.greedy_from_episode
+                                and bool(self.rng.random() < c.greedy_fraction))
 
     # -- persistence
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -426,6 +573,8 @@ class PlanLearner:
         self.stats.counts = array_like(state["counts"], self.stats.counts, "counts")
         self.values_greedy = array_like(state["values_greedy"], self.values_greedy, "values_greedy")
         self._update_gradients()
+        for memory in self._memory.values():
+            memory.clear()
 
     def training_state(self) -> dict[str, Any]:
         """What training continues from: the normal equations and Woodbury inverses as updated, the counts, both
@@ -438,7 +587,8 @@ class PlanLearner:
                 "counts": to_tensor(st.counts), "values_explore": to_tensor(self.values_explore),
                 "values_start": to_tensor(self.values_start),
                 "values_greedy": to_tensor(self.values_greedy), "returning": bool(self._returning),
-                "return_left": int(self._return_left), "plans": int(self._plans),
+                "return_left": int(self._return_left), "greedy_episode": bool(self._greedy_episode),
+                "plans": int(self._plans),
                 "planned_at": int(self._planned_at)}
 
     def load_training_state(self, state: dict[str, Any]) -> None:
@@ -461,6 +611,9 @@ class PlanLearner:
         self.data = Transitions.from_tensors(state["data"])
         self.episode = int(state["episode"])
         self._returning, self._return_left = bool(state["returning"]), int(state["return_left"])
+        self._greedy_episode = bool(state.get("greedy_episode", False))  # absent from states of older versions
         self._plans, self._planned_at = int(state["plans"]), int(state["planned_at"])
         self._update_gradients()
+        for memory in self._memory.values():         # a checkpoint is taken between episodes: nothing to keep
+            memory.clear()
         set_generator_state(self.rng, state["rng"])
