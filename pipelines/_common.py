@@ -176,3 +176,25 @@ def check_minimums(*options: tuple[str, int | None, int]) -> None:
     for name, value, least in options:
         if value is not None and value < least:
             raise InputError(None, f"{name} must be at least {least}, got {value}")
+
+
+def rig_session(given: str | None, name: str) -> Any:
+    """The session folder of a command on a rig: ``given`` (``--session``), or ``rig-sessions/NAME-<UTC time>``;
+    checked as :func:`chladni_models.rig.check_session_folder` checks it (a one-line error for one that exists)."""
+    import datetime
+
+    from chladni_models.rig import check_session_folder
+
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
+    return check_session_folder(given or f"rig-sessions/{name}-{stamp}")
+
+
+def rig_play_limit(config: Any, option: str, value: int | None) -> int:
+    """Plays allowed by ``option`` on the rig of ``config``: ``value``, or the rig's safety limit when None; a
+    one-line error for a value above it."""
+    from chladni_models.errors import InputError
+
+    limit = config.safety.max_plays_per_episode
+    if value is not None and value > limit:
+        raise InputError(None, f"{option} {value} is above the rig's safety.max_plays_per_episode {limit}")
+    return value or limit

@@ -30,7 +30,7 @@ logger = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.assembly import ASSEMBLY_CONTROLLERS, BUILTIN_SHAPES, DEFAULT_SIZE_MM
+    from chladni_models.assembly import ASSEMBLY_CONTROLLERS, ASSEMBLY_MAX_PLAYS, BUILTIN_SHAPES, DEFAULT_SIZE_MM
     from chladni_models.assembly.report import ANIMATION_FRAMES
 
     parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start positions, a CSV with columns x_mm,y_mm (default: uniform over the inner 80 %% "
                              "of the plate, drawn from --seed)")
     parser.add_argument("--plays", type=int, default=None, metavar="MAX",
-                        help="plays of the run (default: 1500; on a rig its safety.max_plays_per_episode)")
+                        help=f"plays of the run (default: {ASSEMBLY_MAX_PLAYS}; on a rig its "
+                             "safety.max_plays_per_episode)")
     parser.add_argument("--controller", choices=ASSEMBLY_CONTROLLERS, default="planner",
                         help="acoshape: the published method; planner: the project's planner (default: planner)")
     parser.add_argument("--size-mm", type=positive_float, default=DEFAULT_SIZE_MM,
@@ -98,7 +99,13 @@ def _command(args: argparse.Namespace) -> str:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from chladni_models.assembly import assembly_summary, read_points_csv, run_assembly, target_points
+    from chladni_models.assembly import (
+        ASSEMBLY_MAX_PLAYS,
+        assembly_summary,
+        read_points_csv,
+        run_assembly,
+        target_points,
+    )
     from chladni_models.assembly.report import write_assembly_outputs
     from chladni_models.errors import InputError
     from chladni_models.fileio import atomic_folder, check_output_folder
@@ -110,20 +117,16 @@ def run(args: argparse.Namespace) -> int:
     out = check_output_folder(args.out, force=args.force)
     config = session = None
     if args.rig is not None:
-        import datetime
+        from chladni_models.rig import read_rig_config
 
-        from chladni_models.rig import check_session_folder, read_rig_config
+        from ._common import rig_play_limit, rig_session
 
         config = read_rig_config(args.rig)
-        limit = config.safety.max_plays_per_episode
-        if args.plays is not None and args.plays > limit:
-            raise InputError(None, f"--plays {args.plays} is above the rig's safety.max_plays_per_episode {limit}")
-        args.plays = args.plays or limit
-        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
-        session = check_session_folder(args.session or f"rig-sessions/assemble-{stamp}")
+        args.plays = rig_play_limit(config, "--plays", args.plays)
+        session = rig_session(args.session, "assemble")
     elif args.session is not None:
         raise InputError(None, "--session records a rig's session: give --rig too")
-    args.plays = args.plays or 1500
+    args.plays = args.plays or ASSEMBLY_MAX_PLAYS
     shape = _shape(args.shape)
     start = None
     if args.start is not None:

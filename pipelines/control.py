@@ -104,7 +104,6 @@ def _chooser(args: argparse.Namespace, n_notes: int):
 
 
 def run(args: argparse.Namespace) -> int:
-    import datetime
     import time
 
     import cv2
@@ -113,21 +112,17 @@ def run(args: argparse.Namespace) -> int:
 
     from chladni_models.envs import PlateEnv
     from chladni_models.errors import InputError
-    from chladni_models.rig import check_session_folder, open_rig, read_rig_config
+    from chladni_models.rig import open_rig, read_rig_config
     from chladni_models.task import RETURN_PLAYS, Task, distance_to_target, summarise
 
-    from ._common import print_json
+    from ._common import print_json, rig_play_limit, rig_session
 
     check_minimums(("--episodes", args.episodes, 1), ("--max-plays", args.max_plays, 1))
     if args.dp_grid < 3:
         raise InputError(None, f"--dp-grid must be at least 3, got {args.dp_grid}")
-    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
-    session = check_session_folder(args.session or f"rig-sessions/control-{stamp}")
+    session = rig_session(args.session, "control")
     config = read_rig_config(args.rig)
-    limit = config.safety.max_plays_per_episode
-    if args.max_plays is not None and args.max_plays > limit:
-        raise InputError(None, f"--max-plays {args.max_plays} is above the rig's safety.max_plays_per_episode {limit}")
-    max_plays = args.max_plays or limit
+    max_plays = rig_play_limit(config, "--max-plays", args.max_plays)
     choose, model, policy_start, tolerance, begin_episode = _chooser(args, len(config.notes))
     if args.tolerance_mm is not None:
         tolerance = args.tolerance_mm

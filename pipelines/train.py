@@ -196,20 +196,20 @@ def _resumed(args: argparse.Namespace) -> Any:
 def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
     """The environments of a run on ``--rig`` (None without it): the rig is opened when training first asks for an
     environment (after every check), and closed by ``stack``."""
-    import datetime
     from pathlib import Path
 
     from chladni_models.errors import InputError
-    from chladni_models.rig import check_session_folder, open_rig, read_rig_config
+    from chladni_models.rig import open_rig, read_rig_config
     from chladni_models.runs import rig_envs
+
+    from ._common import rig_session
 
     if args.rig is None:
         if args.session is not None:
             raise InputError(None, "--session is for a run on a rig: give --rig RIG.json too")
         return None
     config = read_rig_config(args.rig)
-    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
-    session = check_session_folder(args.session or f"rig-sessions/train-{Path(job.out).name}-{stamp}")
+    session = rig_session(args.session, f"train-{Path(job.out).name}")
     factory = None
 
     def make_env(*, start_mode: str, max_plays: int) -> Any:

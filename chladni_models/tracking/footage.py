@@ -78,27 +78,33 @@ def overlay_free_frames(path: str | os.PathLike[str], *, saturation: int = 60) -
     return read_footage(path, saturation=saturation)[0]
 
 
-def _covered_share(overlay: np.ndarray, xy: np.ndarray, radius_px: float) -> np.ndarray:
-    """Share (0-1) of the disc of ``radius_px`` about each point of ``xy`` (n x 2, px) that ``overlay`` covers;
-    points off the image count as uncovered."""
+def _covered_maps(overlays: list[np.ndarray], radius_px: float) -> list[np.ndarray]:
+    """Per frame, the share (0-1, float32 height x width) of the disc of ``radius_px`` about each pixel that the
+    overlay covers (beyond the image counts as uncovered); all zeros for a frame without overlay."""
     import cv2
 
-    if not len(xy):
-        return np.zeros(0)
     r = int(np.ceil(radius_px))
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     disc = (xx**2 + yy**2 <= radius_px**2).astype(np.float32)
-    share = cv2.filter2D(overlay.astype(np.float32), -1, disc / disc.sum(), borderType=cv2.BORDER_CONSTANT)
+    disc /= disc.sum()
+    return [cv2.filter2D(m.astype(np.float32), -1, disc, borderType=cv2.BORDER_CONSTANT) if m.any()
+            else np.zeros(m.shape, np.float32) for m in overlays]
+
+
+def _covered_share(share: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """The covered share (a map of :func:`_covered_maps`) at points ``xy`` (n x 2, px); off the image: 0."""
+    out = np.zeros(len(xy))
+    if not len(xy):
+        return out
     col = np.round(xy[:, 0]).astype(int)
     row = np.round(xy[:, 1]).astype(int)
-    inside = (col >= 0) & (col < overlay.shape[1]) & (row >= 0) & (row < overlay.shape[0])
-    out = np.zeros(len(xy))
+    inside = (col >= 0) & (col < share.shape[1]) & (row >= 0) & (row < share.shape[0])
     out[inside] = share[row[inside], col[inside]]
     return out
 
 
-def _hidden_pass(detections: list[np.ndarray], overlays: list[np.ndarray], order: range, radius_px: float,
-                 max_step_px: float, covered: float) -> dict[int, np.ndarray]:
+def _hidden_pass(detections: list[np.ndarray], shares: list[np.ndarray], order: range, max_step_px: float,
+                 covered: float) -> dict[int, np.ndarray]:
     """One pass through the frames in ``order``: the expected positions (px) of the balls hidden in each frame."""
     from .linking import predictive_match
 
@@ -110,7 +116,7 @@ def _hidden_pass(detections: list[np.ndarray], overlays: list[np.ndarray], order
         lost = np.setdiff1d(np.arange(len(known)), match_known)
         # A ball not seen again is under an overlay if half its disc is; anywhere else it has gone (or was missed),
         # and keeping it would count it again where it reappears.
-        under = lost[_covered_share(overlays[k], expected[lost], radius_px) >= covered]
+        under = lost[_covered_share(shares[k], expected[lost]) >= covered]
         hidden[k] = expected[under]
         known = np.vstack([seen, hidden[k]])
     return hidden
@@ -160,12 +166,13 @@ def ball_counts(detections: list[np.ndarray], overlays: list[np.ndarray], diamet
     step = diameter_px if max_step_px is None else max_step_px
     seen = [np.asarray(d, float).reshape(-1, 2) for d in detections]
     n = len(seen)
-    forward = _hidden_pass(seen, overlays, range(n), diameter_px / 2, step, covered)
-    backward = _hidden_pass(seen, overlays, range(n - 1, -1, -1), diameter_px / 2, step, covered)
+    # The covered share of every pixel, once for both passes.
+    shares = _covered_maps(overlays, diameter_px / 2)
+    forward = _hidden_pass(seen, shares, range(n), step, covered)
+    backward = _hidden_pass(seen, shares, range(n - 1, -1, -1), step, covered)
     rows = []
     for k in range(n):
-        both = np.vstack([forward[k], backward[k]])
-        hidden = len(both)
+        hidden = len(forward[k]) + len(backward[k])
         if len(forward[k]) and len(backward[k]):
             # The same ball hidden in both passes: within a radius of each other.
             d, _ = cKDTree(forward[k]).query(backward[k])
