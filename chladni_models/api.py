@@ -74,7 +74,7 @@ from .task import (
     distance_to_target, draw_starts, episode_end, keep_last_known, progress_reward, reached, summarise,
 )
 from .simulator import MAX_TABLE_BYTES, NOISE_MODES, Simulator, load_model
-from .envs import ENV_ID, PlateEnv, Rig, SimulatedRig
+from .envs import ENV_ID, PlateEnv, PlateVectorEnv, Rig, SimulatedRig
 from .controllers import (
     CONTROLLERS, Controller, DPController, GreedyController, RandomController, RolloutResult, make_controller,
     rollout,
@@ -262,6 +262,7 @@ __all__ = [
     "PlateEnv",
     "PlateFitter",
     "PlateModel",
+    "PlateVectorEnv",
     "PlayRecord",
     "RBFConfig",
     "RBFLearner",

@@ -17,6 +17,11 @@ those of :mod:`chladni_models.task`.
 The environment sees the plate only through a :class:`Rig`: positions in, note out. :class:`SimulatedRig`
 implements it with a :class:`chladni_models.simulator.Simulator`; a driver of the real plate (play a note,
 track the particles with the camera) can implement the same three members and be passed as ``rig=``.
+
+:class:`PlateVectorEnv` is the registration's ``vector_entry_point``: ``gymnasium.make_vec(ENV_ID, num_envs=N,
+vectorization_mode="vector_entry_point", ...)`` simulates N episodes with one simulator call per play, each
+episode the numbers of a :class:`PlateEnv` reset with the same seed (the greedy evaluations of training run
+their rollouts on it).
 """
 
 from __future__ import annotations
@@ -30,6 +35,8 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 import gymnasium
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
 
 from .plate_model import PlateModel
 from .simulator import Simulator
@@ -46,7 +53,7 @@ from .task import (
     progress_reward,
 )
 
-__all__ = ["ENV_ID", "PlateEnv", "Rig", "SimulatedRig"]
+__all__ = ["ENV_ID", "PlateEnv", "PlateVectorEnv", "Rig", "SimulatedRig"]
 
 logger = logging.getLogger(__name__)
 
@@ -270,8 +277,138 @@ class PlateEnv(gymnasium.Env):
         return self._observation(), reward, terminated, False, info
 
 
+class PlateVectorEnv(VectorEnv):
+    """``num_envs`` simulated episodes of :class:`PlateEnv` played at once: one simulator call per play.
+
+    Copy ``i`` is the episode a ``gymnasium.make(ENV_ID, ...)`` environment plays when reset with seed
+    ``seed + i`` (``reset(seed=seed)``, or ``reset(seed=[s0, s1, ...])``) and given the same notes: the same
+    observations, rewards, ends and positions, bit for bit, since each copy draws its start and its noise from
+    its own generator (:meth:`Simulator.step` with ``rngs``). Gymnasium's vector API, without autoreset
+    (``metadata["autoreset_mode"]`` is ``DISABLED``): a copy whose episode has ended stays where it is (its note
+    is not played, its reward is 0, its ``terminated`` / ``truncated`` stay True) until it is reset, e.g.
+    ``reset(options={"reset_mask": mask})``.
+
+    Arguments
+    ---------
+    num_envs : int
+        Number of episodes played at once (>= 1).
+    model, start, target, tolerance_mm, start_mode, noise
+        As for :class:`PlateEnv` (simulations only: no ``rig``).
+    max_episode_steps : int, optional
+        Play limit of every episode (``truncated`` at it, as ``TimeLimit`` does); none when omitted.
+
+    Notes
+    -----
+    ``info`` holds per copy (first axis): ``success``, ``failure`` (bool), ``off_plate`` (P,), ``distance_mm``
+    (P,), ``positions_mm`` (P, 2) and ``plays``.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": [], "autoreset_mode": AutoresetMode.DISABLED}
+
+    def __init__(self, num_envs: int, model: PlateModel | str | os.PathLike[str] | None = None,
+                 start: Sequence[Sequence[float]] | None = None,
+                 target: Sequence[Sequence[float]] | None = None, tolerance_mm: float = TOLERANCE_MM,
+                 start_mode: str = "fixed", noise: str = "gaussian", max_episode_steps: int | None = None,
+                 render_mode: str | None = None) -> None:
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if max_episode_steps is not None and int(max_episode_steps) < 1:
+            raise ValueError(f"max_episode_steps must be at least 1, got {max_episode_steps}")
+        # One PlateEnv checks the arguments and holds the task, the spaces and the simulator.
+        self._single = PlateEnv(model=model, start=start, target=target, tolerance_mm=tolerance_mm,
+                                start_mode=start_mode, noise=noise, render_mode=render_mode)
+        self.simulator: Simulator = self._single.rig.simulator
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self.single_observation_space = self._single.observation_space
+        self.single_action_space = self._single.action_space
+        self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.task = self._single.task
+        self.n_particles = self._single.n_particles
+        self.plate_size_mm = self._single.plate_size_mm
+        self.render_mode = None
+        n, p = self.num_envs, self.n_particles
+        self._rngs: list[np.random.Generator | None] = [None] * n
+        self._xy = np.full((n, p, 2), np.nan)
+        self._off = np.zeros((n, p), dtype=bool)
+        self._plays = np.zeros(n, dtype=np.int64)
+        self._terminated = np.ones(n, dtype=bool)   # no episode yet: nothing to play until a reset
+        self._truncated = np.zeros(n, dtype=bool)
+        self._started = False
+
+    def _observation(self) -> np.ndarray:
+        return np.clip(self._xy, 0.0, self.plate_size_mm).astype(np.float32)
+
+    def _info(self) -> dict[str, Any]:
+        arrived, lost = episode_end(self._xy, self._off, self.task.target_mm, self.task.tolerance_mm)
+        return {"success": arrived, "failure": lost, "off_plate": self._off.copy(),
+                "distance_mm": distance_to_target(self._xy, self.task.target_mm),
+                "positions_mm": self._xy.copy(), "plays": self._plays.copy()}
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start the episodes of every copy, or of those in ``options["reset_mask"]`` (bool (num_envs,)).
+
+        ``seed``: an int seeds copy ``i`` with ``seed + i``; a list gives each copy's seed (None: a copy keeps
+        its generator, or gets a fresh one on its first reset).
+        """
+        n = self.num_envs
+        mask = np.ones(n, dtype=bool)
+        if options and options.get("reset_mask") is not None:
+            mask = np.asarray(options["reset_mask"], dtype=bool).reshape(-1)
+            if mask.shape != (n,):
+                raise ValueError(f"options['reset_mask'] needs {n} values, got {mask.shape[0]}")
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"reset(seed=...) needs {n} seeds, got {len(seeds)}")
+        for i in np.flatnonzero(mask):
+            if seeds[i] is not None or self._rngs[i] is None:
+                self._rngs[i], _ = seeding.np_random(seeds[i])   # what Env.reset(seed=...) does
+            self._xy[i] = draw_starts(self._rngs[i], self._single.start_mode, self.task.start_mm,
+                                      self.task.target_mm, self.task.tolerance_mm, self.plate_size_mm)
+            self._off[i] = False
+            self._plays[i] = 0
+            self._terminated[i] = self._truncated[i] = False
+        self._started = True
+        return self._observation(), self._info()
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Play note ``actions[i]`` in every copy whose episode goes on; returns ``(observations, rewards,
+        terminated, truncated, info)``, arrays with the copies on the first axis."""
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        notes = np.asarray(actions).reshape(-1)
+        if notes.shape != (self.num_envs,) or not np.issubdtype(notes.dtype, np.integer):
+            raise ValueError(f"actions must be {self.num_envs} note indices, got {actions!r}")
+        live = ~(self._terminated | self._truncated)
+        rewards = np.zeros(self.num_envs)
+        idx = np.flatnonzero(live)
+        if idx.size:
+            if notes[idx].min() < 0 or notes[idx].max() >= self.single_action_space.n:
+                raise ValueError(f"actions must be note indices 0-{self.single_action_space.n - 1}, got {notes}")
+            before = self._xy[idx]
+            after, off = self.simulator.step(before, notes[idx], rngs=[self._rngs[i] for i in idx])
+            after = keep_last_known(before, after.astype(float))
+            self._xy[idx] = after
+            self._off[idx] = off
+            self._plays[idx] += 1
+            rewards[idx] = progress_reward(before, after, self.task.target_mm)
+            arrived, lost = episode_end(after, off, self.task.target_mm, self.task.tolerance_mm)
+            self._terminated[idx] = arrived | lost
+            if self.max_episode_steps is not None:
+                self._truncated[idx] = self._plays[idx] >= self.max_episode_steps
+        return self._observation(), rewards, self._terminated.copy(), self._truncated.copy(), self._info()
+
+
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="chladni_models.envs:PlateEnv", max_episode_steps=TRAIN_MAX_PLAYS)
+    gymnasium.register(id=ENV_ID, entry_point="chladni_models.envs:PlateEnv", max_episode_steps=TRAIN_MAX_PLAYS,
+                       vector_entry_point="chladni_models.envs:PlateVectorEnv")
 if "chladni/ShapeAssembly-v0" not in gymnasium.registry:
     gymnasium.register(id="chladni/ShapeAssembly-v0", entry_point="chladni_models.assembly.env:ShapeAssemblyEnv",
                        max_episode_steps=1500)

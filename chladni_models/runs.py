@@ -80,7 +80,9 @@ _EVAL_DEFAULTS = {"eval_every": 5, "eval_rollouts": 10, "eval_max_plays": EVAL_M
 class EnvFactory(Protocol):
     """Builds a run's environments: ``make_env(start_mode=..., max_plays=...)`` returns a Gymnasium environment of
     the run's task (its start, target and tolerance) with that start mode and play limit. Training asks for
-    ``("box" or the run's start mode, max_plays)`` and for the greedy evaluations ``("fixed", eval_max_plays)``."""
+    ``("box" or the run's start mode, max_plays)`` and for the greedy evaluations ``("fixed", eval_max_plays)``.
+    A factory with the attribute ``vectorised`` True also takes ``num_envs=N`` and then returns a vector
+    environment of N episodes (:class:`~chladni_models.envs.PlateVectorEnv`), used for the evaluations."""
 
     def __call__(self, *, start_mode: str, max_plays: int) -> Any: ...
 
@@ -309,11 +311,15 @@ def simulated_envs(model: PlateModel, options: Mapping[str, Any]) -> EnvFactory:
 
     from . import envs  # registers the environment
 
-    def make_env(*, start_mode: str, max_plays: int) -> Any:
-        return gymnasium.make(envs.ENV_ID, model=model, max_episode_steps=max_plays, start_mode=start_mode,
-                              start=options["start"], target=options["target"],
-                              tolerance_mm=options["tolerance_mm"])
+    def make_env(*, start_mode: str, max_plays: int, num_envs: int | None = None) -> Any:
+        kwargs = {"model": model, "max_episode_steps": max_plays, "start_mode": start_mode,
+                  "start": options["start"], "target": options["target"], "tolerance_mm": options["tolerance_mm"]}
+        if num_envs is None:
+            return gymnasium.make(envs.ENV_ID, **kwargs)
+        # Episodes played together, one simulator call per play (the same numbers as one at a time).
+        return gymnasium.make_vec(envs.ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point", **kwargs)
 
+    make_env.vectorised = True  # type: ignore[attr-defined]
     return make_env
 
 
@@ -405,7 +411,12 @@ def train_run(run: TrainingRun, *, make_env: EnvFactory | None = None, progress:
             torch.set_num_threads(1)  # tiny networks: threads only add overhead and make timings erratic
             make_env = simulated_envs(model, options) if make_env is None else make_env
             env = make_env(start_mode=options["start_mode"], max_plays=options["max_plays"])
-            eval_env = make_env(start_mode="fixed", max_plays=options["eval_max_plays"])
+            if getattr(make_env, "vectorised", False) and options["eval_rollouts"] > 1:
+                # The evaluations' rollouts on a vector environment: the same results, several times faster.
+                eval_env = make_env(start_mode="fixed", max_plays=options["eval_max_plays"],
+                                    num_envs=options["eval_rollouts"])
+            else:
+                eval_env = make_env(start_mode="fixed", max_plays=options["eval_max_plays"])
             task = Task.from_env(env, options["target"], options["tolerance_mm"], start_mm=options["start"])
             run.saved_episode = 0 if state is None else state.episode
 

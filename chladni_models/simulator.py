@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,9 @@ from .plate_model import PlateModel
 __all__ = ["MAX_TABLE_BYTES", "NOISE_MODES", "Simulator", "load_model"]
 
 logger = logging.getLogger(__name__)
+
+#: Particles per call up to which :meth:`Simulator.step` takes the path of a few particles (the same numbers).
+_SMALL_PARTICLES = 16
 
 #: Noise models accepted by :class:`Simulator`.
 NOISE_MODES = ("gaussian", "none", "residuals")
@@ -123,8 +127,12 @@ class Simulator:
         f01, f11 = fields[:, :, 1:, :-1], fields[:, :, 1:, 1:]
         # Field value in a cell: a + b t + c s + d t s, with (t, s) the position within the cell.
         coef = np.stack([f00, f10 - f00, f01 - f00, f11 - f10 - f01 + f00], axis=1)  # (4 fields, 4 coef, K, ...)
-        self._coef = [np.ascontiguousarray(c.reshape(-1), dtype=self.dtype)
-                      for c in coef.reshape(16, *coef.shape[2:])]
+        # One (16, cells) table whose rows are the 16 coefficient arrays: a few particles gather all of theirs
+        # in one call (:meth:`_run_small`), many go row by row.
+        self._coef_table = np.ascontiguousarray(coef.reshape(16, -1), dtype=self.dtype)
+        self._coef = list(self._coef_table)
+        self._coef_flat = self._coef_table.reshape(-1)
+        self._coef_rows = (np.arange(16, dtype=np.intp) * self._coef_table.shape[1])[:, None]
         self._max_fx = np.nextafter(self.dtype.type(self._nx - 1), self.dtype.type(0))
         self._max_fy = np.nextafter(self.dtype.type(self._ny - 1), self.dtype.type(0))
         self._residuals: np.ndarray | None = None
@@ -150,6 +158,10 @@ class Simulator:
         self._x0f, self._y0f = ftype(self._x0), ftype(self._y0)
         self._inv_hxf, self._inv_hyf = ftype(self._inv_hx), ftype(self._inv_hy)
         self._float_cells = self.n_notes * self._cells < 2 ** (np.finfo(self.dtype).nmant + 1)
+        self._inv_f = np.array([self._inv_hxf, self._inv_hyf], dtype=self.dtype)
+        self._origin_f = np.array([self._x0f, self._y0f], dtype=self.dtype)
+        self._max_f = np.array([self._max_fx, self._max_fy], dtype=self.dtype)
+        self._size_f = np.array([self._width, self._height], dtype=self.dtype)
         #: Particles per block of work (whole plates): bounds the scratch memory for huge batches.
         self.block_particles = 1 << 18
 
@@ -237,7 +249,9 @@ class Simulator:
             np.subtract(y, self._y0f, out=s)
             t *= self._inv_hxf
             s *= self._inv_hyf
-        # Clamp into the grid (NaN stays NaN: its cell index is arbitrary, its fields come out NaN).
+        # Clamp into the grid (NaN stays NaN: its cell index is arbitrary, clipped into the table by the gathers
+        # below, whose mode "wrap" would loop for ever on it; its fields come out NaN or meaningless, and it is
+        # off the plate).
         np.maximum(t, self._zero, out=t)
         np.minimum(t, self._max_fx, out=t)
         np.maximum(s, self._zero, out=s)
@@ -264,10 +278,10 @@ class Simulator:
         out = []
         for w in which:
             coef = self._coef[4 * w: 4 * w + 4]
-            coef[0].take(j, out=a, mode="wrap")
-            coef[1].take(j, out=b, mode="wrap")
-            coef[2].take(j, out=c, mode="wrap")
-            coef[3].take(j, out=d, mode="wrap")
+            coef[0].take(j, out=a, mode="clip")
+            coef[1].take(j, out=b, mode="clip")
+            coef[2].take(j, out=c, mode="clip")
+            coef[3].take(j, out=d, mode="clip")
             c *= s
             d *= s
             b += d
@@ -337,7 +351,8 @@ class Simulator:
         """
         return self._run(xy_mm, notes, noise=False)
 
-    def step(self, xy_mm: Any, notes: Any) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, xy_mm: Any, notes: Any,
+             rngs: Sequence[np.random.Generator] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Positions after one play of ``notes`` (one note per plate).
 
         Parameters
@@ -346,6 +361,11 @@ class Simulator:
             Particle positions in mm: any batch of independent plates with ``P`` particles each.
         notes : int array of the batch shape ``xy_mm.shape[:-2]`` (or broadcastable to it, e.g. an int)
             0-based index of the note played on each plate.
+        rngs : sequence of numpy Generators, optional
+            One per plate of the batch (in C order of the batch shape): each plate draws its noise from its own
+            generator, so the positions are those of separate calls, one plate each with ``rng`` set to its
+            generator, bit for bit (the batched evaluation of several episodes at once,
+            :class:`~chladni_models.envs.PlateVectorEnv`). Default: every plate draws from ``rng``.
 
         Returns
         -------
@@ -356,10 +376,17 @@ class Simulator:
             True for a particle off the plate ``[0, W] x [0, H]`` after the play (or before it), or whose
             position is NaN (a cell the model has no data for).
         """
-        return self._run(xy_mm, notes, noise=self.noise != "none")
+        return self._run(xy_mm, notes, noise=self.noise != "none", rngs=rngs)
 
-    def _run(self, xy_mm: Any, notes: Any, noise: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _run(self, xy_mm: Any, notes: Any, noise: bool,
+             rngs: Sequence[np.random.Generator] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        xy = np.asarray(xy_mm)
+        if (xy.ndim >= 2 and 0 < xy.size <= 2 * _SMALL_PARTICLES and self._float_cells
+                and (not noise or self.noise == "gaussian")):
+            return self._run_small(xy, notes, noise, rngs)
         plates, k, shape, blocks = self._blocks(xy_mm, notes)
+        if rngs is not None and len(rngs) != plates.shape[0]:
+            raise ValueError(f"rngs: {len(rngs)} generators for {plates.shape[0]} plates")
         new = np.empty(plates.shape, dtype=self.dtype)
         off = np.empty(plates.shape[:2], dtype=bool)
         which = ((0, 1, 2) if self._isotropic else (0, 1, 2, 3)) if noise else (0, 1)
@@ -368,7 +395,7 @@ class Simulator:
             dx, dy = fields[0], fields[1]
             if noise:
                 self._add_noise(dx, dy, fields[2], None if self._isotropic else fields[3], k[blk],
-                                plates.shape[1], ws)
+                                plates.shape[1], ws, None if rngs is None else rngs[blk])
             x, y = ws["x"], ws["y"]
             x += dx
             y += dy
@@ -383,15 +410,85 @@ class Simulator:
             o[:, 1] = y
         return new.reshape(shape), off.reshape(shape[:-1])
 
+    def _run_small(self, xy_mm: np.ndarray, notes: Any, noise: bool,
+                   rngs: Sequence[np.random.Generator] | None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_run` for a few particles (one play of an environment): the same operations on the same
+        numbers, bit for bit (element-wise arithmetic does not depend on how many elements share a call), in a
+        third of the numpy calls, since for a few particles numpy's per-call overhead is the whole cost.
+        Gaussian noise or none, and the table row in float arithmetic (see :meth:`_evaluate`)."""
+        plates_xy, k, _ = self._prepare(xy_mm, notes)
+        shape = plates_xy.shape
+        plates = plates_xy.reshape(-1, shape[-2], 2)
+        k = k.reshape(-1)
+        n_plates, n_particles = plates.shape[:2]
+        if rngs is not None and len(rngs) != n_plates:
+            raise ValueError(f"rngs: {len(rngs)} generators for {n_plates} plates")
+        n = n_plates * n_particles
+        xy = plates.reshape(n, 2).astype(self.dtype)                        # (n, 2): x, y
+        on = ((xy >= self._zero) & (xy <= self._size_f)).all(axis=1)       # False for NaN
+        if self._x0 == 0.0 and self._y0 == 0.0:
+            u = xy * self._inv_f
+        else:
+            u = xy - self._origin_f
+            u *= self._inv_f
+        np.maximum(u, self._zero, out=u)
+        np.minimum(u, self._max_f, out=u)
+        cell = np.floor(u)
+        u -= cell                                                            # (t, s): within the cell
+        row = cell[:, 1] * (self._nx - 1)
+        row += cell[:, 0]
+        row += np.repeat((k * self._cells).astype(self.dtype), n_particles)
+        j = row.astype(np.intp)
+        # Every coefficient of every particle in one gather from the flat table (a take along its second axis
+        # would copy the table).
+        g = self._coef_flat.take(j + self._coef_rows, mode="clip").reshape(4, 4, n)   # (field, coefficient, n)
+        t, s_ = u[:, 0], u[:, 1]
+        fields = g[:, 0] + g[:, 2] * s_                                      # a + c s
+        fields += (g[:, 1] + g[:, 3] * s_) * t                                # + (b + d s) t
+        move = fields[:2].T.copy()                                           # (n, 2): dx, dy
+        if noise:
+            if rngs is None:
+                draw = self.rng.random(2 * n, dtype=_F32)
+            else:
+                parts = [rng.random(2 * n_particles, dtype=_F32) for rng in rngs]
+                draw = np.concatenate([q[:n_particles] for q in parts] + [q[n_particles:] for q in parts])
+            radius = np.subtract(_F32(1), draw[:n])                          # (0, 1]
+            np.log(radius, out=radius)
+            radius *= _F32(-2.0)
+            np.sqrt(radius, out=radius)
+            angle = draw[n:] * _F32(2.0 * np.pi)
+            z = np.cos(angle)
+            w = np.sin(angle)
+            z *= radius
+            w *= radius
+            std = fields[2:4].T.copy() if not self._isotropic else np.repeat(fields[2][:, None], 2, axis=1)
+            std[:, 0] *= z
+            std[:, 1] *= w
+            move += std
+        new = xy + move
+        on_after = ((new >= self._zero) & (new <= self._size_f)).all(axis=1)
+        off = ~(on_after & on)
+        return new.reshape(shape), off.reshape(shape[:-1])
+
     def _add_noise(self, dx: np.ndarray, dy: np.ndarray, sx: np.ndarray, sy: np.ndarray | None, k: np.ndarray,
-                   n_particles: int, ws: dict[str, np.ndarray]) -> None:
-        """Add the noise to the mean displacement in place; ``sy`` None means ``std_y = std_x`` (isotropic)."""
+                   n_particles: int, ws: dict[str, np.ndarray],
+                   rngs: Sequence[np.random.Generator] | None = None) -> None:
+        """Add the noise to the mean displacement in place; ``sy`` None means ``std_y = std_x`` (isotropic);
+        ``rngs``: one generator per plate of the block (see :meth:`step`)."""
         n = dx.size
         if sy is None:
             sy = ws["f3"]
             sy[...] = sx
         if self.noise == "gaussian":
-            u = self.rng.random(2 * n, dtype=_F32, out=ws["u"])
+            u = ws["u"][:2 * n]
+            if rngs is None:
+                self.rng.random(2 * n, dtype=_F32, out=u)
+            else:
+                # A plate alone draws 2 P uniforms, its radii then its angles: placed where the batch's are.
+                for b, rng in enumerate(rngs):
+                    draw = rng.random(2 * n_particles, dtype=_F32)
+                    u[b * n_particles:(b + 1) * n_particles] = draw[:n_particles]
+                    u[n + b * n_particles:n + (b + 1) * n_particles] = draw[n_particles:]
             radius, angle = u[:n], u[n:]
             np.subtract(_F32(1), radius, out=radius)  # (0, 1]
             np.log(radius, out=radius)
@@ -408,7 +505,8 @@ class Simulator:
         else:
             assert self._residuals is not None
             r = self._residuals.shape[1]
-            pick = self.rng.integers(0, r, n)
+            pick = (self.rng.integers(0, r, n) if rngs is None
+                    else np.concatenate([rng.integers(0, r, n_particles) for rng in rngs]))
             pick += np.repeat(k.astype(np.int64) * r, n_particles)
             pool = self._residuals.reshape(-1, 2)
             sx *= pool[:, 0].take(pick)

@@ -262,15 +262,15 @@ def test_the_greedy_policy_stops_counting_on_a_move_its_episode_saw_fail():
     back = xy - [[0.4, 0.0]]
     assert learner.act(back, explore=False) != 0 and plain.act(back, explore=False) == 0
     # The training episodes keep a memory of their own (the greedy rollouts must not change the training).
-    assert len(learner._memory[False].xy) == 1 and not learner._memory[True].xy
+    assert len(learner._memory[False]) == 1 and not len(learner._memory[True])
     # A position that no play can have led to starts a new episode (a reset): the memory is forgotten.
     far = np.array([[30.0, 10.0]])
-    assert learner.act(far, explore=False) == plain.act(far, explore=False) and not learner._memory[False].xy
+    assert learner.act(far, explore=False) == plain.act(far, explore=False) and not len(learner._memory[False])
     assert learner.act(back, explore=False) == 0
     # So does the end of a training episode.
     learner.act(far, explore=False)
     learner.add_episode(_uniform_plays(TASK, n=50, seed=1))
-    assert not learner._memory[False].xy and learner._memory[False]._last is None
+    assert not len(learner._memory[False]) and learner._memory[False]._last is None
 
 
 def test_greedy_training_episodes_play_the_evaluated_policy():
@@ -291,9 +291,9 @@ def test_a_greedy_rollout_starts_without_the_memory_of_the_one_before():
     xy = np.array([[15.0, 25.0]])
     learner.act(xy, explore=False)
     learner.act(xy - [[0.4, 0.0]], explore=False)  # note 0 went the wrong way: remembered, within the reset rule
-    assert len(learner._memory[False].xy) == 1
+    assert len(learner._memory[False]) == 1
     learner.begin_rollout()
-    assert not learner._memory[False].xy and learner._memory[False]._last is None
+    assert not len(learner._memory[False]) and learner._memory[False]._last is None
     assert learner.act(xy - [[0.4, 0.0]], explore=False) == 0  # the next rollout counts on the learnt move again
     # The evaluations call it after each reset: rollouts of one evaluation are those of separate evaluations.
     calls = []

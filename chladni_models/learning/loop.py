@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+import gymnasium
 import numpy as np
 import torch
 
@@ -125,10 +126,32 @@ class EvaluationResult(NamedTuple):
         return summarise(self.success, self.off_plate, self.plays, self.return_60, self.max_plays)
 
 
+#: A policy of several rollouts at once: positions (m, P, 2) mm, the rollouts' numbers (m,) and whether this is
+#: a rollout's first play (m,) -> notes (m,) (see :func:`evaluate`).
+BatchPolicy = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
 def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_plays: int,
-             seed: int, on_reset: Callable[[], None] | None = None) -> EvaluationResult:
+             seed: int, on_reset: Callable[[], None] | None = None,
+             batch_policy: BatchPolicy | None = None) -> EvaluationResult:
     """``rollouts`` episodes of ``policy`` from reset seeds ``seed, seed + 1, ...``, at most ``max_plays`` plays
-    each: the per-rollout results. ``on_reset`` is called at the start of each (see :func:`run_episode`)."""
+    each: the per-rollout results. ``on_reset`` is called at the start of each (see :func:`run_episode`).
+
+    On a vector environment without autoreset (:class:`~chladni_models.envs.PlateVectorEnv`, as
+    ``gymnasium.make_vec`` builds it) the rollouts are played ``env.num_envs`` at a time, rollout ``i`` still the
+    episode of reset seed ``seed + i``: the same results as one at a time on the single environment, in a
+    fraction of the time. ``batch_policy`` then chooses the notes of all the rollouts that go on at once (a
+    policy that remembers its rollout's plays, such as the ``plan`` learner's greedy policy, keeps one memory per
+    rollout: ``PlanLearner.act_rollouts``); without it, ``policy`` is asked for each, which needs a policy without
+    memory (``on_reset`` None).
+
+    Raises
+    ------
+    ValueError
+        A vector environment that resets its episodes itself, or one with ``on_reset`` and no ``batch_policy``.
+    """
+    if isinstance(env, gymnasium.vector.VectorEnv):
+        return _evaluate_vector(env, policy, task, rollouts, max_plays, seed, on_reset, batch_policy)
     success = np.zeros(rollouts, bool)
     plays = np.zeros(rollouts, np.int64)
     ret60 = np.zeros(rollouts)
@@ -138,6 +161,56 @@ def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts
         success[i], plays[i] = ok, len(batch)
         ret60[i] = batch.reward[:RETURN_PLAYS].sum()
         off[i] = bool(batch.terminal[-1]) and not ok if len(batch) else False
+    return EvaluationResult(success, plays, ret60, off, int(max_plays))
+
+
+def _evaluate_vector(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_plays: int,
+                     seed: int, on_reset: Callable[[], None] | None,
+                     batch_policy: BatchPolicy | None) -> EvaluationResult:
+    """:func:`evaluate` on a vector environment: ``env.num_envs`` rollouts at a time, the numbers of
+    :func:`run_episode` per rollout (each rollout's rewards are summed as its own array is)."""
+    if env.metadata.get("autoreset_mode") != gymnasium.vector.AutoresetMode.DISABLED:
+        raise ValueError("evaluate needs a vector environment without autoreset "
+                         f"(autoreset_mode DISABLED), got {env.metadata.get('autoreset_mode')!r}")
+    if batch_policy is None and on_reset is not None:
+        raise ValueError("a policy that keeps a state per rollout (on_reset) needs batch_policy on a vector "
+                         "environment")
+    n, p = int(env.num_envs), task.n_particles
+    goal = np.asarray(task.target_mm, float).reshape(p, 2)
+    success = np.zeros(rollouts, bool)
+    plays = np.zeros(rollouts, np.int64)
+    ret60 = np.zeros(rollouts)
+    off = np.zeros(rollouts, bool)
+    for first_rollout in range(0, rollouts, n):
+        ids = np.arange(first_rollout, min(first_rollout + n, rollouts))
+        m = len(ids)
+        mask = np.arange(n) < m
+        seeds = [seed + int(i) for i in ids] + [None] * (n - m)
+        obs, _ = env.reset(seed=seeds, options={"reset_mask": mask})
+        xy = np.asarray(obs, dtype=float).reshape(n, p, 2)
+        live = mask.copy()
+        first = mask.copy()
+        rewards: list[list[float]] = [[] for _ in range(m)]
+        actions = np.zeros(n, np.int64)
+        while live.any():
+            idx = np.flatnonzero(live)
+            if batch_policy is not None:
+                actions[idx] = np.asarray(batch_policy(xy[idx], ids[idx], first[idx]), np.int64)
+            else:
+                actions[idx] = [int(policy(xy[i])) for i in idx]
+            first[:] = False
+            obs, reward, terminated, truncated, _ = env.step(actions)
+            nxt = keep_last_known(xy[idx], np.asarray(obs, dtype=float).reshape(n, p, 2)[idx])
+            for j, i in enumerate(idx):
+                rewards[i].append(float(reward[i]))
+                term = bool(terminated[i])
+                if term or bool(truncated[i]) or len(rewards[i]) == max_plays:
+                    live[i] = False
+                    ok = term and bool(reached(nxt[j], goal, task.tolerance_mm))
+                    r = ids[i]
+                    success[r], plays[r], off[r] = ok, len(rewards[i]), term and not ok
+                    ret60[r] = np.array(rewards[i], float)[:RETURN_PLAYS].sum()
+            xy[idx] = nxt
     return EvaluationResult(success, plays, ret60, off, int(max_plays))
 
 
@@ -313,7 +386,8 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
             result.q_snapshots[episode] = learner.state_dict()
         if eval_env is not None and eval_every > 0 and (episode % eval_every == 0 or episode == episodes):
             ev = evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, eval_rollouts,
-                          eval_max_plays, seed=seed * 1000 + 7, on_reset=getattr(learner, "begin_rollout", None))
+                          eval_max_plays, seed=seed * 1000 + 7, on_reset=getattr(learner, "begin_rollout", None),
+                          batch_policy=getattr(learner, "act_rollouts", None))
             result.checkpoints[episode] = ev.summary()
             bar.set_postfix(success=f"{result.checkpoints[episode].success_rate:.2f}")
             logger.debug("episode %d: greedy success %.2f", episode, result.checkpoints[episode].success_rate)

@@ -197,8 +197,13 @@ class MoveStatistics(RBFNetwork):
         note = np.repeat(np.asarray(action, np.int64), xy_mm.shape[1])
         np.add.at(self.counts, note, phi)
 
-    def statistics(self, xy_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def statistics(self, xy_mm: np.ndarray, groups: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                     np.ndarray]:
         """Learnt statistics of every note at positions (..., 2) mm, flattened to m positions.
+
+        ``groups`` > 1 splits the m positions into that many equal groups whose products are computed apart (one
+        stacked matrix product): the numbers of separate calls, one per group, bit for bit (a product over more
+        rows need not round as one over fewer does). The rollouts of a batched evaluation use it.
 
         Returns
         -------
@@ -213,11 +218,12 @@ class MoveStatistics(RBFNetwork):
         """
         xy = np.asarray(xy_mm, float).reshape(-1, 2)
         phi = self.features(xy)                                                # (m, F)
-        out = (phi @ self._flat).reshape(len(xy), self.n_notes, self.n_outputs)
+        grouped = phi if groups == 1 else phi.reshape(groups, -1, phi.shape[1])
+        out = (grouped @ self._flat).reshape(len(xy), self.n_notes, self.n_outputs)
         move = out[..., :2]
         spread = np.sqrt(np.maximum(out[..., 3:5] - move ** 2, 0.0))
         risk = np.minimum(np.maximum(out[..., 2], 0.0), 1.0)                  # np.clip's numbers, faster
-        plays = (phi @ self.counts.T) / (phi * phi).sum(axis=1, keepdims=True)
+        plays = (grouped @ self.counts.T).reshape(len(xy), self.n_notes) / (phi * phi).sum(axis=1, keepdims=True)
         return move, spread, risk, plays
 
 
@@ -232,11 +238,25 @@ class EpisodeMemory:
 
     def clear(self) -> None:
         """Forget the episode."""
-        self.xy: list[np.ndarray] = []
-        self.note: list[int] = []
-        self.move: list[np.ndarray] = []
+        self._n = 0
+        self._xy = np.empty((16, 2))
+        self._note = np.empty(16, np.int64)
+        self._move = np.empty((16, 2))
         self._last: tuple[np.ndarray, int, np.ndarray, np.ndarray] | None = None
-        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        """Plays remembered (one per particle and play)."""
+        return self._n
+
+    def _append(self, xy_mm: np.ndarray, note: int, move_mm: np.ndarray) -> None:
+        if self._n == len(self._note):          # grown by doubling: the arrays are read at every play
+            self._xy = np.concatenate([self._xy, np.empty_like(self._xy)])
+            self._note = np.concatenate([self._note, np.empty_like(self._note)])
+            self._move = np.concatenate([self._move, np.empty_like(self._move)])
+        self._xy[self._n] = xy_mm
+        self._note[self._n] = note
+        self._move[self._n] = move_mm
+        self._n += 1
 
     def observe(self, xy_mm: np.ndarray, reset_mm: float, surprise: float) -> None:
         """The particles are now at ``xy_mm`` (P, 2): the outcome of the last play, remembered where it differs
@@ -253,10 +273,7 @@ class EpisodeMemory:
             if surprise > 0:
                 limit = surprise * np.maximum(np.sqrt((spread ** 2).sum(-1)), 0.1)
             for p in np.flatnonzero(miss > limit):       # each particle's move is a sample of the note's field
-                self.xy.append(last_xy[p])
-                self.note.append(note)
-                self.move.append(move[p])
-            self._arrays = None
+                self._append(last_xy[p], note, move[p])
 
     def played(self, xy_mm: np.ndarray, note: int, expected_mm: np.ndarray, spread_mm: np.ndarray) -> None:
         """Note ``note`` is played at ``xy_mm`` (P, 2), its expected moves ``expected_mm`` (P, 2) and their
@@ -265,20 +282,22 @@ class EpisodeMemory:
 
     def correct(self, xy_mm: np.ndarray, move: np.ndarray, radius_mm: float, prior_plays: float) -> np.ndarray:
         """The learnt moves (m, A, 2) at positions (m, 2) corrected by the episode's plays near them."""
-        if not self.xy:
+        if not self._n:
             return move
-        if self._arrays is None:
-            self._arrays = (np.array(self.xy), np.array(self.note), np.array(self.move))
-        xy, note, seen = self._arrays
+        xy, note, seen = self._xy[:self._n], self._note[:self._n], self._move[:self._n]
         d2 = ((xy_mm[:, None, :] - xy[None]) ** 2).sum(-1)                     # (m, K)
         k = np.exp(-0.5 * d2 / radius_mm ** 2)
         n_notes = move.shape[1]
-        weight = np.zeros((len(xy_mm), n_notes))
-        total = np.zeros((len(xy_mm), n_notes, 2))
+        weight = np.empty((len(xy_mm), n_notes))
+        total = np.empty((len(xy_mm), n_notes, 2))
+        # One bincount of three blocks (the weights, then the weighted moves along x and y): each bin sums its
+        # plays in their order, the numbers of three separate bincounts.
+        bins = np.concatenate([note, note + n_notes, note + 2 * n_notes])
         for i in range(len(xy_mm)):
-            weight[i] = np.bincount(note, k[i], n_notes)
-            total[i, :, 0] = np.bincount(note, k[i] * seen[:, 0], n_notes)
-            total[i, :, 1] = np.bincount(note, k[i] * seen[:, 1], n_notes)
+            sums = np.bincount(bins, np.concatenate([k[i], k[i] * seen[:, 0], k[i] * seen[:, 1]]), 3 * n_notes)
+            weight[i] = sums[:n_notes]
+            total[i, :, 0] = sums[n_notes:2 * n_notes]
+            total[i, :, 1] = sums[2 * n_notes:]
         return (prior_plays * move + total) / (prior_plays + weight)[..., None]
 
 
@@ -330,6 +349,7 @@ class PlanLearner:
         # The greedy policy's memory of its episode (``memory_radius_mm``): one for the training episodes (told
         # apart by add_episode) and one for the greedy rollouts, which must not leak into the training.
         self._memory = {True: EpisodeMemory(), False: EpisodeMemory()}
+        self._rollout_memories: dict[int, EpisodeMemory] = {}   # those of act_rollouts, per rollout
         self._plans = 0
         self._planned_at = 0                         # the episode after which the plans were last made
 
@@ -531,6 +551,35 @@ class PlanLearner:
         memory.played(xy_mm, note, move[:, note], spread[:, note])
         return note
 
+    def act_rollouts(self, xy_mm: np.ndarray, rollouts: np.ndarray, first: np.ndarray) -> np.ndarray:
+        """The greedy notes of several rollouts at once (the batch policy of
+        :func:`~chladni_models.learning.evaluate` on a vector environment): positions (m, P, 2) mm, the rollouts'
+        numbers (m,), whether it is a rollout's first play (m,) -> notes (m,). Each rollout has its own memory
+        (begun at its first play), and each note is the one :meth:`act` would choose in that rollout played
+        alone after :meth:`begin_rollout`, bit for bit: the learnt statistics are computed per rollout (a
+        matrix product over several rows need not round as one over a row does), the lookahead over all of
+        them in one pass (element by element, the same numbers)."""
+        c = self.config
+        p_count = self.task.n_particles
+        xy = np.asarray(xy_mm, float).reshape(-1, p_count, 2)
+        move, spread, risk, plays = self.stats.statistics(xy, groups=len(xy))   # (m P, A, 2) ...
+        memories = []
+        if c.memory_radius_mm > 0:
+            move = move.copy()
+            for i, r in enumerate(np.asarray(rollouts).reshape(-1)):
+                if bool(first[i]) or int(r) not in self._rollout_memories:
+                    self._rollout_memories[int(r)] = EpisodeMemory()
+                memory = self._rollout_memories[int(r)]
+                memory.observe(xy[i], c.memory_reset_mm, c.memory_surprise)
+                rows = slice(i * p_count, (i + 1) * p_count)
+                move[rows] = memory.correct(xy[i], move[rows], c.memory_radius_mm, c.memory_prior_plays)
+                memories.append(memory)
+        notes = np.argmin(self._expected_costs(xy, "greedy", (move, spread, risk, plays)), axis=1)
+        for i, memory in enumerate(memories):
+            rows = slice(i * p_count, (i + 1) * p_count)
+            memory.played(xy[i], int(notes[i]), move[rows, notes[i]], spread[rows, notes[i]])
+        return notes
+
     def _towards_start(self, xy_mm: np.ndarray) -> int:
         """The note of largest optimistic progress towards the nominal start (summed over particles)."""
         move, _, _, plays = self.stats.statistics(xy_mm)
@@ -549,6 +598,7 @@ class PlanLearner:
         self.episode += 1
         for memory in self._memory.values():          # the next episode is a new one; the policy changes
             memory.clear()
+        self._rollout_memories.clear()
         lost = episode.terminal & ~reached(episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
         self.stats.add(episode.state_mm, episode.action, episode.next_state_mm, lost)
         gap = max(c.plan_every, 1, int(np.ceil(c.plan_fraction * self.episode)))
@@ -575,6 +625,7 @@ class PlanLearner:
         self._update_gradients()
         for memory in self._memory.values():
             memory.clear()
+        self._rollout_memories.clear()
 
     def training_state(self) -> dict[str, Any]:
         """What training continues from: the normal equations and Woodbury inverses as updated, the counts, both
@@ -616,4 +667,5 @@ class PlanLearner:
         self._update_gradients()
         for memory in self._memory.values():         # a checkpoint is taken between episodes: nothing to keep
             memory.clear()
+        self._rollout_memories.clear()
         set_generator_state(self.rng, state["rng"])
