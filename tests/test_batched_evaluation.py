@@ -163,3 +163,24 @@ def test_the_learnt_statistics_of_several_rollouts_are_those_of_each_alone(refer
     alone = [learner.stats.statistics(xy[i]) for i in range(12)]
     for k in range(4):
         assert np.array_equal(together[k], np.concatenate([a[k] for a in alone]))
+
+
+@pytest.mark.parametrize("particles", [1, 2])
+def test_the_memories_of_several_rollouts_correct_as_each_alone(particles):
+    from chladni_models.learning.plan import EpisodeMemory, correct_rollouts
+
+    rng = np.random.default_rng(6)
+    memories = []
+    for size in (0, 5, 40, 1, 17):              # an empty memory keeps the learnt moves as they are
+        memory = EpisodeMemory()
+        for _ in range(size):
+            memory._append(rng.uniform(0, 50, 2), int(rng.integers(0, 52)), rng.normal(0, 0.5, 2))
+        memories.append(memory)
+    xy = rng.uniform(0, 50, (5, particles, 2))
+    move = rng.normal(0, 0.5, (5 * particles, 52, 2))
+    together = correct_rollouts(memories, xy, move, 3.0, 1.0)
+    for i, memory in enumerate(memories):
+        rows = slice(i * particles, (i + 1) * particles)
+        assert np.array_equal(together[rows], memory.correct(xy[i], move[rows], 3.0, 1.0))
+    assert np.array_equal(together[:particles], move[:particles])
+    assert not np.array_equal(together[particles:], move[particles:])

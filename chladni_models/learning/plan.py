@@ -301,6 +301,43 @@ class EpisodeMemory:
         return (prior_plays * move + total) / (prior_plays + weight)[..., None]
 
 
+def correct_rollouts(memories: list[EpisodeMemory], xy_mm: np.ndarray, move: np.ndarray, radius_mm: float,
+                     prior_plays: float) -> np.ndarray:
+    """:meth:`EpisodeMemory.correct` of several rollouts at once: rollout i's positions ``xy_mm[i]`` (P, 2) and
+    learnt moves ``move[i P:(i + 1) P]`` (of (m P, A, 2)) corrected by ``memories[i]``; the numbers of one call per
+    rollout, bit for bit (one bincount whose bins are the rollouts' positions and notes: each bin sums its
+    rollout's plays in their order, as that rollout's own bincount does)."""
+    m, p_count = xy_mm.shape[:2]
+    n_notes = move.shape[1]
+    sizes = np.array([len(memory) for memory in memories])
+    if not sizes.any():
+        return move
+    # Pairs (position row q, entry e of q's rollout), row by row, each row's entries in their order.
+    rows = np.repeat(np.arange(m * p_count), np.repeat(sizes, p_count))
+    entries = [np.arange(n) for n in sizes]
+    entry_xy = np.concatenate([memory._xy[:n] for memory, n in zip(memories, sizes, strict=True)])
+    entry_note = np.concatenate([memory._note[:n] for memory, n in zip(memories, sizes, strict=True)])
+    entry_move = np.concatenate([memory._move[:n] for memory, n in zip(memories, sizes, strict=True)])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    pick = np.concatenate([starts[i] + entries[i] for i in range(m) for _ in range(p_count)]).astype(np.intp)
+    flat_xy = xy_mm.reshape(-1, 2)
+    d2 = ((flat_xy[rows] - entry_xy[pick]) ** 2).sum(-1)
+    k = np.exp(-0.5 * d2 / radius_mm ** 2)
+    note = entry_note[pick]
+    seen = entry_move[pick]
+    base = rows * (3 * n_notes)
+    bins = np.concatenate([base + note, base + n_notes + note, base + 2 * n_notes + note])
+    sums = np.bincount(bins, np.concatenate([k, k * seen[:, 0], k * seen[:, 1]]),
+                       3 * n_notes * m * p_count).reshape(m * p_count, 3, n_notes)
+    weight = sums[:, 0]
+    total = np.stack([sums[:, 1], sums[:, 2]], axis=-1)
+    corrected = (prior_plays * move + total) / (prior_plays + weight)[..., None]
+    # A rollout without plays keeps the learnt moves as they are (prior * m / prior need not round to m).
+    empty = np.repeat(sizes == 0, p_count)
+    corrected[empty] = move[empty]
+    return corrected
+
+
 class PlanLearner:
     """The ``plan`` learner: one play of lookahead on value iteration over the learnt statistics.
 
@@ -565,15 +602,13 @@ class PlanLearner:
         move, spread, risk, plays = self.stats.statistics(xy, groups=len(xy))   # (m P, A, 2) ...
         memories = []
         if c.memory_radius_mm > 0:
-            move = move.copy()
             for i, r in enumerate(np.asarray(rollouts).reshape(-1)):
                 if bool(first[i]) or int(r) not in self._rollout_memories:
                     self._rollout_memories[int(r)] = EpisodeMemory()
                 memory = self._rollout_memories[int(r)]
                 memory.observe(xy[i], c.memory_reset_mm, c.memory_surprise)
-                rows = slice(i * p_count, (i + 1) * p_count)
-                move[rows] = memory.correct(xy[i], move[rows], c.memory_radius_mm, c.memory_prior_plays)
                 memories.append(memory)
+            move = correct_rollouts(memories, xy, move, c.memory_radius_mm, c.memory_prior_plays)
         notes = np.argmin(self._expected_costs(xy, "greedy", (move, spread, risk, plays)), axis=1)
         for i, memory in enumerate(memories):
             rows = slice(i * p_count, (i + 1) * p_count)
