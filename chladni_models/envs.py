@@ -217,13 +217,15 @@ class PlateEnv(gymnasium.Env):
         high = np.broadcast_to(np.array([width, height], dtype=np.float32), (n, 2)).copy()
         self.observation_space = spaces.Box(low=np.zeros((n, 2), np.float32), high=high, dtype=np.float32)
         self.action_space = spaces.Discrete(int(rig.n_notes))
+        self._size = np.array(self.plate_size_mm, dtype=float)
         self._xy: np.ndarray | None = None
         self._plays = 0
 
     # ------------------------------------------------------------------ gymnasium API
     def _observation(self) -> np.ndarray:
         assert self._xy is not None
-        return np.clip(self._xy, 0.0, self.plate_size_mm).astype(np.float32)
+        # np.clip's numbers (NaN stays NaN) in two calls instead of its Python wrapper's dozen: once a play.
+        return np.minimum(np.maximum(self._xy, 0.0), self._size).astype(np.float32)
 
     def _info(self, off: np.ndarray) -> dict[str, Any]:
         assert self._xy is not None
@@ -263,7 +265,9 @@ class PlateEnv(gymnasium.Env):
         """Play note ``action``; returns ``(observation, reward, terminated, truncated, info)``."""
         if self._xy is None:
             raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action):
+        # Gymnasium's Discrete.contains, without its per-call numpy type lookups for a plain note index.
+        fast = isinstance(action, (int, np.integer)) and not isinstance(action, (bool, np.bool_))
+        if not (0 <= action < self.action_space.n if fast else self.action_space.contains(action)):
             raise ValueError(f"action must be a note index 0-{self.action_space.n - 1}, got {action!r}")
         before = self._xy
         after, off = self.rig.play(int(action))
@@ -338,7 +342,7 @@ class PlateVectorEnv(VectorEnv):
         self._started = False
 
     def _observation(self) -> np.ndarray:
-        return np.clip(self._xy, 0.0, self.plate_size_mm).astype(np.float32)
+        return np.minimum(np.maximum(self._xy, 0.0), self._single._size).astype(np.float32)
 
     def _info(self) -> dict[str, Any]:
         arrived, lost = episode_end(self._xy, self._off, self.task.target_mm, self.task.tolerance_mm)
