@@ -142,8 +142,9 @@ def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts
     episode of reset seed ``seed + i``: the same results as one at a time on the single environment, in a
     fraction of the time. ``batch_policy`` then chooses the notes of all the rollouts that go on at once (a
     policy that remembers its rollout's plays, such as the ``plan`` learner's greedy policy, keeps one memory per
-    rollout: ``PlanLearner.act_rollouts``); without it, ``policy`` is asked for each, which needs a policy without
-    memory (``on_reset`` None).
+    rollout: ``PlanLearner.act_rollouts``); without it, ``policy`` is asked for each rollout in turn, which gives
+    the numbers of one rollout at a time only for a policy that is a function of the positions (no memory, so
+    ``on_reset`` None, and no random draws: the greedy policies of ``nfq``, ``nfq-mlp`` and ``nfq-paper``).
 
     Raises
     ------

@@ -593,9 +593,10 @@ class PlanLearner:
         :func:`~chladni_models.learning.evaluate` on a vector environment): positions (m, P, 2) mm, the rollouts'
         numbers (m,), whether it is a rollout's first play (m,) -> notes (m,). Each rollout has its own memory
         (begun at its first play), and each note is the one :meth:`act` would choose in that rollout played
-        alone after :meth:`begin_rollout`, bit for bit: the learnt statistics are computed per rollout (a
-        matrix product over several rows need not round as one over a row does), the lookahead over all of
-        them in one pass (element by element, the same numbers)."""
+        alone after :meth:`begin_rollout`, bit for bit: the learnt statistics by one stacked product of one
+        group per rollout (a matrix product over more rows need not round as one over a rollout's rows does),
+        the memories' corrections by :func:`correct_rollouts`, the lookahead over all of them in one pass
+        (element by element, the same numbers)."""
         c = self.config
         p_count = self.task.n_particles
         xy = np.asarray(xy_mm, float).reshape(-1, p_count, 2)
