@@ -186,6 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.csv and Path(args.csv).exists():
         with open(args.csv, newline="") as fh:
             rows = [r for r in csv.DictReader(fh) if int(r["plays"]) == args.max_plays]
+        for r in rows:
+            # Read back as strings; the new rows are ints, and the tables sort and compare the two together.
+            r["particles"], r["seed"] = int(r["particles"]), int(r["seed"])
         done = {(r["plate"], int(r["particles"]), r["shape"], int(r["seed"])) for r in rows}
         cases = [c for c in cases if c[:4] not in done]
     # The largest cases first, so the two workers finish together.

@@ -251,3 +251,124 @@ def test_uniform_starts_lie_in_the_inner_part_of_the_plate():
     xy = uniform_start(500, (50.0, 30.0), 0)
     assert xy.min(0).tolist() >= [5.0, 3.0] and xy.max(0).tolist() <= [45.0, 27.0]
     assert np.array_equal(xy, uniform_start(500, (50.0, 30.0), 0))
+
+
+# ---------------------------------------------------------------- the first-order diagnostic
+class MoveSimulator:
+    """Notes that move given particles by given vectors wherever they are (``moves`` (K, P, 2) mm); the notes in
+    ``off`` take every particle off the plate."""
+
+    def __init__(self, moves: np.ndarray, off: tuple[int, ...] = ()) -> None:
+        self.moves = np.asarray(moves, dtype=float)
+        self.n_notes = self.moves.shape[0]
+        self.off = off
+
+    def expected_positions(self, xy_mm, notes):
+        notes = np.asarray(notes)
+        flags = np.broadcast_to(np.isin(notes, self.off)[:, None], np.shape(xy_mm)[:-1])
+        return np.asarray(xy_mm, dtype=float) + self.moves[notes], flags.copy()
+
+
+def scattered(p: int = 6) -> np.ndarray:
+    return np.random.default_rng(4).uniform(10.0, 40.0, (p, 2))
+
+
+def test_notes_that_only_translate_control_no_shape_direction():
+    from chladni_models.assembly.planner import controllability
+
+    xy = scattered()
+    moves = np.broadcast_to(np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[:, None], (4, 6, 2))
+    placed = xy + np.random.default_rng(5).normal(0.0, 1.0, xy.shape)
+    c = controllability(MoveSimulator(moves), xy, placed)
+    assert c.effective_rank == 0 and c.shape_dimensions == 9
+    assert c.correctable_fraction == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_note_per_particle_and_direction_corrects_any_error_over_the_full_rank():
+    from chladni_models.assembly.planner import controllability
+
+    xy = scattered()
+    moves = np.zeros((24, 6, 2))
+    for i in range(6):
+        for j, v in enumerate(([0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.0, -0.1])):
+            moves[4 * i + j, i] = v
+    placed = xy + np.random.default_rng(6).normal(0.0, 1.0, xy.shape)
+    c = controllability(MoveSimulator(moves), xy, placed)
+    assert c.effective_rank == 9  # 2 P - 3: rotations and translations are the alignment's
+    assert c.correctable_fraction == pytest.approx(1.0, abs=1e-9)
+    assert c.plays > 0
+
+
+def test_plays_only_add_so_the_opposite_error_is_not_correctable():
+    from chladni_models.assembly.planner import controllability
+
+    xy = scattered()
+    moves = np.zeros((1, 6, 2))
+    moves[0, 0] = [0.2, 0.0]  # one note, pushing particle 0 along +x
+    behind = xy.copy()
+    behind[0, 0] += 1.0  # its target lies ahead along +x: the note's direction
+    ahead = xy.copy()
+    ahead[0, 0] -= 1.0
+    sim = MoveSimulator(moves)
+    assert controllability(sim, xy, behind).correctable_fraction == pytest.approx(1.0, abs=1e-9)
+    assert controllability(sim, xy, ahead).correctable_fraction == pytest.approx(0.0, abs=1e-9)
+    # The same note taking particles off the plate is no help, and a pure translation is no error.
+    assert controllability(MoveSimulator(moves, off=(0,)), xy, behind).correctable_fraction == 0.0
+    assert controllability(sim, xy, xy + 3.0).correctable_fraction == 1.0
+    with pytest.raises(ValueError, match="P >= 2"):
+        controllability(sim, xy[:1], xy[:1])
+
+
+def field_model(dx: np.ndarray, dy: np.ndarray) -> PlateModel:
+    """A 50 mm plate on a 1 mm grid with the given mean displacements (n_notes, 51, 51) and no noise."""
+    xs = np.linspace(0.0, 50.0, 51)
+    zero = np.zeros_like(dx)
+    return PlateModel(xs, xs, dx, dy, zero, zero)
+
+
+def test_the_quiet_placement_is_where_no_mix_of_notes_deforms_the_shape():
+    from chladni_models.assembly.planner import quiet_placement
+
+    x = np.broadcast_to(np.linspace(0.0, 50.0, 51), (51, 51))
+    y = x.T
+    # Right of x = 30 mm both notes shear the plate (x moves with y): a deformation no rotation undoes; left of
+    # it nothing moves.
+    shear = np.where(x > 30.0, 0.02 * (y - 25.0), 0.0)
+    sim = Simulator(field_model(np.stack([shear, 2.0 * shear]), np.zeros((2, 51, 51))), noise="none",
+                    dtype=np.float64)
+    targets = target_points("letter_l", 12, 10.0, np.random.default_rng(0))
+    placed, drift = quiet_placement(sim, targets)
+    assert drift == pytest.approx(0.0, abs=1e-12)
+    assert placed[:, 0].max() <= 30.0 and placed.min() >= 3.0 - 1e-9
+    # The placed shape is the shape: the same points up to a rotation and a translation.
+    assert kabsch_cost(targets, placed[None])[0] == pytest.approx(0.0, abs=1e-9)
+    # Sheared everywhere, every placement deforms: no mix of the two notes (both shear the same way) holds it.
+    everywhere = Simulator(field_model(np.stack([0.02 * (y - 25.0), 0.04 * (y - 25.0)]), np.zeros((2, 51, 51))),
+                           noise="none", dtype=np.float64)
+    _, sheared = quiet_placement(everywhere, targets)
+    assert sheared > 1e-3
+    with pytest.raises(ValueError, match="at least 2"):
+        quiet_placement(sim, targets[:1])
+
+
+def test_the_anchor_pulls_a_shape_the_aligned_cost_cannot_tell_apart_towards_the_quiet_placement():
+    ones = np.ones((51, 51))
+    zero = np.zeros((51, 51))
+    # Four notes that translate everything by 0.5 mm (+x, -x, +y, -y): no note changes the aligned cost.
+    sim = Simulator(field_model(np.stack([0.5 * ones, -0.5 * ones, zero, zero]),
+                                np.stack([zero, zero, 0.5 * ones, -0.5 * ones])), noise="none", dtype=np.float64)
+    targets = target_points("ring", 10, 8.0, np.random.default_rng(1))
+    start = targets + np.array([25.0, 25.0])
+    planner = AssemblyPlanner(model=sim, targets_mm=targets, anchor_weight=1.0, escape_samples=0)
+    result = rollout_assembly(sim, planner, start, 20, np.random.default_rng(0))
+    assert planner.anchor_mm is not None
+    before = np.linalg.norm(start.mean(0) - planner.anchor_mm)
+    after = np.linalg.norm(result.positions_mm[-1].mean(0) - planner.anchor_mm)
+    assert before > 5.0 and after < before - 5.0
+    assert result.cost_mm2[-1] == pytest.approx(0.0, abs=1e-9)  # the shape itself untouched
+    # Without the anchor the same planner has no reason to move the shape anywhere in particular.
+    free = AssemblyPlanner(model=sim, targets_mm=targets, escape_samples=0)
+    rollout_assembly(sim, free, start, 2, np.random.default_rng(0))
+    assert free.anchor_mm is None
+    with pytest.raises(ValueError, match="anchor_weight"):
+        AssemblyPlanner(model=sim, targets_mm=targets, anchor_weight=-1.0)

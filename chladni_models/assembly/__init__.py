@@ -16,7 +16,9 @@ plate", Science Advances 2021), written from its description; the planner is the
     (:func:`drop_strays`) and :func:`rollout_assembly` (:class:`AssemblyResult`), which measures every
     controller alike.
 :mod:`.planner`
-    :class:`AssemblyPlanner`: the lookahead over notes, the noise penalty, re-assignment when it pays, no drops.
+    :class:`AssemblyPlanner`: the lookahead over notes, the noise penalty, re-assignment when it pays, no drops;
+    :func:`controllability` (how much of an aligned error any mix of plays can remove, to first order) and
+    :func:`quiet_placement` (where a mix of notes deforms the shape least).
 :mod:`.run`
     One seeded run of either controller (:func:`run_assembly`), its trajectories table
     (:data:`ASSEMBLY_TRAJECTORIES`, :func:`assembly_frame`) and measures (:func:`assembly_summary`).
@@ -46,7 +48,7 @@ from .alignment import (
 )
 from .baseline import AcoShapeController, AssemblyResult, drop_strays, rollout_assembly
 from .env import ASSEMBLY_ENV_ID, ASSEMBLY_MAX_PLAYS, ShapeAssemblyEnv
-from .planner import AssemblyPlanner
+from .planner import AssemblyPlanner, Controllability, controllability, quiet_placement
 from .report import ANIMATION_FRAMES, write_assembly_outputs
 from .run import (
     ASSEMBLY_CONTROLLERS,
@@ -75,6 +77,7 @@ __all__ = [
     "AssemblyPlanner",
     "AssemblyResult",
     "AssemblyRun",
+    "Controllability",
     "Placement",
     "ShapeAssemblyEnv",
     "aligned_cost",
@@ -83,12 +86,14 @@ __all__ = [
     "assign",
     "best_placement",
     "builtin_mask",
+    "controllability",
     "drop_strays",
     "feasible_rotations",
     "kabsch",
     "kabsch_cost",
     "kabsch_fit",
     "make_assembly_controller",
+    "quiet_placement",
     "read_mask",
     "read_points_csv",
     "refine_placement",

@@ -26,22 +26,32 @@ measured against it in ``benchmarks/assembly.py`` (``docs/assembly.md``):
 
 All predictions for all notes of a level are one batched call of the simulator's mean field (numpy); the cost of
 every predicted configuration is the closed-form 2-D Kabsch optimum (:func:`.alignment.kabsch_cost`).
+
+:func:`controllability` is the diagnostic of what any controller can still do at a configuration, to first order:
+the effective rank of the notes' displacements in the shape space (rigid motions removed) and the fraction of the
+aligned squared error that a non-negative combination of plays can remove. On the 2020 plate and reference plate 0
+the rank is 11-16 whatever the particle count (``2 P - 3`` dimensions), and at the configurations both controllers
+end in after 1,500 plays 0-10 % of the error is correctable (``docs/assembly.md``, "What the benchmark says").
+:func:`quiet_placement` is the placement of the shape that a mix of notes deforms least per play; the planner's
+``anchor_weight`` (off by default: it helps on one plate and not the other) pulls the shape towards it.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.optimize import nnls
 
 from ..plate_model import PlateModel
 from ..simulator import Simulator
 from .alignment import Placement, best_placement, kabsch_cost, refine_placement
 from .baseline import ShapeMembership
 
-__all__ = ["AssemblyPlanner"]
+__all__ = ["AssemblyPlanner", "Controllability", "controllability", "quiet_placement"]
 
 logger = logging.getLogger(__name__)
 
@@ -86,6 +96,12 @@ class AssemblyPlanner(ShapeMembership):
     edge_margin_mm, edge_weight : float
         Predicted particles closer to the plate's edge than the margin add ``edge_weight`` (mm^2 per mm^2)
         times the squared depth inside it to the score: the noise alone throws a particle there off the plate.
+    anchor_weight : float
+        Pull of the shape towards its quietest placement (:func:`quiet_placement`, found at the first play):
+        ``anchor_weight`` times ``n`` times the squared distance (mm^2) of the particles' mean from that
+        placement's centre is added to the score; the rotation stays free. 0 (default): no pull. Measured
+        (seed 0, 1,500 plays, ``docs/benchmarks.md``): 1.0 lowers the final RMS on reference plate 0 and raises it
+        on the 2020 plate, so it is off by default.
 
     Attributes
     ----------
@@ -102,7 +118,7 @@ class AssemblyPlanner(ShapeMembership):
                  search_every: int = 25, n_rotations: int = 16, escape_samples: int = 32,
                  escape_random: int = 4, escape_greedy: int = 6, per_play: bool = False,
                  edge_margin_mm: float = 2.0, edge_weight: float = 100.0, commit: bool = True,
-                 hold: bool = True) -> None:
+                 hold: bool = True, anchor_weight: float = 0.0) -> None:
         self.simulator = model if isinstance(model, Simulator) else Simulator(model, noise="none", dtype=np.float64)
         self.n_notes = self.simulator.n_notes
         self.targets_mm = np.asarray(targets_mm, dtype=float).reshape(-1, 2)
@@ -122,6 +138,11 @@ class AssemblyPlanner(ShapeMembership):
         self.per_play = bool(per_play)
         self.edge_margin_mm, self.edge_weight = float(edge_margin_mm), float(edge_weight)
         self.commit, self.hold = bool(commit), bool(hold)
+        if not (np.isfinite(anchor_weight) and anchor_weight >= 0):
+            raise ValueError(f"anchor_weight must be a non-negative number, got {anchor_weight}")
+        self.anchor_weight = float(anchor_weight)
+        #: Centre of the quietest placement (mm), set at the first play when ``anchor_weight > 0``.
+        self.anchor_mm: np.ndarray | None = None
         self.best_path: list[int] = []
         self._current = float("nan")
         self.dropped: np.ndarray | None = None
@@ -144,6 +165,11 @@ class AssemblyPlanner(ShapeMembership):
         """
         xy = self._positions(xy_mm)
         kept = ~self.dropped
+        if self.anchor_weight > 0 and self.anchor_mm is None:
+            placed, drift = quiet_placement(self.simulator, self.targets_mm)
+            self.anchor_mm = placed.mean(0)
+            logger.info("anchoring the shape at (%.1f, %.1f) mm, first-order drift %.2g mm/play",
+                        *self.anchor_mm, drift)
         previous = None
         if self.last_placement is not None and self._kept is not None and self._kept.shape == kept.shape:
             # The assignment of the particles still in the shape (one that left frees its target).
@@ -222,13 +248,18 @@ class AssemblyPlanner(ShapeMembership):
         return best
 
     def _edge(self, xy: np.ndarray) -> np.ndarray:
-        """The edge penalty of positions (..., n, 2): ``edge_weight`` times the squared depth inside the margin."""
+        """The position penalty of configurations (..., n, 2), mm^2: ``edge_weight`` times the squared depth inside
+        the edge margin, plus the anchor's pull (``anchor_weight`` n |mean - anchor|^2) when there is one."""
+        anchor = np.zeros(xy.shape[:-2])
+        if self.anchor_mm is not None and self.anchor_weight > 0:
+            offset = xy.mean(-2) - self.anchor_mm
+            anchor = self.anchor_weight * xy.shape[-2] * np.sum(offset * offset, axis=-1)
         if self.edge_margin_mm <= 0 or self.edge_weight == 0:
-            return np.zeros(xy.shape[:-2])
+            return anchor
         w, h = self.simulator.plate_size_mm
         gap = np.minimum(np.minimum(xy[..., 0], w - xy[..., 0]), np.minimum(xy[..., 1], h - xy[..., 1]))
         depth = np.clip(self.edge_margin_mm - gap, 0.0, None)
-        return self.edge_weight * np.sum(depth * depth, axis=-1)
+        return anchor + self.edge_weight * np.sum(depth * depth, axis=-1)
 
     def _per_play(self, score: np.ndarray, plays: int) -> np.ndarray:
         """A score reached after ``plays`` plays as the one-play score of the same rate of progress."""
@@ -318,3 +349,151 @@ class AssemblyPlanner(ShapeMembership):
             return note
         return int(rng.integers(self.n_notes))
 
+
+
+@dataclass
+class Controllability:
+    """What the notes can do at one configuration, to first order (:func:`controllability`).
+
+    Attributes
+    ----------
+    effective_rank : int
+        Singular values of the notes' shape-space displacements above ``rank_rtol`` times the largest.
+    shape_dimensions : int
+        Dimensions of the shape space, ``2 P - 3`` (positions modulo a rotation and a translation).
+    correctable_fraction : float
+        Fraction of the squared aligned error (shape-space part) that the best non-negative combination of one
+        play's displacements removes, in [0, 1] (1 when there is no error).
+    plays : float
+        Total plays of that combination (the sum of its weights): how far the linearisation is stretched.
+    """
+
+    effective_rank: int
+    shape_dimensions: int
+    correctable_fraction: float
+    plays: float
+
+
+def _shape_part(vectors: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``vectors`` (..., P, 2) with their translation and their rotation about the mean of ``xy`` (P, 2) removed."""
+    centred = xy - xy.mean(0)
+    out = vectors - vectors.mean(-2, keepdims=True)
+    spin = np.column_stack([-centred[:, 1], centred[:, 0]])  # orthogonal to both translations
+    norm = float(np.sum(spin * spin))
+    if norm > 0:
+        out = out - np.einsum("...pi,pi->...", out, spin)[..., None, None] * spin / norm
+    return out
+
+
+def controllability(simulator: Any, xy_mm: Any, placed_mm: Any, rank_rtol: float = 0.05) -> Controllability:
+    """How much of the aligned error at ``xy_mm`` any sequence of plays could remove, to first order.
+
+    Each note moves the particles by its mean-field displacement ``d_k`` (P, 2); a sequence of plays that stays
+    within the fields' linear range moves them by ``sum_k w_k d_k`` with ``w_k >= 0`` plays of note ``k``. Modulo
+    the rotation and translation the alignment is free to choose, that sum spans at most the notes' effective
+    rank of the ``2 P - 3`` shape dimensions, and the error ``xy - placed`` is correctable only as far as the
+    non-negative combinations reach it (NNLS). A small fraction at a configuration where the cost has stopped
+    falling says that no controller, however deep its search, gains more there without leaving the linear range.
+
+    Parameters
+    ----------
+    simulator : Simulator
+        Anything with ``n_notes`` and ``expected_positions(xy (K, P, 2), notes (K,)) -> (xy, off (K, P))``.
+    xy_mm : array (P, 2)
+        Particle positions, mm (P >= 2).
+    placed_mm : array (P, 2)
+        Each particle's aligned target, mm (e.g. ``best_placement(...).placed_mm``).
+    rank_rtol : float
+        Relative threshold of the effective rank (0.05: singular values above 5 % of the largest).
+
+    Returns
+    -------
+    Controllability
+        Notes that take a particle off the plate (or into a cell without data) are left out.
+    """
+    xy = np.asarray(xy_mm, dtype=float)
+    placed = np.asarray(placed_mm, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] < 2 or placed.shape != xy.shape:
+        raise ValueError(f"xy_mm and placed_mm must both be (P, 2) with P >= 2, got {xy.shape} and {placed.shape}")
+    if not (np.isfinite(xy).all() and np.isfinite(placed).all()):
+        raise ValueError("xy_mm and placed_mm must be finite")
+    if not 0 < rank_rtol < 1:
+        raise ValueError(f"rank_rtol must be in (0, 1), got {rank_rtol}")
+    k = int(simulator.n_notes)
+    predicted, off = simulator.expected_positions(np.broadcast_to(xy, (k, *xy.shape)), np.arange(k))
+    moves = np.asarray(predicted, dtype=float) - xy
+    usable = ~np.asarray(off).any(-1) & np.isfinite(moves).all((-1, -2))
+    dims = 2 * xy.shape[0] - 3
+    error = _shape_part((xy - placed)[None], xy)[0].ravel()
+    if not usable.any():
+        return Controllability(0, dims, 0.0 if error @ error > 0 else 1.0, 0.0)
+    a = _shape_part(moves[usable], xy).reshape(int(usable.sum()), -1).T  # (2 P, notes)
+    singular = np.linalg.svd(a, compute_uv=False)
+    rank = int(np.sum(singular > rank_rtol * singular[0])) if singular[0] > 0 else 0
+    total = float(error @ error)
+    if total == 0:
+        return Controllability(rank, dims, 1.0, 0.0)
+    weights, residual = nnls(a, -error)
+    return Controllability(rank, dims, float(np.clip(1.0 - residual**2 / total, 0.0, 1.0)), float(weights.sum()))
+
+
+def quiet_placement(simulator: Any, targets_mm: Any, margin_mm: float = 3.0, n_translations: int = 7,
+                    n_rotations: int = 8) -> tuple[np.ndarray, float]:
+    """The placement of the shape that the notes, mixed at the best frequencies, deform least per play.
+
+    Each candidate (``n_translations`` x ``n_translations`` centres keeping ``margin_mm`` from the plate's edge,
+    times ``n_rotations`` rotations) puts the targets on the plate; its drift is the smallest shape-space RMS
+    displacement per play of any mix of the notes (weights on the simplex, first order: the shape held by
+    alternating notes in those proportions deforms at that rate). The lowest drift wins.
+
+    Parameters
+    ----------
+    simulator : Simulator
+        Anything with ``n_notes``, ``plate_size_mm`` and ``expected_positions`` (see :func:`controllability`).
+    targets_mm : array (m, 2)
+        Target points of the shape, mm (any position: they are centred first).
+    margin_mm : float
+        Smallest distance of a placed target from the plate's edge, mm.
+    n_translations, n_rotations : int
+        Candidate centres per axis and rotations (every ``360 / n_rotations`` degrees).
+
+    Returns
+    -------
+    placed : array (m, 2)
+        The targets at the quietest placement, mm.
+    drift_mm : float
+        Its drift, mm RMS per play (inf when every candidate takes a target off the plate).
+    """
+    from .alignment import rotation_matrix
+
+    targets = np.asarray(targets_mm, dtype=float).reshape(-1, 2)
+    if targets.shape[0] < 2 or not np.isfinite(targets).all():
+        raise ValueError(f"targets_mm must be at least 2 finite points, got shape {targets.shape}")
+    if int(n_translations) < 1 or int(n_rotations) < 1:
+        raise ValueError(f"n_translations and n_rotations must be at least 1, got {n_translations}, {n_rotations}")
+    targets = targets - targets.mean(0)
+    w, h = (float(v) for v in simulator.plate_size_mm)
+    k = int(simulator.n_notes)
+    best: tuple[float, np.ndarray] = (np.inf, targets + np.array([w / 2, h / 2]))
+    for angle in 2.0 * np.pi * np.arange(int(n_rotations)) / int(n_rotations):
+        turned = targets @ rotation_matrix(angle).T
+        low, high = margin_mm - turned.min(0), np.array([w, h]) - margin_mm - turned.max(0)
+        if np.any(low > high):
+            continue  # the shape does not fit at this rotation
+        for cx in np.linspace(low[0], high[0], int(n_translations)):
+            for cy in np.linspace(low[1], high[1], int(n_translations)):
+                placed = turned + np.array([cx, cy])
+                predicted, off = simulator.expected_positions(np.broadcast_to(placed, (k, *placed.shape)),
+                                                              np.arange(k))
+                moves = np.asarray(predicted, dtype=float) - placed
+                usable = ~np.asarray(off).any(-1) & np.isfinite(moves).all((-1, -2))
+                if not usable.any():
+                    continue
+                a = _shape_part(moves[usable], placed).reshape(int(usable.sum()), -1).T
+                # The simplex as a heavily weighted row of ones: NNLS then keeps the weights summing to 1.
+                heavy = 1e3 * max(float(np.abs(a).max()), 1e-12)
+                weights, _ = nnls(np.vstack([a, np.full((1, a.shape[1]), heavy)]), np.r_[np.zeros(a.shape[0]), heavy])
+                drift = float(np.linalg.norm(a @ weights) / np.sqrt(placed.shape[0]))
+                if drift < best[0]:
+                    best = (drift, placed)
+    return best[1], best[0]
