@@ -10,9 +10,9 @@ one-particle task, it prints after every ``--every`` episodes:
 - ``bound``: ``r_max / (1 - gamma)``, the largest value any policy's discounted return can have, with ``r_max``
   the largest reward observed so far (a Q above it is an overestimate, whatever the policy);
 - ``above``: the share of the transitions whose ``max_b Q(s', b)`` exceeds the bound;
-- ``greedy max``: the same mean of ``Q(s', a_greedy)`` taken over the notes the data have *most* of at ``s'``
-  (the note played most often from within 2 mm), against the max: the gap is the part of the max that comes from
-  notes with few transitions, where a network extrapolates;
+- ``Q of the best-known note``: the same mean (over at most 2,000 transitions) of ``Q(s', a)`` for the note the
+  data have most of at ``s'`` (the note played most often from within 2 mm), against the max: the gap is the part
+  of the max that comes from notes with few transitions, where a network extrapolates;
 - the greedy policy's success in 10 rollouts from the start.
 
 Same seeds, same environment as ``benchmarks/learn.py``; one BLAS and torch thread.
@@ -64,12 +64,15 @@ def _run(plate: Path, gamma: float, episodes: int, every: int, seed: int) -> Non
         r_max = float(max(d.reward.max(), 1e-9))
         bound = r_max / (1.0 - gamma) if gamma < 1 else np.inf
         best = q_next.max(axis=1)
-        # The note most played from near each s' (within 2 mm): the part of the data the networks know best.
+        # The note most played from near each s' (within 2 mm): the part of the data the networks know best. On
+        # at most 2,000 transitions (evenly spaced), so that the (m, n) neighbour table stays small.
         xy = d.state_mm[:, 0]
-        nxt = d.next_state_mm[:, 0]
-        near = ((nxt[:, None, :] - xy[None, :, :]) ** 2).sum(-1) <= 4.0  # (n, n)
-        counts = np.stack([(near & (d.action[None, :] == a)).sum(1) for a in range(q_next.shape[1])], axis=1)
-        known = q_next[np.arange(len(d)), counts.argmax(1)]
+        rows = np.unique(np.linspace(0, len(d) - 1, min(len(d), 2000)).astype(int))
+        nxt = d.next_state_mm[rows, 0]
+        near = ((nxt[:, None, :] - xy[None, :, :]) ** 2).sum(-1) <= 4.0  # (m, n)
+        onehot = np.eye(q_next.shape[1], dtype=np.int64)[d.action]          # (n, A)
+        counts = near.astype(np.int64) @ onehot                            # (m, A) plays of each note near s'
+        known = q_next[rows, counts.argmax(1)]
         ev = learning.evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, 10, 300, seed=seed * 1000 + 7)
         print(f"  episode {episode:4d}: transitions {len(d):6d}  max Q {best.mean():8.3f} mm  bound {bound:6.2f} mm  "
               f"above {np.mean(best > bound):6.1%}  Q of the best-known note {known.mean():8.3f} mm  "
