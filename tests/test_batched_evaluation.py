@@ -165,6 +165,23 @@ def test_the_learnt_statistics_of_several_rollouts_are_those_of_each_alone(refer
         assert np.array_equal(together[k], np.concatenate([a[k] for a in alone]))
 
 
+def _corrected_alone(memory, xy_mm, move, radius_mm, prior_plays):
+    """The correction of one rollout written out plainly: per position, each note's kernel-weighted sums over
+    the memory's plays in their order (one bincount per sum), then the prior-weighted mean with the learnt move."""
+    n = len(memory)
+    if not n:
+        return move
+    xy, note, seen = memory._xy[:n], memory._note[:n], memory._move[:n]
+    k = np.exp(-0.5 * ((xy_mm[:, None, :] - xy[None]) ** 2).sum(-1) / radius_mm ** 2)
+    out = np.empty_like(move)
+    for i in range(len(xy_mm)):
+        weight = np.bincount(note, k[i], move.shape[1])
+        total = np.stack([np.bincount(note, k[i] * seen[:, 0], move.shape[1]),
+                          np.bincount(note, k[i] * seen[:, 1], move.shape[1])], axis=-1)
+        out[i] = (prior_plays * move[i] + total) / (prior_plays + weight)[:, None]
+    return out
+
+
 @pytest.mark.parametrize("particles", [1, 2])
 def test_the_memories_of_several_rollouts_correct_as_each_alone(particles):
     from chladni_models.learning.plan import EpisodeMemory, correct_rollouts
@@ -181,6 +198,6 @@ def test_the_memories_of_several_rollouts_correct_as_each_alone(particles):
     together = correct_rollouts(memories, xy, move, 3.0, 1.0)
     for i, memory in enumerate(memories):
         rows = slice(i * particles, (i + 1) * particles)
-        assert np.array_equal(together[rows], memory.correct(xy[i], move[rows], 3.0, 1.0))
+        assert np.array_equal(together[rows], _corrected_alone(memory, xy[i], move[rows], 3.0, 1.0))
     assert np.array_equal(together[:particles], move[:particles])
     assert not np.array_equal(together[particles:], move[particles:])

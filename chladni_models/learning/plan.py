@@ -280,33 +280,15 @@ class EpisodeMemory:
         spread ``spread_mm`` (P, 2)."""
         self._last = (np.array(xy_mm, float), int(note), np.array(expected_mm, float), np.array(spread_mm, float))
 
-    def correct(self, xy_mm: np.ndarray, move: np.ndarray, radius_mm: float, prior_plays: float) -> np.ndarray:
-        """The learnt moves (m, A, 2) at positions (m, 2) corrected by the episode's plays near them."""
-        if not self._n:
-            return move
-        xy, note, seen = self._xy[:self._n], self._note[:self._n], self._move[:self._n]
-        d2 = ((xy_mm[:, None, :] - xy[None]) ** 2).sum(-1)                     # (m, K)
-        k = np.exp(-0.5 * d2 / radius_mm ** 2)
-        n_notes = move.shape[1]
-        weight = np.empty((len(xy_mm), n_notes))
-        total = np.empty((len(xy_mm), n_notes, 2))
-        # One bincount of three blocks (the weights, then the weighted moves along x and y): each bin sums its
-        # plays in their order, the numbers of three separate bincounts.
-        bins = np.concatenate([note, note + n_notes, note + 2 * n_notes])
-        for i in range(len(xy_mm)):
-            sums = np.bincount(bins, np.concatenate([k[i], k[i] * seen[:, 0], k[i] * seen[:, 1]]), 3 * n_notes)
-            weight[i] = sums[:n_notes]
-            total[i, :, 0] = sums[n_notes:2 * n_notes]
-            total[i, :, 1] = sums[2 * n_notes:]
-        return (prior_plays * move + total) / (prior_plays + weight)[..., None]
-
 
 def correct_rollouts(memories: list[EpisodeMemory], xy_mm: np.ndarray, move: np.ndarray, radius_mm: float,
                      prior_plays: float) -> np.ndarray:
-    """:meth:`EpisodeMemory.correct` of several rollouts at once: rollout i's positions ``xy_mm[i]`` (P, 2) and
-    learnt moves ``move[i P:(i + 1) P]`` (of (m P, A, 2)) corrected by ``memories[i]``; the numbers of one call per
-    rollout, bit for bit (one bincount whose bins are the rollouts' positions and notes: each bin sums its
-    rollout's plays in their order, as that rollout's own bincount does)."""
+    """The learnt moves corrected by the episodes' plays near where they were made, for m rollouts at once:
+    rollout i's positions ``xy_mm[i]`` (P, 2) and learnt moves ``move[i P:(i + 1) P]`` (of (m P, A, 2)) by
+    ``memories[i]``, ``(prior * m_a + sum_k w_k d_k) / (prior + sum_k w_k)`` over that memory's plays k of note a,
+    ``w_k = exp(-|x - x_k|^2 / (2 radius^2))``; a rollout without plays keeps its moves. The numbers of one call
+    per rollout, bit for bit (one bincount whose bins are the rollouts' positions and notes: each bin sums its
+    rollout's plays in their order, as a bincount of that rollout alone does)."""
     m, p_count = xy_mm.shape[:2]
     n_notes = move.shape[1]
     sizes = np.array([len(memory) for memory in memories])
@@ -578,42 +560,39 @@ class PlanLearner:
     def _greedy(self, xy_mm: np.ndarray, memory: EpisodeMemory) -> int:
         """The greedy policy's note at ``xy_mm`` (P, 2), its learnt moves corrected by the episode's ``memory``
         (``memory_radius_mm``; without, a function of the position alone)."""
-        c = self.config
-        if c.memory_radius_mm <= 0:
-            return int(np.argmin(self._expected_costs(xy_mm[None], "greedy")[0]))
-        memory.observe(xy_mm, c.memory_reset_mm, c.memory_surprise)
-        move, spread, risk, plays = self.stats.statistics(xy_mm)
-        move = memory.correct(xy_mm, move, c.memory_radius_mm, c.memory_prior_plays)
-        note = int(np.argmin(self._expected_costs(xy_mm[None], "greedy", (move, spread, risk, plays))[0]))
-        memory.played(xy_mm, note, move[:, note], spread[:, note])
-        return note
+        return int(self._greedy_notes(xy_mm[None], [memory])[0])
 
     def act_rollouts(self, xy_mm: np.ndarray, rollouts: np.ndarray, first: np.ndarray) -> np.ndarray:
         """The greedy notes of several rollouts at once (the batch policy of
         :func:`~chladni_models.learning.evaluate` on a vector environment): positions (m, P, 2) mm, the rollouts'
         numbers (m,), whether it is a rollout's first play (m,) -> notes (m,). Each rollout has its own memory
         (begun at its first play), and each note is the one :meth:`act` would choose in that rollout played
-        alone after :meth:`begin_rollout`, bit for bit: the learnt statistics by one stacked product of one
-        group per rollout (a matrix product over more rows need not round as one over a rollout's rows does),
-        the memories' corrections by :func:`correct_rollouts`, the lookahead over all of them in one pass
-        (element by element, the same numbers)."""
+        alone after :meth:`begin_rollout`, bit for bit (:meth:`_greedy_notes`)."""
+        memories = []
+        for i, r in enumerate(np.asarray(rollouts).reshape(-1)):
+            if bool(first[i]) or int(r) not in self._rollout_memories:
+                self._rollout_memories[int(r)] = EpisodeMemory()
+            memories.append(self._rollout_memories[int(r)])
+        return self._greedy_notes(np.asarray(xy_mm, float).reshape(-1, self.task.n_particles, 2), memories)
+
+    def _greedy_notes(self, xy_mm: np.ndarray, memories: list[EpisodeMemory]) -> np.ndarray:
+        """The greedy notes (m,) of m rollouts at positions (m, P, 2), rollout i's moves corrected by
+        ``memories[i]`` (which then records the play). The same numbers for a rollout whatever the others: the
+        learnt statistics by one stacked product of one group per rollout (a matrix product over more rows need
+        not round as one over a rollout's rows does), the corrections by :func:`correct_rollouts`, the lookahead
+        element by element."""
         c = self.config
         p_count = self.task.n_particles
-        xy = np.asarray(xy_mm, float).reshape(-1, p_count, 2)
-        move, spread, risk, plays = self.stats.statistics(xy, groups=len(xy))   # (m P, A, 2) ...
-        memories = []
-        if c.memory_radius_mm > 0:
-            for i, r in enumerate(np.asarray(rollouts).reshape(-1)):
-                if bool(first[i]) or int(r) not in self._rollout_memories:
-                    self._rollout_memories[int(r)] = EpisodeMemory()
-                memory = self._rollout_memories[int(r)]
-                memory.observe(xy[i], c.memory_reset_mm, c.memory_surprise)
-                memories.append(memory)
-            move = correct_rollouts(memories, xy, move, c.memory_radius_mm, c.memory_prior_plays)
-        notes = np.argmin(self._expected_costs(xy, "greedy", (move, spread, risk, plays)), axis=1)
+        move, spread, risk, plays = self.stats.statistics(xy_mm, groups=len(xy_mm))   # (m P, A, 2) ...
+        if c.memory_radius_mm <= 0:
+            return np.argmin(self._expected_costs(xy_mm, "greedy", (move, spread, risk, plays)), axis=1)
+        for i, memory in enumerate(memories):
+            memory.observe(xy_mm[i], c.memory_reset_mm, c.memory_surprise)
+        move = correct_rollouts(memories, xy_mm, move, c.memory_radius_mm, c.memory_prior_plays)
+        notes = np.argmin(self._expected_costs(xy_mm, "greedy", (move, spread, risk, plays)), axis=1)
         for i, memory in enumerate(memories):
             rows = slice(i * p_count, (i + 1) * p_count)
-            memory.played(xy[i], int(notes[i]), move[rows, notes[i]], spread[rows, notes[i]])
+            memory.played(xy_mm[i], int(notes[i]), move[rows, notes[i]], spread[rows, notes[i]])
         return notes
 
     def _towards_start(self, xy_mm: np.ndarray) -> int:
