@@ -1,0 +1,45 @@
+"""benchmarks/plan_ceiling.py: the ``plan`` learner's planner on exact statistics, and on the DP controller's data."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import plan_ceiling  # noqa: E402
+
+from chladni_models.simulator import Simulator  # noqa: E402
+
+
+def test_exact_statistics_are_the_models_moves_and_noise_per_note(reference0):
+    sim = Simulator(reference0, seed=0)
+    exact = plan_ceiling.ExactStatistics(sim, reference0.n_notes)
+    xy = np.array([[10.0, 10.0], [25.5, 31.2], [49.9, 0.2], [60.0, 10.0]])        # the last off the plate
+    move, spread, risk, plays = exact.statistics(xy)
+    assert move.shape == spread.shape == (4, reference0.n_notes, 2) and risk.shape == plays.shape == (4, 52)
+    for note in (0, 17, 51):
+        expected = sim.mean_displacement(xy[:3, None, :], np.full(3, note))[:, 0]
+        np.testing.assert_array_equal(move[:3, note], expected)
+        np.testing.assert_array_equal(spread[:3, note], sim.noise_std(xy[:3, None, :], np.full(3, note))[:, 0])
+    # Off the plate: no move, certain loss; on it no risk; counts that the greedy plan's pessimism leaves alone.
+    assert np.all(risk[3] == 1.0) and np.all(move[3] == 0.0) and np.all(risk[:3] == 0.0) and np.all(plays > 1e8)
+
+
+@pytest.mark.slow
+def test_a_ceiling_cell_reports_the_three_policies_beside_dp(tmp_path, reference0):
+    plate = tmp_path / "ref0.parquet"
+    reference0.write(plate)
+    args = argparse.Namespace(episodes=2, rollouts=2, dp_epsilon=0.3)
+    row = plan_ceiling._cell(plate, 0, args, {"lattice_mm": 1.0})
+    for key in ("learnt", "exact", "dp_data", "dp"):
+        success, plays = row[key]
+        assert 0.0 <= success <= 1.0 and (np.isnan(plays) or 1 <= plays <= 300), key
+    # The true statistics plan as well as the DP controller on this plate, within its rollouts' spread.
+    assert row["exact"][0] == 1.0 and row["exact"][1] <= 1.3 * row["dp"][1]
+    assert 0.0 <= row["dp_outside_box"] <= 1.0 and row["dp_to_data_mm"] >= 0.0
