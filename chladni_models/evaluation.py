@@ -32,6 +32,9 @@ from .plate_model import PlateModel
 from .simulator import Simulator, load_model
 from .task import EVAL_MAX_PLAYS, EpisodeSummary
 
+#: Rollouts of the policy played together by :func:`evaluate_run` (a batch of its progress bar).
+EVAL_COPIES = 10
+
 __all__ = ["BASELINES", "RunEvaluation", "evaluate_run", "evaluation_frame", "export_csv", "read_evaluation",
            "wilson_interval"]
 
@@ -219,8 +222,12 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
     if plate.n_notes != learner.n_notes:
         raise InputError(None if isinstance(model, PlateModel) else model,
                          f"has {plate.n_notes} notes but the policy plays {learner.n_notes}")
-    env = gymnasium.make("chladni/PlateManipulation-v0", model=plate, start=start.tolist(), target=target.tolist(),
-                         tolerance_mm=tolerance, start_mode="fixed", max_episode_steps=max_plays)
+    # The policy's rollouts are played EVAL_COPIES at a time on a vector env (one simulator call per play, the
+    # numbers of one rollout at a time: learning.evaluate), a batch at a time to show progress.
+    env = gymnasium.make_vec("chladni/PlateManipulation-v0", num_envs=min(EVAL_COPIES, rollouts),
+                             vectorization_mode="vector_entry_point", model=plate, start=start.tolist(),
+                             target=target.tolist(), tolerance_mm=tolerance, start_mode="fixed",
+                             max_episode_steps=max_plays)
     names = list(baselines)
     if "dp" in names and len(target) != 1:
         logger.warning("dp moves one particle: skipped for %d particles", len(target))
@@ -231,11 +238,19 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
         def act(xy: np.ndarray) -> int:
             return learner.act(xy, explore=False)
 
-        # One rollout at a time (reset seeds seed, seed+1, ...: the same rollouts as one call), to show progress.
-        begin = getattr(learner, "begin_rollout", None)  # a policy that remembers its episode starts afresh
-        parts = [evaluate(env, act, learner.task, 1, max_plays, seed + i, on_reset=begin)
-                 for i in tqdm(range(rollouts), desc="policy", unit="rollout", leave=False,
-                               disable=None if progress else True)]
+        # Batch by batch (reset seeds seed, seed+1, ...: the same rollouts as one call). A policy that remembers
+        # its episode (plan's greedy policy) starts each afresh and chooses the notes of a batch's rollouts at once.
+        begin = getattr(learner, "begin_rollout", None)
+        batch_policy = getattr(learner, "act_rollouts", None)
+        parts = []
+        with tqdm(total=rollouts, desc="policy", unit="rollout", leave=False,
+                  disable=None if progress else True) as bar:
+            for first in range(0, rollouts, env.num_envs):
+                n = min(env.num_envs, rollouts - first)
+                parts.append(evaluate(env, act, learner.task, n, max_plays, seed + first, on_reset=begin,
+                                      batch_policy=batch_policy))
+                bar.update(n)
+        env.close()
         policy = EvaluationResult(*(np.concatenate([getattr(p, f) for p in parts])
                                     for f in ("success", "plays", "return_60", "off_plate")), int(max_plays))
         status.done()

@@ -201,3 +201,26 @@ def test_the_memories_of_several_rollouts_correct_as_each_alone(particles):
         assert np.array_equal(together[rows], _corrected_alone(memory, xy[i], move[rows], 3.0, 1.0))
     assert np.array_equal(together[:particles], move[:particles])
     assert not np.array_equal(together[particles:], move[particles:])
+
+
+@pytest.mark.parametrize("algo, settings", [("plan", {"lattice_mm": 1.0, "plan_max_updates": 50}), ("nfq", {})])
+def test_chladni_evaluate_plays_the_rollouts_of_one_at_a_time(tmp_path, reference0, algo, settings):
+    from chladni_models.evaluation import EVAL_COPIES, evaluate_run
+    from chladni_models.policy import load_policy
+    from chladni_models.runs import new_run, train_run
+
+    plate = tmp_path / "ref0.parquet"
+    reference0.write(plate)
+    run = new_run(tmp_path / "run", plate, START, TARGET, algo=algo, settings=settings, episodes=3, seed=1,
+                  eval_every=0)
+    train_run(run)
+    rollouts = EVAL_COPIES + 3                  # a full batch and a part of one
+    result = evaluate_run(tmp_path / "run", plate, rollouts=rollouts, max_plays=60, seed=5, baselines=())
+    learner, _ = load_policy(tmp_path / "run")
+    single = gymnasium.make(envs.ENV_ID, model=reference0, start=START, target=TARGET, max_episode_steps=60)
+    alone = [evaluate(single, lambda xy: learner.act(xy, explore=False), learner.task, 1, 60, seed=5 + i,
+                      on_reset=getattr(learner, "begin_rollout", None)) for i in range(rollouts)]
+    expected = learning.EvaluationResult(*(np.concatenate([getattr(p, f) for p in alone])
+                                           for f in ("success", "plays", "return_60", "off_plate")), 60)
+    assert result.policy == expected.summary()
+    assert len(set(np.concatenate([p.return_60 for p in alone]).tolist())) == rollouts
