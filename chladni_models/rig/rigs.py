@@ -262,10 +262,12 @@ class CameraRig:
         return state.xy_mm.copy(), off
 
     def _play(self, note: int, phase: str) -> TrackState:
+        # The wait and the CPU time are read before the decision's time, as they were read after the frame's: a
+        # wait between the reads (a busy machine) is then wall time only, and wait + CPU <= wall holds.
+        wait_ms = runqueue_wait_ms() - self._wait_frame
+        cpu_ms = (time.thread_time() - self._cpu_frame) * 1000.0
         decided = time.perf_counter()
         latency_ms = (decided - self.frame_time_s) * 1000.0
-        cpu_ms = (time.thread_time() - self._cpu_frame) * 1000.0
-        wait_ms = runqueue_wait_ms() - self._wait_frame
         if not 0 <= note < self.n_notes:
             raise ValueError(f"note index must be 0-{self.n_notes - 1}, got {note}")
         if phase == "control":
