@@ -132,9 +132,9 @@ def test_the_box_is_a_soft_wall_that_steers_back_in():
     assert learner.act(np.array([[20.0, lo[1] - 2.0]]), explore=False) == 2
 
 
-def test_optimism_explores_untried_notes_instead_of_a_fixed_epsilon():
+def test_optimism_explores_untried_notes_before_any_random_note():
     config = PlanConfig(**FAST)
-    assert config.epsilon == 0.0
+    assert config.epsilon_from_episode >= 4      # no random notes in the episodes below: the optimism explores
     learner = PlanLearner(TASK, len(MOVES), config, seed=0)
     env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)], box=False)
     counts = []
@@ -152,6 +152,31 @@ def test_optimism_explores_untried_notes_instead_of_a_fixed_epsilon():
     _, _, _, plays = learner.stats.statistics(np.array([[10.0, 25.0]]))
     shift = learner._optimistic_shift(np.array([[10.0, 25.0]]), None, TASK.target_mm[0], plays, 0.3)
     assert np.all(np.linalg.norm(shift, axis=-1) < 0.3 * config.prior_plays / (config.prior_plays + 5))
+
+
+def test_random_notes_begin_after_epsilon_from_episode_and_leave_the_stream_alone_before():
+    xy = np.array([[15.0, 25.0]])
+    config = PlanConfig(**FAST, epsilon=1.0, epsilon_from_episode=2, start_fraction=0.0)
+    learner = PlanLearner(TASK, len(MOVES), config, seed=0)
+    without = PlanLearner(TASK, len(MOVES), PlanConfig(**FAST, epsilon=0.0, start_fraction=0.0), seed=0)
+    for episode in range(2):
+        assert learner.exploration() == 0.0
+        # Before the gate the plays, and the generator's draws, are those of a learner without random notes.
+        assert [learner.act(xy, explore=True) for _ in range(5)] == [without.act(xy, explore=True) for _ in range(5)]
+        assert learner.rng.bit_generator.state == without.rng.bit_generator.state
+        batch = _uniform_plays(TASK, n=40, seed=episode)
+        learner.add_episode(batch)
+        without.add_episode(batch)
+    assert learner.exploration() == 1.0
+    reference = np.random.default_rng(0)
+    reference.bit_generator.state = learner.rng.bit_generator.state
+    drawn = []
+    for _ in range(6):
+        reference.random()
+        drawn.append(int(reference.integers(len(MOVES))))
+    assert [learner.act(xy, explore=True) for _ in range(6)] == drawn       # every play a uniformly random note
+    greedy = learner.act(xy, explore=False)
+    assert greedy == without.act(xy, explore=False)                         # the evaluated policy plays none
 
 
 def test_the_plan_learner_moves_two_particles_on_the_toy_plate():

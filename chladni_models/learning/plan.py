@@ -15,12 +15,14 @@ model). Plays choose the note of least ``1 + L r_a + E V(next)`` at the particle
 lookahead on the plan); for several particles the particles' values are summed (or their squares: far particles
 weigh more and an arrived one is held).
 
-Exploration is optimism in the face of uncertainty, not a fixed epsilon: while training, a note played fewer
+Exploration is mostly optimism in the face of uncertainty: while training, a note played fewer
 than about ``prior_plays`` times near ``s`` is assumed to move the particle up to ``optimism_mm`` further along
 the plan's way to the target (``optimism_mm * prior / (prior + n_a(s))``), in the training plan's value
 iteration as well as in the choice of the play. The optimism thus propagates along the plan: a region is
 visited only when untried notes there could shorten the way to the target, so the plays concentrate around the
-route and the start rather than covering the box. The evaluated (greedy) policy plans on the learnt statistics
+route and the start rather than covering the box. Since the optimism only proposes notes that might move the
+particle towards the target, a few training plays after the first 20 episodes are random notes (``epsilon``),
+which also try the others. The evaluated (greedy) policy plans on the learnt statistics
 alone, corrected near where its episode has played by what those plays did (``memory_radius_mm``: where the RBF
 units blur a field that turns within a unit's width, it stops counting on a wrong move after a play or two
 instead of stalling). Training episodes can also first steer back to the nominal start (``start_fraction``), so
@@ -98,8 +100,15 @@ class PlanConfig:
     #: More pessimism of the greedy policy: a note's move counts ``greedy_spread`` times its learnt spread (the
     #: noise, and the misfit where the field turns within a unit's width) less along the plan's way (0 = off).
     greedy_spread: float = 0.0
-    #: Probability of a uniformly random note in a training play (optimism does the exploring; 0 = none).
-    epsilon: float = 0.0
+    #: Probability of a uniformly random note in a training play (see ``epsilon_from_episode``; 0 = none). The
+    #: optimism only proposes notes that might move the particle towards the target; a few random notes also try
+    #: those that move it elsewhere, where the learnt route stalls or a shorter one begins (measured in
+    #: docs/benchmarks.md: every reference-plate seed >= 90 % with them, ref4 seed 0 86 % without).
+    epsilon: float = 0.05
+    #: Random notes (``epsilon``) only in the episodes after this many: before, the plays are better spent on
+    #: the route the optimism finds (from the start, the real plate after 20 episodes needs 1.11x DP's plays
+    #: instead of 1.05x).
+    epsilon_from_episode: int = 20
     #: Probability that a training episode first steers back to the nominal start (see ``start_plan``) before it
     #: plans towards the target: the route from the evaluation start is what gets explored.
     start_fraction: float = 0.5
@@ -521,8 +530,10 @@ class PlanLearner:
         return -self._expected_costs(xy_mm.reshape(-1, self.task.n_particles, 2), "greedy")
 
     def exploration(self) -> float:
-        """Probability of a random note in the current episode (``epsilon``; optimism explores besides)."""
-        return float(self.config.epsilon)
+        """Probability of a random note in the current episode (``epsilon`` after ``epsilon_from_episode``
+        episodes, else 0; optimism explores besides)."""
+        c = self.config
+        return float(c.epsilon) if self.episode >= c.epsilon_from_episode else 0.0
 
     def begin_rollout(self) -> None:
         """A greedy rollout starts: the greedy policy forgets the plays of the one before (the evaluations of
@@ -540,7 +551,7 @@ class PlanLearner:
         c = self.config
         if not explore:
             return self._greedy(xy_mm, self._memory[False])
-        if c.epsilon > 0 and self.rng.random() < c.epsilon:
+        if self.exploration() > 0 and self.rng.random() < c.epsilon:   # drawn only when used: the stream stays
             return int(self.rng.integers(self.n_notes))
         if self._returning:
             if self._return_left <= 0 or reached(xy_mm, self.start, c.start_radius_mm):
