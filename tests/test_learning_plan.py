@@ -191,7 +191,9 @@ def test_the_plan_learner_moves_two_particles_on_the_toy_plate():
 def _train(episodes, **kw):
     env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)])
     eval_env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)], box=False)
-    return learning.train(env, TASK, PlanConfig(**FAST, plan_dense_episodes=2, plan_every=2), episodes, seed=7,
+    # Random notes from the third episode on: a resumed run continues them as the uninterrupted one does.
+    return learning.train(env, TASK, PlanConfig(**FAST, plan_dense_episodes=2, plan_every=2, epsilon=0.3,
+                                                epsilon_from_episode=2), episodes, seed=7,
                           max_plays=40, eval_env=eval_env, eval_every=2, eval_rollouts=2, eval_max_plays=40,
                           snapshot_episodes=(1, 3), **kw)
 

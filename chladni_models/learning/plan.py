@@ -21,8 +21,8 @@ the plan's way to the target (``optimism_mm * prior / (prior + n_a(s))``), in th
 iteration as well as in the choice of the play. The optimism thus propagates along the plan: a region is
 visited only when untried notes there could shorten the way to the target, so the plays concentrate around the
 route and the start rather than covering the box. Since the optimism only proposes notes that might move the
-particle towards the target, a few training plays after the first 20 episodes are random notes (``epsilon``),
-which also try the others. The evaluated (greedy) policy plans on the learnt statistics
+particle towards the target, a few training plays after the first ``epsilon_from_episode`` episodes are random
+notes (``epsilon``), which also try the others. The evaluated (greedy) policy plans on the learnt statistics
 alone, corrected near where its episode has played by what those plays did (``memory_radius_mm``: where the RBF
 units blur a field that turns within a unit's width, it stops counting on a wrong move after a play or two
 instead of stalling). Training episodes can also first steer back to the nominal start (``start_fraction``), so
@@ -551,7 +551,8 @@ class PlanLearner:
         c = self.config
         if not explore:
             return self._greedy(xy_mm, self._memory[False])
-        if self.exploration() > 0 and self.rng.random() < c.epsilon:   # drawn only when used: the stream stays
+        epsilon = self.exploration()
+        if epsilon > 0 and self.rng.random() < epsilon:      # drawn only when used: without, the stream stays
             return int(self.rng.integers(self.n_notes))
         if self._returning:
             if self._return_left <= 0 or reached(xy_mm, self.start, c.start_radius_mm):
