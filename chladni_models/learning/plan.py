@@ -21,8 +21,8 @@ the plan's way to the target (``optimism_mm * prior / (prior + n_a(s))``), in th
 iteration as well as in the choice of the play. The optimism thus propagates along the plan: a region is
 visited only when untried notes there could shorten the way to the target, so the plays concentrate around the
 route and the start rather than covering the box. Since the optimism only proposes notes that might move the
-particle towards the target, a few training plays after the first ``epsilon_from_episode`` episodes are random
-notes (``epsilon``), which also try the others. The evaluated (greedy) policy plans on the learnt statistics
+particle towards the target, a fifth of the training plays after the first ``epsilon_from_episode`` episodes
+are random notes (``epsilon``), which also try the others. The evaluated (greedy) policy plans on the learnt statistics
 alone, corrected near where its episode has played by what those plays did (``memory_radius_mm``: where the RBF
 units blur a field that turns within a unit's width, it stops counting on a wrong move after a play or two
 instead of stalling). Training episodes can also first steer back to the nominal start (``start_fraction``), so
@@ -101,7 +101,7 @@ class PlanConfig:
     #: noise, and the misfit where the field turns within a unit's width) less along the plan's way (0 = off).
     greedy_spread: float = 0.0
     #: Probability of a uniformly random note in a training play (see ``epsilon_from_episode``; 0 = none). The
-    #: optimism only proposes notes that might move the particle towards the target; a few random notes also try
+    #: optimism only proposes notes that might move the particle towards the target; random notes also try
     #: those that move it elsewhere, where the learnt route stalls or a shorter one begins (measured in
     #: docs/benchmarks.md: 0.2 against 0, 0.05 and 0.1 on reference plates 0-4, confirmed on plates 5-7).
     epsilon: float = 0.2
