@@ -97,11 +97,10 @@ def _cell(plate: Path, seed: int, args: argparse.Namespace, overrides: dict) -> 
     sim = Simulator(model, seed=seed + 1)
     dp_runs = rollout(sim, dp, np.tile(np.asarray(start, float)[None], (args.rollouts, 1, 1)), target, tol, 300)
     row["dp"] = (float(dp_runs.success.mean()), float(np.median(dp_runs.plays[dp_runs.success])))
-    states = np.concatenate([dp_runs.positions_mm[:dp_runs.plays[b], b, 0] for b in range(args.rollouts)])
+    paths = [dp_runs.positions_mm[:dp_runs.plays[b] + 1, b, 0] for b in range(args.rollouts)]   # (T + 1, 2) each
+    states = np.concatenate([path[:-1] for path in paths])               # where DP played from
     lo, hi = learner.lattice.lo, learner.lattice.hi
-    outside = [bool(((p < lo) | (p > hi)).any()) for p in
-               (dp_runs.positions_mm[:dp_runs.plays[b] + 1, b, 0] for b in range(args.rollouts))]
-    row["dp_outside_box"] = float(np.mean(outside))
+    row["dp_outside_box"] = float(np.mean([((path < lo) | (path > hi)).any() for path in paths]))
     from scipy.spatial import cKDTree
 
     own = learner.data.state_mm[:, 0]

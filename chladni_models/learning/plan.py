@@ -103,7 +103,7 @@ class PlanConfig:
     #: Probability of a uniformly random note in a training play (see ``epsilon_from_episode``; 0 = none). The
     #: optimism only proposes notes that might move the particle towards the target; random notes also try
     #: those that move it elsewhere, where the learnt route stalls or a shorter one begins (measured in
-    #: docs/benchmarks.md: 0.2 against 0, 0.05 and 0.1 on reference plates 0-4, confirmed on plates 5-7).
+    #: docs/benchmarks.md: 0.2 against 0-0.4 on reference plates 0-4, confirmed on plates 5-7).
     epsilon: float = 0.2
     #: Random notes (``epsilon``) only in the episodes after this many: before, the plays are better spent on
     #: the route the optimism finds (from the start, the real plate after 20 episodes needs 1.11x DP's plays
