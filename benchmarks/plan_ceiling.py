@@ -5,7 +5,7 @@ Run with ``.venv/bin/python benchmarks/plan_ceiling.py [--plates ref0,ref1,ref2,
 
 On the one-particle task of ``benchmarks/learn.py`` (same environments, seeds and evaluation: the greedy policy's
 rollouts from the start with reset seeds 0, 1, ...), for every plate and seed it prints the median plays of the
-successful greedy rollouts (and the success rate) of four policies, beside the DP controller on the true model:
+successful greedy rollouts (and the success rate) of five policies, beside the DP controller on the true model:
 
 - ``learnt``: the ``plan`` learner after ``--episodes`` episodes of its own exploration (the benchmark's cell);
 - ``exact``: the same learner's planner (its lattice, its box, its value iteration and one-play lookahead) on the
@@ -15,6 +15,10 @@ successful greedy rollouts (and the success rate) of four policies, beside the D
   with a uniformly random note in ``--dp-epsilon`` of them (the same training environment and starts): what the
   learnt statistics give when the data lie along the optimal routes, the ceiling of any exploration for this
   regression;
+- ``uniform``: a new learner fed as many plays as the learner made, each from a position drawn uniformly in its
+  planning box with a uniformly random note (no trajectories: positions a particle need not be able to reach
+  from the task's starts): what data spread evenly over the box give, beside the positions the learner's own
+  trajectories visit;
 - and where the data are: the share of DP's rollouts that leave the learner's planning box (the box spanned by
   start and target plus ``rbf_margin_mm``), and the median distance from the states of DP's rollouts to the
   nearest state of the learner's own data (mm).
@@ -62,6 +66,23 @@ class ExactStatistics:
         return np.nan_to_num(move), np.nan_to_num(spread), off.astype(float), np.full(off.shape, 1e9)
 
 
+def uniform_learner(task, n_notes: int, config, simulator, n_plays: int, seed: int):
+    """A ``plan`` learner fed ``n_plays`` plays, each from a position uniform in its planning box (the lattice's)
+    with a uniformly random note, the outcomes drawn by ``simulator``; planned once. Positions, notes and the
+    simulator's noise follow from ``seed`` and the simulator's own seed."""
+    from chladni_models import learning
+
+    fed = learning.make_learner(task, n_notes, config, seed)
+    rng = np.random.default_rng(seed + 3)
+    lo, hi = fed.lattice.lo, fed.lattice.hi
+    xy = (lo + rng.random((n_plays, 2)) * (hi - lo))[:, None, :]               # (n, 1, 2) mm
+    notes = rng.integers(n_notes, size=n_plays)
+    after, off = simulator.step(xy, notes)
+    fed.stats.add(xy, notes, after, off[:, 0])
+    fed.plan()
+    return fed
+
+
 def _greedy(learner, eval_env, task, rollouts: int) -> tuple[float, float]:
     from chladni_models import learning
 
@@ -105,6 +126,10 @@ def _cell(plate: Path, seed: int, args: argparse.Namespace, overrides: dict) -> 
 
     own = learner.data.state_mm[:, 0]
     row["dp_to_data_mm"] = float(np.median(cKDTree(own[np.isfinite(own).all(1)]).query(states)[0]))
+
+    uniform = uniform_learner(task, int(env.action_space.n), config, Simulator(model, seed=seed + 5),
+                              len(learner.data), seed)
+    row["uniform"] = _greedy(uniform, eval_env, task, args.rollouts)
 
     learner.stats = ExactStatistics(Simulator(model, seed=0), learner.n_notes)
     learner.config = dataclasses.replace(learner.config, memory_radius_mm=0.0)
@@ -151,16 +176,17 @@ def main() -> int:
     folder.mkdir(parents=True, exist_ok=True)
     print(f"plan {overrides or 'defaults'}, {args.episodes} episodes, {args.rollouts} rollouts, load "
           f"{os.getloadavg()[0]:.1f}")
-    print("| plate | seed | learnt | exact statistics | DP data | DP | DP leaves the box | DP state to data, mm |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| plate | seed | learnt | exact statistics | DP data | uniform data | DP | DP leaves the box | DP state to "
+          "data, mm |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in args.plates.split(","):
         plate = _plate_path(name, folder)
         for seed in (int(s) for s in args.seeds.split(",")):
             r = _cell(plate, seed, args, overrides)
             dp_plays = r["dp"][1]
             print(f"| {name} | {seed} | {_fmt(r['learnt'], dp_plays)} | {_fmt(r['exact'], dp_plays)} | "
-                  f"{_fmt(r['dp_data'], dp_plays)} | {r['dp'][0]:.0%}, {dp_plays:.0f} | {r['dp_outside_box']:.0%} | "
-                  f"{r['dp_to_data_mm']:.1f} |", flush=True)
+                  f"{_fmt(r['dp_data'], dp_plays)} | {_fmt(r['uniform'], dp_plays)} | {r['dp'][0]:.0%}, "
+                  f"{dp_plays:.0f} | {r['dp_outside_box']:.0%} | {r['dp_to_data_mm']:.1f} |", flush=True)
     print(f"load average after: {os.getloadavg()[0]:.1f}")
     return 0
 

@@ -179,6 +179,62 @@ def test_random_notes_begin_after_epsilon_from_episode_and_leave_the_stream_alon
     assert greedy == without.act(xy, explore=False)                         # the evaluated policy plays none
 
 
+def _left_plays(n=3000, seed=0):
+    """Random notes at random positions of the left part (x <= 16 mm) of the planning box of :data:`TASK`
+    (``rbf_margin_mm`` 8), on the toy plate."""
+    rng = np.random.default_rng(seed)
+    lo, hi = TASK.box(8.0)
+    xy = rng.uniform(lo.min(0), [16.0, hi.max(0)[1]], (n, 1, 2))
+    a = rng.integers(0, len(MOVES), n)
+    nxt = xy + MOVES[a][:, None] + 0.05 * rng.standard_normal((n, 1, 2))
+    goal = np.broadcast_to(TASK.target_mm, (n, 1, 2)).copy()
+    return Transitions(xy, a, np.zeros(n), nxt, np.zeros(n, bool), np.zeros(n, bool), goal)
+
+
+def test_frontier_stretches_go_where_little_was_played_and_play_random_notes_there():
+    config = PlanConfig(**FAST, frontier_fraction=1.0, frontier_from_episode=0, frontier_stretch_plays=10,
+                        epsilon=0.0, start_fraction=0.0, greedy_fraction=0.0)
+    learner = PlanLearner(TASK, len(MOVES), config, seed=0)
+    learner.add_episode(_left_plays())                          # planned after it
+    nodes = learner.lattice.nodes
+    frontier = learner._frontier(learner.stats.statistics(nodes)[3])
+    assert frontier[nodes[:, 0] >= 24].all() and not frontier[nodes[:, 0] <= 14].any()
+    # The frontier plan's value is the plays to the frontier: 0 on it, more the further left of it.
+    value = learner.values_frontier[0]
+    assert np.all(value[frontier] == 0.0)
+    assert learner.lattice.interpolate(value, np.array([6.0, 25.0])) > \
+        learner.lattice.interpolate(value, np.array([12.0, 25.0])) + 5       # 6 mm at 0.5 mm per play
+    # Inside the played part a stretch heads right, to the frontier; on the frontier every play is random.
+    assert [learner.act(np.array([[8.0, 25.0]]), explore=True) for _ in range(5)] == [0] * 5
+    reference = np.random.default_rng(0)
+    reference.bit_generator.state = learner.rng.bit_generator.state
+    at_frontier = [learner.act(np.array([[32.0, 25.0]]), explore=True) for _ in range(25)]
+    drawn = []
+    for play in range(25):
+        if play in (5, 15):                                     # stretches of 10 plays: 5 played above
+            reference.random()
+        drawn.append(int(reference.integers(len(MOVES))))
+    assert at_frontier == drawn and len(set(drawn)) == len(MOVES)
+    # The evaluated policy follows no frontier plan.
+    assert learner.act(np.array([[8.0, 25.0]]), explore=False) == 0
+
+
+def test_no_frontier_stretch_before_frontier_from_episode_and_the_stream_is_left_alone():
+    xy = np.array([[15.0, 25.0]])
+    config = PlanConfig(**FAST, frontier_fraction=1.0, frontier_from_episode=2, start_fraction=0.0)
+    on = PlanLearner(TASK, len(MOVES), config, seed=0)
+    off = PlanLearner(TASK, len(MOVES), PlanConfig(**FAST, start_fraction=0.0), seed=0)
+    for episode in range(2):
+        assert [on.act(xy, explore=True) for _ in range(5)] == [off.act(xy, explore=True) for _ in range(5)]
+        assert on.rng.bit_generator.state == off.rng.bit_generator.state
+        batch = _left_plays(n=200, seed=episode)
+        on.add_episode(batch)
+        off.add_episode(batch)
+    state = on.rng.bit_generator.state
+    on.act(xy, explore=True)
+    assert on._frontier_stretch and on.rng.bit_generator.state != state       # the third episode: a stretch
+
+
 def test_the_plan_learner_moves_two_particles_on_the_toy_plate():
     start, target = [(10.0, 15.0), (10.0, 35.0)], [(25.0, 15.0), (25.0, 35.0)]
     task = Task(np.array(target), 1.5, (50.0, 50.0), np.array(start))
@@ -188,12 +244,12 @@ def test_the_plan_learner_moves_two_particles_on_the_toy_plate():
     assert ev.success.all() and np.median(ev.plays) < 40                     # 27 plays at 0.5 mm per play
 
 
-def _train(episodes, **kw):
+def _train(episodes, extra=None, **kw):
     env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)])
     eval_env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)], box=False)
     # Random notes from the third episode on: a resumed run continues them as the uninterrupted one does.
     return learning.train(env, TASK, PlanConfig(**FAST, plan_dense_episodes=2, plan_every=2, epsilon=0.3,
-                                                epsilon_from_episode=2), episodes, seed=7,
+                                                epsilon_from_episode=2, **(extra or {})), episodes, seed=7,
                           max_plays=40, eval_env=eval_env, eval_every=2, eval_rollouts=2, eval_max_plays=40,
                           snapshot_episodes=(1, 3), **kw)
 
@@ -205,14 +261,15 @@ def _through_a_file(state):
     return learning.TrainingState.from_dict(torch.load(buffer, weights_only=True))
 
 
-def test_a_resumed_plan_run_gives_exactly_the_numbers_of_an_uninterrupted_one():
-    full = _train(5)
-    states = []
-    _train(3, checkpoint_every=3, on_checkpoint=states.append)
+@pytest.mark.parametrize("extra", [{}, {"frontier_fraction": 0.5, "frontier_from_episode": 1,
+                                       "frontier_stretch_plays": 7}], ids=["defaults", "frontier"])
+def test_a_resumed_plan_run_gives_exactly_the_numbers_of_an_uninterrupted_one(extra):
+    # With frontier stretches the plan made after episode 2 is what episode 4 follows: it must be restored.
+    full = _train(5, extra)
     # A run of 5 episodes checkpointed after 3 of them (its environment continues from the saved generator).
     cut = []
-    _train(5, checkpoint_every=3, on_checkpoint=cut.append)
-    resumed = _train(5, resume=_through_a_file(cut[0]))
+    _train(5, extra, checkpoint_every=3, on_checkpoint=cut.append)
+    resumed = _train(5, extra, resume=_through_a_file(cut[0]))
     assert cut[0].episode == 3 and resumed.log == full.log
     for key, value in full.learner.training_state().items():
         other = resumed.learner.training_state()[key]

@@ -27,7 +27,10 @@ alone, corrected near where its episode has played by what those plays did (``me
 units blur a field that turns within a unit's width, it stops counting on a wrong move after a play or two
 instead of stalling). Training episodes can also first steer back to the nominal start (``start_fraction``), so
 that the route from the evaluation start is what gets explored, and some play the greedy policy
-(``greedy_fraction``), so that its mistakes become data where they matter.
+(``greedy_fraction``), so that its mistakes become data where they matter. Optionally (``frontier_fraction``)
+stretches of training plays follow a third plan, to the nearest part of the box where little was played, and
+play random notes there: routes that lead away from the target first are found that way (measured in
+docs/benchmarks.md).
 
 Read top to bottom: :class:`PlanConfig`, :class:`MoveStatistics` (the regression), :class:`EpisodeMemory` (the
 greedy policy's memory of its episode), :class:`PlanLearner` (planning, acting, learning, persistence); the
@@ -134,6 +137,20 @@ class PlanConfig:
     #: A position that differs from the last one plus the move expected of the last note by more than this, mm,
     #: starts a new episode for the memory (a reset: the policy is not told of them).
     memory_reset_mm: float = 2.0
+    #: Frontier exploration: probability that a stretch of ``frontier_stretch_plays`` optimistic training plays
+    #: (after ``frontier_from_episode`` episodes) instead follows a plan to the frontier, the lattice nodes near
+    #: which fewer than ``frontier_plays`` plays of any note were made, and plays random notes once there (0 =
+    #: never). The optimism and the random notes explore around the learnt route; the frontier plan takes the
+    #: particle beyond it, where a route that first leads away from the target may lie (docs/benchmarks.md:
+    #: 0.75 from episode 0 with ``rbf_margin_mm`` 12 takes reference plate 3 from 1.60x DP's plays to 1.41x;
+    #: not the default: the wider box costs the real plate's 20-episode target, and ref1 lost a seed's success).
+    frontier_fraction: float = 0.0
+    #: See ``frontier_fraction``: soft count of the plays of all notes near a node below which it is frontier.
+    frontier_plays: float = 3.0
+    #: See ``frontier_fraction``: plays per stretch (a new episode begins a new stretch).
+    frontier_stretch_plays: int = 25
+    #: See ``frontier_fraction``: frontier stretches only in the episodes after this many.
+    frontier_from_episode: int = 20
     #: Plays at most of the way back to the nominal start (the episode then plans towards the target).
     start_plays: int = 40
     #: Distance to the nominal start at which the way back ends, mm.
@@ -370,7 +387,10 @@ class PlanLearner:
         self._start_nodes = dist <= config.start_radius_mm
         self.values_start = np.where(self._start_nodes, 0.0,
                                      np.maximum(dist - config.start_radius_mm, 0.0) / max(config.optimism_mm, 1e-3))
+        self.values_frontier = np.zeros_like(self.values_greedy)   # the frontier plan (``frontier_fraction``)
         self._update_gradients()
+        self._frontier_left = 0                      # plays left in the current stretch (``frontier_fraction``)
+        self._frontier_stretch = False               # the stretch follows the frontier plan
         self._returning = False                      # the episode is on its way back to the nominal start
         self._return_left = 0
         self._greedy_episode = False                 # the episode plays the greedy policy (``greedy_fraction``)
@@ -468,6 +488,14 @@ class PlanLearner:
                                                           c.plan_sweeps, c.max_value_plays)
             logger.debug("plan after episode %d, particle %d: %d greedy and %d optimistic updates", self.episode, p,
                          n_g, n_o)
+            if c.frontier_fraction > 0 and p == 0:
+                # The frontier is where little was played, whichever particle played there: one plan for all.
+                frontier = self._frontier(node_stats[3])
+                matrix, cost_o = self._transitions(node_stats, self._grad_frontier[0], target, c.optimism_mm)
+                self.values_frontier[0], _, _ = solve_values(matrix, cost_o, frontier, self.values_frontier[0],
+                                                             c.plan_tol, c.plan_max_updates, c.plan_sweeps,
+                                                             c.max_value_plays)
+                self.values_frontier[1:] = self.values_frontier[0]
             if c.start_plan and self.start is not None and c.start_fraction > 0:
                 matrix, cost_o = self._transitions(node_stats, self._grad_start[p], self.start[p], c.optimism_mm)
                 self.values_start[p], _, _ = solve_values(matrix, cost_o, self._start_nodes[p], self.values_start[p],
@@ -477,6 +505,11 @@ class PlanLearner:
         self._planned_at = self.episode
         self._update_gradients()
 
+    def _frontier(self, plays: np.ndarray) -> np.ndarray:
+        """Whether positions are on the frontier (``frontier_fraction``), from the soft counts (m, A) of every
+        note's plays near them: bool (m,)."""
+        return plays.sum(1) < self.config.frontier_plays
+
     def _update_gradients(self) -> None:
         """What acting reads from the plans, derived from their values whenever they change: the gradients
         (P, S, 2), the direction of the optimism, and the cell tables (P, 4, S) of :meth:`Lattice.walled_values`
@@ -485,22 +518,25 @@ class PlanLearner:
         self._grad_explore = np.stack([lat.gradient(v) for v in self.values_explore])
         self._grad_start = np.stack([lat.gradient(v) for v in self.values_start])
         self._grad_greedy = np.stack([lat.gradient(v) for v in self.values_greedy])
+        self._grad_frontier = np.stack([lat.gradient(v) for v in self.values_frontier])
         self._corners = {name: np.stack([lat.corners(v) for v in values]) for name, values in
                          (("greedy", self.values_greedy), ("explore", self.values_explore),
-                          ("start", self.values_start))}
+                          ("start", self.values_start), ("frontier", self.values_frontier))}
 
     # -- acting
     def _expected_costs(self, xy_mm: np.ndarray, plan: str,
                         stats: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
         """Cost of every note at the states (n, P, 2) mm: the loss risk plus the combined expected plays still to
         go after the play, (n, A), on the plan ``plan``: "greedy" (the learnt statistics alone), "explore" (the
-        optimistic plan towards the targets) or "start" (the optimistic way back to the nominal start); the
+        optimistic plan towards the targets), "start" (the optimistic way back to the nominal start) or
+        "frontier" (the optimistic way to where little was played, ``frontier_fraction``); the
         optimistic ones add ``optimism_mm`` along their plan's gradient (straight to its goals where it is
         flat). ``stats``: the learnt statistics at the states (``MoveStatistics.statistics``), if known."""
         c = self.config
         corners = self._corners[plan]
         optimism_mm = 0.0 if plan == "greedy" else c.optimism_mm
-        grads, goals = (self._grad_start, self.start) if plan == "start" else (self._grad_explore, self.targets)
+        grads, goals = {"start": (self._grad_start, self.start),
+                        "frontier": (self._grad_frontier, self.targets)}.get(plan, (self._grad_explore, self.targets))
         n, p_count = xy_mm.shape[:2]
         move, spread, risk, plays = self.stats.statistics(xy_mm) if stats is None else stats   # (n P, A, 2), ...
         shape = (n, p_count, self.n_notes)
@@ -565,8 +601,24 @@ class PlanLearner:
                 return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
         if self._greedy_episode:
             return self._greedy(xy_mm, self._memory[True])
+        if c.frontier_fraction > 0 and self.episode >= c.frontier_from_episode:
+            if self._frontier_left <= 0:             # a new stretch: drawn only when frontier stretches are on
+                self._frontier_left = c.frontier_stretch_plays
+                self._frontier_stretch = bool(self.rng.random() < c.frontier_fraction)
+            self._frontier_left -= 1
+            if self._frontier_stretch:
+                return self._to_frontier(xy_mm)
         cost = self._expected_costs(xy_mm[None], "explore")[0]
         # Ties (every note unknown and as promising) are broken at random, not towards the lowest note.
+        return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
+
+    def _to_frontier(self, xy_mm: np.ndarray) -> int:
+        """A play of a frontier stretch at ``xy_mm`` (P, 2): a random note where every particle is on the
+        frontier, else the note of least expected plays to it on the frontier plan."""
+        stats = self.stats.statistics(xy_mm)
+        if self._frontier(stats[3]).all():
+            return int(self.rng.integers(self.n_notes))
+        cost = self._expected_costs(xy_mm[None], "frontier", stats)[0]
         return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
 
     def _greedy(self, xy_mm: np.ndarray, memory: EpisodeMemory) -> int:
@@ -633,6 +685,7 @@ class PlanLearner:
             self.plan()
         self._returning = self.start is not None and bool(self.rng.random() < c.start_fraction)
         self._return_left = c.start_plays
+        self._frontier_left = 0                      # the next episode begins a new stretch
         # Drawn only when used, so that without it the generator's stream is what it was.
         self._greedy_episode = (c.greedy_fraction > 0 and self.episode >= c.greedy_from_episode
                                 and bool(self.rng.random() < c.greedy_fraction))
@@ -664,7 +717,9 @@ class PlanLearner:
                 "updates": to_tensor(st._updates), "inverse": to_tensor(st.inverse), "weights": st.weights.clone(),
                 "counts": to_tensor(st.counts), "values_explore": to_tensor(self.values_explore),
                 "values_start": to_tensor(self.values_start),
-                "values_greedy": to_tensor(self.values_greedy), "returning": bool(self._returning),
+                "values_greedy": to_tensor(self.values_greedy), "values_frontier": to_tensor(self.values_frontier),
+                "frontier_left": int(self._frontier_left), "frontier_stretch": bool(self._frontier_stretch),
+                "returning": bool(self._returning),
                 "return_left": int(self._return_left), "greedy_episode": bool(self._greedy_episode),
                 "plans": int(self._plans),
                 "planned_at": int(self._planned_at)}
@@ -686,6 +741,11 @@ class PlanLearner:
         st.set_weights(weights)
         self.values_explore, self.values_greedy = arrays["values_explore"], arrays["values_greedy"]
         self.values_start = arrays["values_start"]
+        # Absent from the states of older versions, which had no frontier plan.
+        if "values_frontier" in state:
+            self.values_frontier = array_like(state["values_frontier"], self.values_frontier, "values_frontier")
+        self._frontier_left = int(state.get("frontier_left", 0))
+        self._frontier_stretch = bool(state.get("frontier_stretch", False))
         self.data = Transitions.from_tensors(state["data"])
         self.episode = int(state["episode"])
         self._returning, self._return_left = bool(state["returning"]), int(state["return_left"])
