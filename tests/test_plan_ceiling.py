@@ -76,7 +76,7 @@ def test_uniform_data_are_plays_from_uniform_positions_in_the_planning_box_with_
 
 
 @pytest.mark.slow
-def test_a_ceiling_cell_reports_the_three_policies_beside_dp(tmp_path, reference0):
+def test_a_ceiling_cell_reports_every_policy_beside_dp(tmp_path, reference0):
     plate = tmp_path / "ref0.parquet"
     reference0.write(plate)
     args = argparse.Namespace(episodes=2, rollouts=2, dp_epsilon=0.3)
