@@ -53,11 +53,13 @@ class DriftPlate(gymnasium.Env):
                 not terminated and self.t >= self.max_plays, {})
 
 
-def _uniform_plays(task, n=3000, seed=0):
-    """Transitions of random notes at random positions of the box of ``task`` on the toy plate."""
+def _uniform_plays(task, n=3000, seed=0, margin_mm=6.0, x_max_mm=None):
+    """Transitions of random notes at random positions of the box of ``task`` (``margin_mm``; up to ``x_max_mm``
+    if given) on the toy plate."""
     rng = np.random.default_rng(seed)
-    lo, hi = task.box(6.0)
-    xy = rng.uniform(lo.min(0), hi.max(0), (n, 1, 2))
+    lo, hi = task.box(margin_mm)
+    hi = hi.max(0) if x_max_mm is None else np.array([x_max_mm, hi.max(0)[1]])
+    xy = rng.uniform(lo.min(0), hi, (n, 1, 2))
     a = rng.integers(0, len(MOVES), n)
     nxt = xy + MOVES[a][:, None] + 0.05 * rng.standard_normal((n, 1, 2))
     goal = np.broadcast_to(task.target_mm, (n, 1, 2)).copy()
@@ -182,13 +184,7 @@ def test_random_notes_begin_after_epsilon_from_episode_and_leave_the_stream_alon
 def _left_plays(n=3000, seed=0):
     """Random notes at random positions of the left part (x <= 16 mm) of the planning box of :data:`TASK`
     (``rbf_margin_mm`` 8), on the toy plate."""
-    rng = np.random.default_rng(seed)
-    lo, hi = TASK.box(8.0)
-    xy = rng.uniform(lo.min(0), [16.0, hi.max(0)[1]], (n, 1, 2))
-    a = rng.integers(0, len(MOVES), n)
-    nxt = xy + MOVES[a][:, None] + 0.05 * rng.standard_normal((n, 1, 2))
-    goal = np.broadcast_to(TASK.target_mm, (n, 1, 2)).copy()
-    return Transitions(xy, a, np.zeros(n), nxt, np.zeros(n, bool), np.zeros(n, bool), goal)
+    return _uniform_plays(TASK, n, seed, margin_mm=8.0, x_max_mm=16.0)
 
 
 def test_frontier_stretches_go_where_little_was_played_and_play_random_notes_there():

@@ -519,6 +519,9 @@ class PlanLearner:
         self._grad_start = np.stack([lat.gradient(v) for v in self.values_start])
         self._grad_greedy = np.stack([lat.gradient(v) for v in self.values_greedy])
         self._grad_frontier = np.stack([lat.gradient(v) for v in self.values_frontier])
+        # Per plan, its gradients and its goals: the direction of its optimism (straight to the goals where flat).
+        self._directions = {"greedy": (self._grad_greedy, self.targets), "explore": (self._grad_explore, self.targets),
+                            "start": (self._grad_start, self.start), "frontier": (self._grad_frontier, self.targets)}
         self._corners = {name: np.stack([lat.corners(v) for v in values]) for name, values in
                          (("greedy", self.values_greedy), ("explore", self.values_explore),
                           ("start", self.values_start), ("frontier", self.values_frontier))}
@@ -535,8 +538,7 @@ class PlanLearner:
         c = self.config
         corners = self._corners[plan]
         optimism_mm = 0.0 if plan == "greedy" else c.optimism_mm
-        grads, goals = {"start": (self._grad_start, self.start),
-                        "frontier": (self._grad_frontier, self.targets)}.get(plan, (self._grad_explore, self.targets))
+        grads, goals = self._directions[plan]
         n, p_count = xy_mm.shape[:2]
         move, spread, risk, plays = self.stats.statistics(xy_mm) if stats is None else stats   # (n P, A, 2), ...
         shape = (n, p_count, self.n_notes)
@@ -597,8 +599,7 @@ class PlanLearner:
                 self._return_left -= 1
                 if not c.start_plan:
                     return self._towards_start(xy_mm)
-                cost = self._expected_costs(xy_mm[None], "start")[0]
-                return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
+                return self._least_cost(self._expected_costs(xy_mm[None], "start")[0])
         if self._greedy_episode:
             return self._greedy(xy_mm, self._memory[True])
         if c.frontier_fraction > 0 and self.episode >= c.frontier_from_episode:
@@ -608,8 +609,11 @@ class PlanLearner:
             self._frontier_left -= 1
             if self._frontier_stretch:
                 return self._to_frontier(xy_mm)
-        cost = self._expected_costs(xy_mm[None], "explore")[0]
-        # Ties (every note unknown and as promising) are broken at random, not towards the lowest note.
+        return self._least_cost(self._expected_costs(xy_mm[None], "explore")[0])
+
+    def _least_cost(self, cost: np.ndarray) -> int:
+        """The note of least ``cost`` (A,) of a training play. Ties (every note unknown and as promising) are
+        broken at random, not towards the lowest note."""
         return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
 
     def _to_frontier(self, xy_mm: np.ndarray) -> int:
@@ -618,8 +622,7 @@ class PlanLearner:
         stats = self.stats.statistics(xy_mm)
         if self._frontier(stats[3]).all():
             return int(self.rng.integers(self.n_notes))
-        cost = self._expected_costs(xy_mm[None], "frontier", stats)[0]
-        return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
+        return self._least_cost(self._expected_costs(xy_mm[None], "frontier", stats)[0])
 
     def _greedy(self, xy_mm: np.ndarray, memory: EpisodeMemory) -> int:
         """The greedy policy's note at ``xy_mm`` (P, 2), its learnt moves corrected by the episode's ``memory``
