@@ -82,9 +82,10 @@ from .controllers import (
 
 # --- Learning, run folders, evaluation and the report
 from .learning import (
-    ALGORITHMS, DEFAULT_ALGORITHM, Algorithm, EnsembleMLP, EpisodeRecord, EvaluationResult, Lattice, Learner,
-    LinearEpsilonConfig, MLPConfig, MLPLearner, MoveStatistics, PaperConfig, PaperLearner, PaperNetworks, PlanConfig,
-    PlanLearner, RBFConfig, RBFLearner, RBFNetwork, TrainingResult, TrainingState, Transitions, algorithm_of,
+    ALGORITHMS, DEFAULT_ALGORITHM, Algorithm, CheckedConfig, ConfigError, EnsembleMLP, EpisodeRecord, EvaluationResult,
+    Interval, Lattice, Learner, LinearEpsilonConfig, MLPConfig, MLPLearner, MoveStatistics, PaperConfig, PaperLearner,
+    PaperNetworks, PlanConfig, PlanLearner, RBFConfig, RBFLearner, RBFNetwork, TrainingResult, TrainingState,
+    TrainingStateError, Transitions, algorithm_of,
     config_from_dict, config_to_dict, evaluate, levenberg_marquardt, make_learner, probe_states, q_targets_paper,
     run_episode, scale_inputs, solve_values, train,
 )
@@ -229,6 +230,8 @@ __all__ = [
     "CameraLook",
     "CameraRig",
     "Cell",
+    "CheckedConfig",
+    "ConfigError",
     "Controllability",
     "Controller",
     "DPController",
@@ -242,6 +245,7 @@ __all__ = [
     "FrameSource",
     "GreedyController",
     "InputError",
+    "Interval",
     "InvalidParameterError",
     "Lattice",
     "Learner",
@@ -295,6 +299,7 @@ __all__ = [
     "TrainingResult",
     "TrainingRun",
     "TrainingState",
+    "TrainingStateError",
     "Transitions",
     "VirtualCamera",
     "VirtualOutput",

@@ -436,7 +436,9 @@ def train_run(run: TrainingRun, *, make_env: EnvFactory | None = None, progress:
             except KeyboardInterrupt:
                 run.stopped = True
                 raise
-            except ValueError as exc:  # a checkpoint that does not fit this learner or task
+            except learning.ConfigError as exc:  # settings that do not fit the task (too large a network)
+                raise InputError(None, f"the {algo} configuration: {exc}") from None
+            except learning.TrainingStateError as exc:  # a checkpoint that does not fit this learner or task
                 raise InputError(partial / CHECKPOINT_FILE, f"cannot resume from it ({exc})") from None
 
             frame = _log_frame(result)

@@ -4,6 +4,7 @@ learners, env-only access, the interaction loop, learning, seeds."""
 from __future__ import annotations
 
 import ast
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -172,7 +173,7 @@ def test_registry_names_the_four_algorithms_in_order_with_their_classes_and_defa
 
 
 def test_each_configuration_holds_only_its_own_algorithms_fields():
-    fields = {name: set(a.config_class.__dataclass_fields__) for name, a in learning.ALGORITHMS.items()}
+    fields = {name: {f.name for f in dataclasses.fields(a.config_class)} for name, a in learning.ALGORITHMS.items()}
     assert "gamma" not in fields["nfq"] and "gamma" in fields["nfq-mlp"] and "gamma" in fields["nfq-paper"]
     assert not any("network" in f for f in fields.values())
     assert {"rbf_ridge", "objective", "loss_penalty", "explore_goal_fraction"} <= fields["nfq"] - fields["nfq-mlp"]

@@ -4,6 +4,7 @@ learners were split wrote them (``algo "nfq"`` with ``config["network"]``), and 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -104,7 +105,7 @@ def test_version_3_round_trip_restores_the_learner(tmp_path, algo):
     save_policy(tmp_path / "run", learner, seed=0, episodes=1, env=ENV, provenance={})
     doc = json.loads((tmp_path / "run" / POLICY_FILE).read_text())
     assert doc["version"] == POLICY_VERSION == 3 and doc["algo"] == algo
-    assert set(doc["config"]) == set(learning.ALGORITHMS[algo].config_class.__dataclass_fields__)
+    assert set(doc["config"]) == {f.name for f in dataclasses.fields(learning.ALGORITHMS[algo].config_class)}
     loaded, _ = load_policy(tmp_path / "run")
     assert type(loaded) is type(learner) and loaded.config == learner.config
     assert np.array_equal(loaded.q_values(_probe()), learner.q_values(_probe()))
@@ -114,7 +115,8 @@ def test_version_3_round_trip_restores_the_learner(tmp_path, algo):
                                                          ("mlp", "nfq-mlp", SMALL["nfq-mlp"])])
 def test_version_1_nfq_runs_load_as_nfq_or_nfq_mlp(tmp_path, network, algo, extra):
     config = {**V1_NFQ_CONFIG, "network": network, **extra}
-    kept = {k: v for k, v in config.items() if k in learning.ALGORITHMS[algo].config_class.__dataclass_fields__}
+    fields = {f.name for f in dataclasses.fields(learning.ALGORITHMS[algo].config_class)}
+    kept = {k: v for k, v in config.items() if k in fields}
     learner = _trained(algo, kept)
     _write_v1(tmp_path / "run", "nfq", config, learner)
     loaded, doc = load_policy(tmp_path / "run")

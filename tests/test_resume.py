@@ -142,9 +142,9 @@ def test_taking_checkpoints_changes_nothing_and_the_last_one_is_the_result(refer
 
 def test_a_state_of_another_algorithm_or_past_the_run_is_refused(reference0):
     _, states = _library_run(reference0, "nfq", 4)
-    with pytest.raises(ValueError, match="not of 'nfq-paper'"):
+    with pytest.raises(learning.TrainingStateError, match="not of 'nfq-paper'"):
         _library_run(reference0, "nfq-paper", 4, resume=states[0])
-    with pytest.raises(ValueError, match="cannot resume a run of 3 episodes after episode 4"):
+    with pytest.raises(learning.TrainingStateError, match="cannot resume a run of 3 episodes after episode 4"):
         _library_run(reference0, "nfq", 3, resume=states[-1])
 
 
@@ -336,6 +336,18 @@ def test_a_corrupt_checkpoint_is_named(interrupted, capsys):
     assert main(["train", "--resume", str(interrupted)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"chladni train: error: {checkpoint}: unreadable checkpoint") and len(err.splitlines()) == 1
+
+
+def test_a_checkpoint_whose_learner_does_not_fit_is_named(interrupted, capsys):
+    checkpoint = partial_path(interrupted) / CHECKPOINT_FILE
+    data = torch.load(checkpoint, weights_only=True)
+    data["state"]["learner"]["moment"] = data["state"]["learner"]["moment"][:, :-1]    # one RBF unit fewer
+    torch.save(data, checkpoint)
+    assert main(["train", "--resume", str(interrupted)]) == 2
+    announce, error = capsys.readouterr().err.strip().splitlines()     # "resuming ...", then the one error line
+    assert "resuming" in announce and "Traceback" not in error
+    assert error.startswith(f"chladni train: error: {checkpoint}: cannot resume from it (training state: moment "
+                            f"is float64 (52, 134, 3), expected float64 (52, 135, 3))"), error
 
 
 # ---------------------------------------------------------------------------------------------- real signals

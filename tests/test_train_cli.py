@@ -173,6 +173,36 @@ def test_an_existing_run_folder_is_refused_and_replaced_only_with_force_once_com
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]     # no temporary folders left beside it
 
 
+@pytest.mark.parametrize(("algo", "setting", "message"), [
+    ("plan", "frontier_fraction=2", "--set: frontier_fraction must be in [0, 1], got 2"),
+    ("plan", "lattice_mm=0", "--set: lattice_mm must be > 0, got 0"),
+    ("plan", "rbf_spacing_mm=-2", "--set: rbf_spacing_mm must be > 0, got -2"),
+    ("plan", "loss_plays=NaN", "--set: loss_plays must be finite, got NaN"),
+    ("plan", "epsilon=true", "--set: epsilon must be a number, got true"),
+    ("plan", "plan_every=2.5", "--set: plan_every must be an integer, got 2.5"),
+    ("plan", 'combine="mean"', '--set: combine must be one of "summed", "squared", got "mean"'),
+    ("nfq", "explore_goal_steps=0", "--set: explore_goal_steps must be >= 1, got 0"),
+    ("nfq-mlp", "hidden=[16,0]", "--set: hidden's entries must be in [1, 4096], got [16, 0]"),
+    # Too large for the task: found when the learner is built, after the run folder's place was taken.
+    ("plan", "lattice_mm=0.01", "the plan configuration: lattice_mm 0.01 over the 26 x 16 mm box gives "
+                                "4,164,201 lattice nodes (at most 100,000)"),
+    ("nfq", "rbf_spacing_mm=0.2", "the nfq configuration: rbf_spacing_mm 0.2 over the 26 x 16 mm box gives "
+                                  "10,611 features per note"),
+])
+def test_a_bad_setting_is_one_line_and_leaves_an_existing_run_as_it_was(plate, tmp_path, capsys, algo, setting,
+                                                                         message):
+    run = tmp_path / "run"
+    assert _train(plate, run) == 0
+    before = _tree(run)
+    capsys.readouterr()
+    assert _train(plate, run, algo=algo, extra=["--set", setting, "--force"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"chladni train: error: {message}") and len(err.splitlines()) == 1, err
+    assert "Traceback" not in err and "cannot resume" not in err
+    assert _tree(run) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]     # no partial run or temporary folder left
+
+
 def test_a_mistyped_out_fails_before_the_model_is_read_or_anything_trained(plate, tmp_path, capsys, monkeypatch):
     import functools
 

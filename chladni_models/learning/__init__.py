@@ -34,7 +34,18 @@ import logging
 from typing import Any, NamedTuple
 
 from ..task import Task
-from .base import EpisodeRecord, Learner, LinearEpsilonConfig, Transitions, probe_states, scale_inputs
+from .base import (
+    CheckedConfig,
+    ConfigError,
+    EpisodeRecord,
+    Interval,
+    Learner,
+    LinearEpsilonConfig,
+    TrainingStateError,
+    Transitions,
+    probe_states,
+    scale_inputs,
+)
 from .lattice import Lattice, solve_values
 from .loop import EvaluationResult, TrainingResult, TrainingState, evaluate, run_episode, train
 from .mlp import EnsembleMLP, MLPConfig, MLPLearner
@@ -46,9 +57,12 @@ __all__ = [
     "ALGORITHMS",
     "DEFAULT_ALGORITHM",
     "Algorithm",
+    "CheckedConfig",
+    "ConfigError",
     "EnsembleMLP",
     "EpisodeRecord",
     "EvaluationResult",
+    "Interval",
     "Lattice",
     "Learner",
     "LinearEpsilonConfig",
@@ -65,6 +79,7 @@ __all__ = [
     "RBFNetwork",
     "TrainingResult",
     "TrainingState",
+    "TrainingStateError",
     "Transitions",
     "algorithm_of",
     "config_from_dict",
@@ -156,7 +171,8 @@ def config_from_dict(algo: str, values: dict[str, Any] | None = None) -> Any:
     Raises
     ------
     ValueError
-        An unknown algorithm, or keys that are no field of its configuration (the message names them).
+        An unknown algorithm, or keys that are no field of its configuration (the message names them); a
+        :class:`ConfigError` for a value out of its range or of the wrong type (:class:`CheckedConfig`).
     """
     cls = _algorithm(algo).config_class
     values = dict(values or {})

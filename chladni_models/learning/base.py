@@ -1,6 +1,8 @@
 """What the learners share: transition batches, the learning-log record, input scaling, probe states, the
-:class:`Learner` protocol, the linear epsilon decay of the ``nfq`` and ``nfq-mlp`` configurations, and the
-conversions of training state (numpy arrays and generators) to what ``torch.load(weights_only=True)`` reads back.
+:class:`Learner` protocol, the checks of the configurations' values (:class:`CheckedConfig`), the linear epsilon
+decay of the ``nfq`` and ``nfq-mlp`` configurations, the errors of a configuration or training state that does
+not fit, and the conversions of training state (numpy arrays and generators) to what
+``torch.load(weights_only=True)`` reads back.
 
 Positions are mm (origin at the plate's top-left corner, x right, y down); a batch of ``n`` states of ``P``
 particles is an array (n, P, 2).
@@ -9,9 +11,14 @@ particles is an array (n, P, 2).
 from __future__ import annotations
 
 import copy
+import dataclasses
+import functools
+import json
 import logging
+import math
+import typing
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -19,9 +26,13 @@ import torch
 from ..task import Task
 
 __all__ = [
+    "CheckedConfig",
+    "ConfigError",
     "EpisodeRecord",
+    "Interval",
     "Learner",
     "LinearEpsilonConfig",
+    "TrainingStateError",
     "Transitions",
     "array_like",
     "check_training_state",
@@ -35,6 +46,114 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+
+class ConfigError(ValueError):
+    """A learner's configuration with a value out of its range or of the wrong type, or one that does not fit the
+    task (a network or lattice too large for memory); the message names the setting."""
+
+
+class TrainingStateError(ValueError):
+    """A training state (a checkpoint) that is not one of this learner, task and configuration; the message says
+    what differs."""
+
+
+@dataclass(frozen=True)
+class Interval:
+    """The range of a numeric setting, as scikit-learn's ``Interval``: ``low`` to ``high`` (None: unbounded),
+    ``closed`` "both", "left", "right" or "neither". Values must also be finite."""
+
+    low: float | None
+    high: float | None = None
+    closed: str = "both"
+
+    def __contains__(self, value: float) -> bool:
+        if not math.isfinite(value):
+            return False
+        low_ok = self.low is None or (value >= self.low if self.closed in ("both", "left") else value > self.low)
+        high_ok = self.high is None or (value <= self.high if self.closed in ("both", "right")
+                                        else value < self.high)
+        return low_ok and high_ok
+
+    def __str__(self) -> str:
+        if self.high is None:
+            return f"{'>=' if self.closed in ('both', 'left') else '>'} {self.low:g}"
+        left = "[" if self.closed in ("both", "left") else "("
+        right = "]" if self.closed in ("both", "right") else ")"
+        return f"in {left}{self.low:g}, {self.high:g}{right}"
+
+
+#: The ranges most settings take.
+POSITIVE = Interval(0.0, closed="neither")
+NON_NEGATIVE = Interval(0.0)
+AT_LEAST_ONE = Interval(1.0)
+PROBABILITY = Interval(0.0, 1.0)
+
+
+@functools.cache
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _type_problem(value: Any, hint: Any) -> str | None:
+    """What is wrong with the type of ``value`` for a field annotated ``hint`` (None: nothing)."""
+    if hint is bool:
+        return None if isinstance(value, bool) else "must be true or false"
+    if hint is int:
+        return None if isinstance(value, int) and not isinstance(value, bool) else "must be an integer"
+    if hint is float:
+        return None if isinstance(value, int | float) and not isinstance(value, bool) else "must be a number"
+    if hint is str:
+        return None if isinstance(value, str) else "must be a string"
+    if typing.get_origin(hint) is tuple:
+        (item, *_) = typing.get_args(hint)
+        if not isinstance(value, tuple) or any(_type_problem(v, item) for v in value):
+            return f"must be a list of {item.__name__}s"
+        return None
+    return None
+
+
+class CheckedConfig:
+    """Checks the values of a configuration dataclass when it is built, as scikit-learn checks an estimator's
+    parameters: each field's type from its annotation (an int is a float, a bool is neither), and the range
+    (:class:`Interval`) or choices (a tuple of strings) in the class's ``_parameter_constraints`` (every numeric
+    or string field has one; a list field's entries are checked against it).
+
+    Raises
+    ------
+    ConfigError
+        The first field whose value is wrong, by name, the rule and the value.
+    """
+
+    _parameter_constraints: ClassVar[dict[str, Any]] = {}
+
+    def __post_init__(self) -> None:
+        hints = _field_types(type(self))
+        for field in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, field.name)
+            shown = _shown(value)
+            problem = _type_problem(value, hints[field.name])
+            if problem is not None:
+                raise ConfigError(f"{field.name} {problem}, got {shown}")
+            rule = self._parameter_constraints.get(field.name)
+            values = value if isinstance(value, tuple) else (value,)
+            if isinstance(rule, Interval):
+                entries = "'s entries" if isinstance(value, tuple) else ""
+                for v in values:
+                    if not math.isfinite(v):
+                        raise ConfigError(f"{field.name}{entries} must be finite, got {shown}")
+                    if v not in rule:
+                        raise ConfigError(f"{field.name}{entries} must be {rule}, got {shown}")
+            elif isinstance(rule, tuple) and value not in rule:
+                raise ConfigError(f"{field.name} must be one of {', '.join(map(_shown, rule))}, got {shown}")
+
+
+def _shown(value: Any) -> str:
+    """A setting's value as it is typed in JSON (``--set``, sweep files): true, "text", [1, 2]."""
+    try:
+        return json.dumps(list(value) if isinstance(value, tuple) else value)
+    except (TypeError, ValueError):
+        return repr(value)
 
 
 class Transitions(NamedTuple):
@@ -145,12 +264,12 @@ def check_training_state(learner: Any, state: dict[str, Any]) -> None:
 
     Raises
     ------
-    ValueError
+    TrainingStateError
         ``state`` is not a dict of ``learner``'s algorithm.
     """
     if not isinstance(state, dict) or state.get("algo") != learner.algo:
         got = state.get("algo") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(f"training state of {got!r}, not of {learner.algo!r}")
+        raise TrainingStateError(f"training state of {got!r}, not of {learner.algo!r}")
 
 
 def array_like(tensor: torch.Tensor, like: np.ndarray, name: str) -> np.ndarray:
@@ -158,12 +277,13 @@ def array_like(tensor: torch.Tensor, like: np.ndarray, name: str) -> np.ndarray:
 
     Raises
     ------
-    ValueError
+    TrainingStateError
         Another shape or dtype: the state of a learner with another task, notes or configuration.
     """
     array = from_tensor(tensor)
     if array.shape != like.shape or array.dtype != like.dtype:
-        raise ValueError(f"training state: {name} is {array.dtype} {array.shape}, expected {like.dtype} {like.shape}")
+        raise TrainingStateError(f"training state: {name} is {array.dtype} {array.shape}, expected {like.dtype} "
+                                 f"{like.shape}")
     return array
 
 
@@ -186,8 +306,11 @@ def probe_states(task: Task, n: int = 256, margin_mm: float = 5.0, seed: int = 1
 
 
 @dataclass(frozen=True)
-class LinearEpsilonConfig:
+class LinearEpsilonConfig(CheckedConfig):
     """Exploration probability decaying linearly over the first episodes (shared by ``nfq`` and ``nfq-mlp``)."""
+
+    _parameter_constraints: ClassVar[dict[str, Any]] = {
+        "epsilon_start": PROBABILITY, "epsilon_end": PROBABILITY, "epsilon_decay_episodes": NON_NEGATIVE}
 
     #: Probability of a random note in the first episode.
     epsilon_start: float = 1.0
@@ -265,6 +388,6 @@ class Learner(Protocol):
 
     def load_training_state(self, state: dict[str, Any]) -> None:
         """Continue from a :meth:`training_state` of a learner built with the same task, notes, configuration
-        and seed: the next plays and fits are exactly those that followed then. Raises ValueError for the state
+        and seed: the next plays and fits are exactly those that followed then. Raises TrainingStateError for the state
         of another algorithm or other shapes."""
         ...

@@ -29,7 +29,7 @@ class Lattice:
     def __init__(self, lo_mm: np.ndarray, hi_mm: np.ndarray, spacing_mm: float) -> None:
         self.lo = np.asarray(lo_mm, float)
         self.h = float(spacing_mm)
-        self.shape = tuple(int(np.floor((hi_mm[k] - self.lo[k]) / self.h + 1e-9)) + 1 for k in (1, 0))  # (ny, nx)
+        self.shape = self.grid_shape(lo_mm, hi_mm, spacing_mm)                 # (ny, nx)
         ys = self.lo[1] + self.h * np.arange(self.shape[0])
         xs = self.lo[0] + self.h * np.arange(self.shape[1])
         gx, gy = np.meshgrid(xs, ys)
@@ -45,6 +45,11 @@ class Lattice:
         dx = 1 if self.shape[1] > 1 else 0
         dy = self.shape[1] if self.shape[0] > 1 else 0
         self._offsets = np.array([0, dx, dy, dy + dx], np.int64)
+
+    @staticmethod
+    def grid_shape(lo_mm: np.ndarray, hi_mm: np.ndarray, spacing_mm: float) -> tuple[int, int]:
+        """Nodes (ny, nx) of the lattice from ``lo_mm`` to ``hi_mm`` (2,) at ``spacing_mm``, before building it."""
+        return tuple(int(np.floor((hi_mm[k] - lo_mm[k]) / spacing_mm + 1e-9)) + 1 for k in (1, 0))  # type: ignore
 
     def _cells(self, xy_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lower node index (...) of the cell of positions (..., 2) and the four bilinear weights (..., 4) of its

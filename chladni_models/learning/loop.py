@@ -35,7 +35,7 @@ from ..task import (
     reached,
     summarise,
 )
-from .base import EpisodeRecord, Learner, Transitions, from_tensor, probe_states, to_tensor
+from .base import EpisodeRecord, Learner, TrainingStateError, Transitions, from_tensor, probe_states, to_tensor
 
 __all__ = ["EvaluationResult", "TrainingResult", "TrainingState", "evaluate", "run_episode", "train"]
 
@@ -283,7 +283,7 @@ class TrainingState:
 
         Raises
         ------
-        ValueError
+        TrainingStateError
             ``data`` lacks a field or holds one of the wrong kind.
         """
         try:
@@ -293,7 +293,7 @@ class TrainingState:
                        checkpoints={int(k): EpisodeSummary(**v) for k, v in data["checkpoints"].items()},
                        q_snapshots={int(k): dict(v) for k, v in data["q_snapshots"].items()})
         except (KeyError, TypeError, AttributeError) as exc:
-            raise ValueError(f"not a training state ({type(exc).__name__}: {exc})") from None
+            raise TrainingStateError(f"not a training state ({type(exc).__name__}: {exc})") from None
 
 
 def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays: int = TRAIN_MAX_PLAYS,
@@ -339,8 +339,10 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
 
     Raises
     ------
-    ValueError
-        ``resume`` is not a state of this algorithm and task, or is past ``episodes``.
+    ConfigError
+        ``config`` does not fit ``task`` (a network or lattice too large; a :class:`ValueError`).
+    TrainingStateError
+        ``resume`` is not a state of this algorithm and task, or is past ``episodes`` (a :class:`ValueError`).
     """
     from tqdm import tqdm
 
@@ -356,14 +358,15 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
         q_before = learner.q_values(probes)
     else:
         if not 1 <= resume.episode <= episodes or len(resume.log) != resume.episode:
-            raise ValueError(f"cannot resume a run of {episodes} episodes after episode {resume.episode} "
+            raise TrainingStateError(f"cannot resume a run of {episodes} episodes after episode {resume.episode} "
                              f"(log of {len(resume.log)} episodes)")
         learner.load_training_state(resume.learner)
         if learner.episode != resume.episode:
-            raise ValueError(f"the learner's state is at episode {learner.episode}, the loop's at {resume.episode}")
+            raise TrainingStateError(f"the learner's state is at episode {learner.episode}, the loop's at "
+                                     f"{resume.episode}")
         q_before = np.array(resume.q_before, copy=True, order="K")  # its layout: the mean of delta_Q sums in it
         if q_before.shape != (len(probes), n_notes):
-            raise ValueError(f"training state for another task: Q at the probes is {q_before.shape}")
+            raise TrainingStateError(f"training state for another task: Q at the probes is {q_before.shape}")
         # The first episode reset the environment with env_seed; later ones continue its generator.
         env.np_random.bit_generator.state = copy.deepcopy(resume.env_rng)
         result.log = list(resume.log)

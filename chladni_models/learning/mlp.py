@@ -27,7 +27,13 @@ import torch
 
 from ..task import Task, progress_reward, reached
 from .base import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    Interval,
     LinearEpsilonConfig,
+    TrainingStateError,
     Transitions,
     check_training_state,
     generator_state,
@@ -44,6 +50,15 @@ logger = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class MLPConfig(LinearEpsilonConfig):
     """Hyper-parameters of the MLP learner (``--algo nfq-mlp``); see docs/learning.md for the measurements."""
+
+    _parameter_constraints: ClassVar[dict[str, Any]] = {
+        **LinearEpsilonConfig._parameter_constraints,
+        "gamma": PROBABILITY, "hidden": Interval(1, 4096), "ensemble": Interval(1, 64),
+        "fourier_features": Interval(0, 4096), "fourier_scale": POSITIVE, "hindsight_future": NON_NEGATIVE,
+        "hindsight_random": NON_NEGATIVE, "goal_margin_mm": NON_NEGATIVE, "iterations": AT_LEAST_ONE,
+        "steps_per_iteration": AT_LEAST_ONE, "batch_size": Interval(1, 1_000_000), "learning_rate": POSITIVE,
+        "weight_decay": NON_NEGATIVE, "count_bandwidth_mm": POSITIVE, "explore_bonus": NON_NEGATIVE,
+        "greedy_penalty": NON_NEGATIVE}
 
     #: Discount factor of the Q-targets; 0 (the measured best, docs/learning.md): Q = expected one-step progress.
     gamma: float = 0.0
@@ -338,7 +353,7 @@ class MLPLearner:
         try:
             self.net.load_state_dict(state["net"])
         except RuntimeError as exc:
-            raise ValueError(f"training state: {exc}") from None
+            raise TrainingStateError(f"training state: {exc}") from None
         self.optimizer.load_state_dict(state["optimizer"])
         self.scale = (float(state["scale"][0]), float(state["scale"][1]))
         self.data = Transitions.from_tensors(state["data"])

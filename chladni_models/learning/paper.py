@@ -21,7 +21,20 @@ import numpy as np
 import torch
 
 from ..task import Task
-from .base import Transitions, check_training_state, generator_state, scale_inputs, set_generator_state
+from .base import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    CheckedConfig,
+    Interval,
+    TrainingStateError,
+    Transitions,
+    check_training_state,
+    generator_state,
+    scale_inputs,
+    set_generator_state,
+)
 
 __all__ = ["PaperConfig", "PaperLearner", "PaperNetworks", "levenberg_marquardt", "q_targets_paper"]
 
@@ -29,8 +42,14 @@ logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class PaperConfig:
+class PaperConfig(CheckedConfig):
     """Hyper-parameters of the paper's Algorithm 1 (``--algo nfq-paper``)."""
+
+    _parameter_constraints: ClassVar[dict[str, Any]] = {
+        "gamma": PROBABILITY, "epsilon": PROBABILITY, "hidden": Interval(1, 4096), "lm_iterations": NON_NEGATIVE,
+        "lm_mu": POSITIVE, "lm_mu_decrease": AT_LEAST_ONE, "lm_mu_increase": AT_LEAST_ONE, "lm_mu_max": POSITIVE,
+        "lm_min_grad": NON_NEGATIVE, "lm_rel_tol": NON_NEGATIVE, "validation_fraction": Interval(0, 1, "left"),
+        "max_fail": AT_LEAST_ONE, "ridge": NON_NEGATIVE}
 
     #: Discount factor gamma of the Q-targets (paper: 0.9).
     gamma: float = 0.9
@@ -309,7 +328,7 @@ class PaperLearner:
         check_training_state(self, state)
         params = state["params"]
         if tuple(params.shape) != tuple(self.nets.params.shape) or params.dtype != torch.float64:
-            raise ValueError(f"training state: params {params.dtype} {tuple(params.shape)}, expected "
+            raise TrainingStateError(f"training state: params {params.dtype} {tuple(params.shape)}, expected "
                              f"{self.nets.params.dtype} {tuple(self.nets.params.shape)}")
         self.nets.params = params.clone()
         self.data = Transitions.from_tensors(state["data"])

@@ -54,6 +54,13 @@ import torch
 
 from ..task import Task, reached
 from .base import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    CheckedConfig,
+    ConfigError,
+    TrainingStateError,
     Transitions,
     array_like,
     check_training_state,
@@ -69,10 +76,28 @@ __all__ = ["MoveStatistics", "PlanConfig", "PlanLearner"]
 
 logger = logging.getLogger(__name__)
 
+#: Planning lattice nodes at most (each holds every note's learnt statistics and lattice transitions, 5-15 kB a
+#: node with 52 notes: 100,000 nodes are about a GB; the default box has 1,400).
+MAX_LATTICE_NODES = 100_000
+
 
 @dataclass(frozen=True)
-class PlanConfig:
+class PlanConfig(CheckedConfig):
     """Hyper-parameters of the planning learner (``--algo plan``); see docs/learning.md for the measurements."""
+
+    _parameter_constraints: ClassVar[dict[str, Any]] = {
+        "rbf_spacing_mm": POSITIVE, "rbf_width_mm": POSITIVE, "rbf_margin_mm": NON_NEGATIVE, "rbf_ridge": POSITIVE,
+        "lattice_mm": POSITIVE, "loss_plays": NON_NEGATIVE, "wall_plays_per_mm": NON_NEGATIVE,
+        "max_value_plays": POSITIVE, "optimism_mm": NON_NEGATIVE, "prior_plays": POSITIVE,
+        "greedy_prior_plays": NON_NEGATIVE, "greedy_spread": NON_NEGATIVE, "epsilon": PROBABILITY,
+        "epsilon_from_episode": NON_NEGATIVE, "start_fraction": PROBABILITY, "greedy_fraction": PROBABILITY,
+        "greedy_from_episode": NON_NEGATIVE, "memory_radius_mm": NON_NEGATIVE, "memory_prior_plays": POSITIVE,
+        "memory_surprise": NON_NEGATIVE, "memory_reset_mm": POSITIVE, "frontier_fraction": PROBABILITY,
+        "frontier_plays": NON_NEGATIVE, "frontier_stretch_plays": AT_LEAST_ONE,
+        "frontier_from_episode": NON_NEGATIVE, "start_plays": NON_NEGATIVE, "start_radius_mm": POSITIVE,
+        "plan_dense_episodes": NON_NEGATIVE, "plan_every": AT_LEAST_ONE, "plan_fraction": NON_NEGATIVE,
+        "combine": ("summed", "squared"), "plan_tol": POSITIVE, "plan_max_updates": AT_LEAST_ONE,
+        "plan_sweeps": NON_NEGATIVE}
 
     #: Spacing of the RBF centres, mm (a grid over the box around every start and target plus ``rbf_margin_mm``).
     rbf_spacing_mm: float = 2.0
@@ -364,15 +389,19 @@ class PlanLearner:
     algo: ClassVar[str] = "plan"
 
     def __init__(self, task: Task, n_notes: int, config: PlanConfig, seed: int) -> None:
-        if config.combine not in ("summed", "squared"):
-            raise ValueError(f"combine must be 'summed' or 'squared', got {config.combine!r}")
         self.task, self.n_notes, self.config = task, n_notes, config
         self.rng = np.random.default_rng(seed)
         self.stats = MoveStatistics(task, n_notes, config)
         self.data = Transitions.empty(task.n_particles)
         self.episode = 0
         lo, hi = task.box(config.rbf_margin_mm)
-        self.lattice = Lattice(lo.min(axis=0), hi.max(axis=0), config.lattice_mm)
+        lo, hi = lo.min(axis=0), hi.max(axis=0)
+        ny, nx = Lattice.grid_shape(lo, hi, config.lattice_mm)
+        if ny * nx > MAX_LATTICE_NODES:  # each node holds every note's statistics and transitions: kB a node
+            raise ConfigError(f"lattice_mm {config.lattice_mm:g} over the {hi[0] - lo[0]:g} x {hi[1] - lo[1]:g} mm "
+                              f"box gives {ny * nx:,} lattice nodes (at most {MAX_LATTICE_NODES:,}): a larger "
+                              f"lattice_mm or a smaller rbf_margin_mm")
+        self.lattice = Lattice(lo, hi, config.lattice_mm)
         self.targets = np.asarray(task.target_mm, float).reshape(-1, 2)
         self.start = None if task.start_mm is None else np.asarray(task.start_mm, float).reshape(-1, 2)
         dist = np.linalg.norm(self.lattice.nodes[None] - self.targets[:, None], axis=-1)       # (P, S)
@@ -738,7 +767,8 @@ class PlanLearner:
                                      ("values_start", self.values_start))}
         weights = state["weights"]
         if tuple(weights.shape) != tuple(st.weights.shape):
-            raise ValueError(f"training state: weights {tuple(weights.shape)}, expected {tuple(st.weights.shape)}")
+            raise TrainingStateError(f"training state: weights {tuple(weights.shape)}, expected "
+                                     f"{tuple(st.weights.shape)}")
         st.moment, st.plays, st._updates, st.inverse = (arrays[k] for k in ("moment", "plays", "updates", "inverse"))
         st.counts = arrays["counts"]
         st.set_weights(weights)

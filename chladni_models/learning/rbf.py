@@ -24,7 +24,13 @@ import torch
 
 from ..task import Task, reached
 from .base import (
+    AT_LEAST_ONE,
+    NON_NEGATIVE,
+    POSITIVE,
+    PROBABILITY,
+    ConfigError,
     LinearEpsilonConfig,
+    TrainingStateError,
     Transitions,
     array_like,
     check_training_state,
@@ -39,6 +45,10 @@ __all__ = ["RBFConfig", "RBFLearner", "RBFNetwork"]
 
 logger = logging.getLogger(__name__)
 
+#: Memory of the RBF network's per-note Woodbury inverses at most, bytes (F features: 52 F^2 doubles; the default
+#: box of one particle, F = 216, needs 19 MB, the whole plate at 2 mm 190 MB).
+MAX_INVERSE_BYTES = 2e9
+
 
 @dataclass(frozen=True)
 class RBFConfig(LinearEpsilonConfig):
@@ -47,6 +57,13 @@ class RBFConfig(LinearEpsilonConfig):
     There is no discount factor: the network learns the one-step progress (gamma = 0, the measured best), so Q is
     the expected reward of a play. Learning a longer horizon needs ``nfq-mlp`` (:class:`~.mlp.MLPConfig`).
     """
+
+    _parameter_constraints: ClassVar[dict[str, Any]] = {
+        **LinearEpsilonConfig._parameter_constraints,
+        "objective": ("progress", "squared_distance", "auto"), "rbf_spacing_mm": POSITIVE,
+        "rbf_width_mm": POSITIVE, "rbf_margin_mm": NON_NEGATIVE, "loss_penalty": NON_NEGATIVE,
+        "rbf_ridge": POSITIVE, "goal_margin_mm": NON_NEGATIVE, "explore_bonus": NON_NEGATIVE,
+        "greedy_penalty": NON_NEGATIVE, "explore_goal_fraction": PROBABILITY, "explore_goal_steps": AT_LEAST_ONE}
 
     #: What the greedy policy maximises: "progress" (the reward, summed over particles), "squared_distance"
     #: (decrease of the summed squared distances to the targets) or "auto" (progress for one particle,
@@ -127,9 +144,12 @@ class RBFNetwork:
         self.local_linear = config.rbf_local_linear
         if self.objective == "auto":
             self.objective = "progress" if task.n_particles == 1 else "squared_distance"
-        if self.objective not in ("progress", "squared_distance"):
-            raise ValueError(f"objective must be 'progress', 'squared_distance' or 'auto', got {config.objective!r}")
         f = len(self.centres) * (3 if self.local_linear else 1)
+        if n_notes * f * f * 8 > MAX_INVERSE_BYTES:
+            raise ConfigError(f"rbf_spacing_mm {config.rbf_spacing_mm:g} over the {hi[0] - lo[0]:g} x "
+                              f"{hi[1] - lo[1]:g} mm box gives {f:,} features per note, whose {n_notes} inverses "
+                              f"would need {n_notes * f * f * 8 / 1e9:.1f} GB (at most "
+                              f"{MAX_INVERSE_BYTES / 1e9:g} GB): a larger rbf_spacing_mm or a smaller rbf_margin_mm")
         self.n_features = f
         # Per note, sum of phi [s' - s, lost]^T: the move and whether the episode ended with a particle lost (and
         # whatever else a subclass regresses on the same features, :meth:`_regressands`).
@@ -364,7 +384,8 @@ class RBFLearner:
         inverse = array_like(state["inverse"], rbf.inverse, "inverse")
         weights = state["weights"]
         if tuple(weights.shape) != tuple(rbf.weights.shape):
-            raise ValueError(f"training state: weights {tuple(weights.shape)}, expected {tuple(rbf.weights.shape)}")
+            raise TrainingStateError(f"training state: weights {tuple(weights.shape)}, expected "
+                                     f"{tuple(rbf.weights.shape)}")
         rbf.moment, rbf.plays, rbf._updates, rbf.inverse = moment, plays, updates, inverse
         rbf.set_weights(weights)
         self.data = Transitions.from_tensors(state["data"])
