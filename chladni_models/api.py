@@ -76,13 +76,13 @@ from .task import (
 from .simulator import MAX_TABLE_BYTES, NOISE_MODES, Simulator, load_model
 from .envs import ENV_ID, PlateEnv, PlateVectorEnv, Rig, SimulatedRig
 from .controllers import (
-    CONTROLLERS, Controller, DPController, GreedyController, RandomController, RolloutResult, make_controller,
-    rollout,
+    CONTROLLERS, DP_BYTES_PER_TRANSITION, DP_MAX_BYTES, Controller, DPController, GreedyController, RandomController,
+    RolloutResult, make_controller, rollout,
 )
 
 # --- Learning, run folders, evaluation and the report
 from .learning import (
-    ALGORITHMS, DEFAULT_ALGORITHM, Algorithm, CheckedConfig, ConfigError, EnsembleMLP, EpisodeRecord, EvaluationResult,
+    ALGORITHMS, DEFAULT_ALGORITHM, Algorithm, CheckedConfig, EnsembleMLP, EpisodeRecord, EvaluationResult,
     Interval, Lattice, Learner, LinearEpsilonConfig, MLPConfig, MLPLearner, MoveStatistics, PaperConfig, PaperLearner,
     PaperNetworks, PlanConfig, PlanLearner, RBFConfig, RBFLearner, RBFNetwork, TrainingResult, TrainingState,
     TrainingStateError, Transitions, algorithm_of,
@@ -95,7 +95,7 @@ from .policy import (
     run_model_path, save_checkpoint, save_policy, save_snapshots, training_lock, write_training,
 )
 from .runs import (
-    OPTION_KEYS, SNAPSHOT_EPISODES, EnvFactory, TrainingRun, blas_threads, check_positions, evaluate_into,
+    MAX_SEED, OPTION_KEYS, SNAPSHOT_EPISODES, EnvFactory, TrainingRun, blas_threads, check_positions, evaluate_into,
     interrupted_run, new_run, rig_envs, run_summary, simulated_envs, train_run,
 )
 from .evaluation import (
@@ -158,6 +158,8 @@ __all__ = [
     "DEFAULT_SETTLE_MS",
     "DEFAULT_SIZE_MM",
     "DIVERGENCE_FACTOR",
+    "DP_BYTES_PER_TRANSITION",
+    "DP_MAX_BYTES",
     "DUST_FILE",
     "ENV_ID",
     "EVAL_MAX_PLAYS",
@@ -169,6 +171,7 @@ __all__ = [
     "KINDS",
     "LEARNING_LOG",
     "LOOKS",
+    "MAX_SEED",
     "MAX_TABLE_BYTES",
     "METADATA_KEY",
     "MIN_NODE_SPACING_FRACTION",
@@ -231,7 +234,6 @@ __all__ = [
     "CameraRig",
     "Cell",
     "CheckedConfig",
-    "ConfigError",
     "Controllability",
     "Controller",
     "DPController",

@@ -41,13 +41,19 @@ from .task import (
     summarise,
 )
 
-__all__ = ["CONTROLLERS", "Controller", "DPController", "GreedyController", "RandomController", "RolloutResult",
-           "make_controller", "rollout"]
+__all__ = ["CONTROLLERS", "DP_BYTES_PER_TRANSITION", "DP_MAX_BYTES", "Controller", "DPController",
+           "GreedyController", "RandomController", "RolloutResult", "make_controller", "rollout"]
 
 logger = logging.getLogger(__name__)
 
 #: Names accepted by :func:`make_controller` (and ``chladni simulate --controller``).
 CONTROLLERS = ("random", "greedy", "dp")
+#: Memory of the DP controller's transitions, bytes per node and note: up to 16 successors of 12 bytes (a
+#: probability and a column index) each.
+DP_BYTES_PER_TRANSITION = 16 * 12
+#: The most memory the DP controller's transitions may take, bytes (52 notes: grids up to 447 nodes per axis; the
+#: default 201 takes 0.4 GB).
+DP_MAX_BYTES = 2e9
 
 
 class Controller(Protocol):
@@ -230,8 +236,9 @@ class DPController:
     Raises
     ------
     InputError
-        A model without any node with data, or a lattice with no node within ``tolerance_mm`` of the target (the
-        message names the next finer lattice that has one); a ``ValueError`` for other bad parameters.
+        A model without any node with data, a lattice with no node within ``tolerance_mm`` of the target (the
+        message names the next finer lattice that has one), or one whose transitions would take more than
+        :data:`DP_MAX_BYTES`; a ``ValueError`` for other bad parameters.
     """
 
     def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any,
@@ -251,6 +258,12 @@ class DPController:
         if not np.all(np.isfinite(target) & (target >= 0) & (target <= model.plate_size_mm)):
             raise ValueError(f"target_mm must lie on the {model.plate_size_mm[0]:g}x{model.plate_size_mm[1]:g} mm "
                              f"plate, got {target.tolist()}")
+        need = model.n_notes * grid * grid * DP_BYTES_PER_TRANSITION
+        if need > DP_MAX_BYTES:
+            largest = int(np.sqrt(DP_MAX_BYTES / (model.n_notes * DP_BYTES_PER_TRANSITION)))
+            raise InputError(None, f"the DP lattice of {grid}x{grid} nodes: its transitions for {model.n_notes} notes "
+                                   f"would take {need / 1e9:.1f} GB (at most {DP_MAX_BYTES / 1e9:g} GB, "
+                                   f"{largest}x{largest} nodes)")
         self.model = model
         self.target_mm = target
         self.tolerance_mm = float(tolerance_mm)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from os import PathLike
 
-__all__ = ["InputError"]
+__all__ = ["InputError", "InvalidParameterError"]
 
 
 class InputError(ValueError):
@@ -29,3 +29,20 @@ class InputError(ValueError):
         # Rebuilt from its two arguments (the default would pass only the message): an error raised in a worker
         # process (a Dask worker, a process pool) reaches the command line intact.
         return type(self), (self.path, self.problem)
+
+
+class InvalidParameterError(ValueError):
+    """A parameter of the library outside its range or of the wrong type: a :class:`~.fitting.PlateFitter`
+    parameter, a field of a learner's configuration (:class:`~.learning.CheckedConfig`), or a setting too large
+    for the task.
+
+    ``str(error)`` is ``"{parameter} {problem}"``; the command line reports it under its option's name.
+    """
+
+    def __init__(self, parameter: str, problem: str) -> None:
+        self.parameter = parameter
+        self.problem = problem
+        super().__init__(f"{parameter} {problem}")
+
+    def __reduce__(self) -> tuple[type[InvalidParameterError], tuple[str, str]]:
+        return type(self), (self.parameter, self.problem)   # as InputError's: intact across processes

@@ -31,7 +31,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
+from .errors import InputError, InvalidParameterError
 from .fileio import provenance as make_provenance
 from .loess import AUTO_SPANS, ROBUST_CUTOFF, FitSettings, NoteFit, engine_version, fit_note
 from .notes import DEFAULT_N_NOTES, chromatic_notes
@@ -51,18 +51,6 @@ logger = logging.getLogger(__name__)
 
 class NotFittedError(RuntimeError):
     """Raised by :meth:`PlateFitter.predict` and :meth:`PlateFitter.to_model` before :meth:`PlateFitter.fit`."""
-
-
-class InvalidParameterError(ValueError):
-    """A :class:`PlateFitter` parameter outside its range.
-
-    ``str(error)`` is ``"{parameter} {problem}"``; the command line reports ``problem`` under its option's name.
-    """
-
-    def __init__(self, parameter: str, problem: str) -> None:
-        self.parameter = parameter
-        self.problem = problem
-        super().__init__(f"{parameter} {problem}")
 
 
 def _is_int(value: Any) -> bool:

@@ -33,7 +33,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from . import learning
-from .errors import InputError
+from .errors import InputError, InvalidParameterError
 from .fileio import (
     atomic_folder,
     atomic_path,
@@ -63,11 +63,15 @@ from .policy import (
 from .tables import LEARNING_LOG
 from .task import EVAL_MAX_PLAYS, TOLERANCE_MM, TRAIN_MAX_PLAYS, Task
 
-__all__ = ["OPTION_KEYS", "SNAPSHOT_EPISODES", "EnvFactory", "TrainingRun", "blas_threads", "check_positions",
-           "evaluate_into", "interrupted_run", "new_run", "rig_envs", "run_summary", "simulated_envs", "train_run"]
+__all__ = ["MAX_SEED", "OPTION_KEYS", "SNAPSHOT_EPISODES", "EnvFactory", "TrainingRun", "blas_threads",
+           "check_positions", "evaluate_into", "interrupted_run", "new_run", "rig_envs", "run_summary",
+           "simulated_envs", "train_run"]
 
 logger = logging.getLogger(__name__)
 
+#: The largest seed of a command or sweep cell (numpy takes any seed >= 0, torch's generators none past 2^63;
+#: 32 bits, as most tools take, leaves room for the seeds derived from it).
+MAX_SEED = 2**32 - 1
 #: Episodes after which the weights are kept in q_snapshots.pt (the paper's Fig. 4a and 5).
 SNAPSHOT_EPISODES = (1, 5, 10, 20, 50, 100, 150, 200, 500, 1000, 2000, 5000)
 #: Keys of the options a run keeps in RUN_DIR.partial/training.json (everything that decides its numbers).
@@ -436,7 +440,7 @@ def train_run(run: TrainingRun, *, make_env: EnvFactory | None = None, progress:
             except KeyboardInterrupt:
                 run.stopped = True
                 raise
-            except learning.ConfigError as exc:  # settings that do not fit the task (too large a network)
+            except InvalidParameterError as exc:  # settings that do not fit the task (too large a network)
                 raise InputError(None, f"the {algo} configuration: {exc}") from None
             except learning.TrainingStateError as exc:  # a checkpoint that does not fit this learner or task
                 raise InputError(partial / CHECKPOINT_FILE, f"cannot resume from it ({exc})") from None

@@ -24,6 +24,19 @@ def positive_float(text: str) -> float:
     return value
 
 
+def random_seed(text: str) -> int:
+    """argparse type: a random seed, a whole number 0 to :data:`chladni_models.runs.MAX_SEED`."""
+    from chladni_models.runs import MAX_SEED
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be 0 to {MAX_SEED} (2^32 - 1), got {text}")
+    return value
+
+
 def positions(text: str) -> list[tuple[float, float]]:
     """argparse type: ``"x,y[;x,y...]"`` in mm, every value finite."""
     points = []

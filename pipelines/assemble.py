@@ -24,7 +24,7 @@ import contextlib
 import logging
 import shlex
 
-from ._common import check_minimums, positive_float
+from ._common import check_minimums, positive_float, random_seed
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--session", default=None, metavar="SESSION_DIR",
                         help="with --rig: record the session into this new folder (default: "
                              "rig-sessions/assemble-<UTC time>)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, help="random seed (default: 0)")
     parser.add_argument("--frames", type=int, default=ANIMATION_FRAMES,
                         help=f"frames of the animation at most (default: {ANIMATION_FRAMES})")
     parser.add_argument("--force", action="store_true",

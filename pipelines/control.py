@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import check_minimums, positions, positive_float
+from ._common import check_minimums, positions, positive_float, random_seed
 
 logger = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
     parser.add_argument("--session", default=None, metavar="SESSION_DIR",
                         help="record the session into this new folder (default: rig-sessions/control-<UTC time>)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the episodes (default: 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, help="seed of the episodes (default: 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import check_minimums, default_of
+from ._common import check_minimums, default_of, random_seed
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"reference controllers, comma-separated, or none (default: {baselines}; "
                              "dp only for one particle)")
     parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
-    parser.add_argument("--seed", type=int, default=seed, help=f"random seed (default: {seed})")
+    parser.add_argument("--seed", type=random_seed, default=seed, help=f"random seed (default: {seed})")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--out", metavar="EVALUATION.json", help="also write the JSON figures to this file")
 

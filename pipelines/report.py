@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 import shlex
 
-from ._common import check_minimums, default_of
+from ._common import check_minimums, default_of, random_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--note", metavar="NOTE",
                         help="note of the Q maps, by name (D8) or index (default: the note the final policy plays "
                              "at the start)")
-    parser.add_argument("--seed", type=int,
+    parser.add_argument("--seed", type=random_seed,
                         help=f"seed of the evaluation and of the trajectories drawn (default: the evaluation's, "
                              f"else {seed})")
     parser.add_argument("--force", action="store_true", help="replace an existing REPORT_DIR (once the new one is "

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import add_task_arguments, check_minimums, default_of
+from ._common import add_task_arguments, check_minimums, default_of, random_seed
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="simulated noise (default: gaussian, the model's per-axis std)")
     dp_grid = default_of(DPController, "grid")
     parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, help="random seed (default: 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--out", metavar="TRAJECTORIES.parquet", help="write every trajectory here")
 

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import default_of, positive_float
+from ._common import default_of, positive_float, random_seed
+
+#: Nodes per axis at most: building a plate takes about 22 kB a node (201 x 201: 0.9 GB, measured).
+MAX_GRID = 301
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,7 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     def default(name: str):
         return default_of(reference_plate, name)
 
-    parser.add_argument("--seed", type=int, default=default("seed"), help=f"plate seed (default: {default('seed')})")
+    parser.add_argument("--seed", type=random_seed, default=default("seed"),
+                        help=f"plate seed (default: {default('seed')})")
     parser.add_argument("--grid", type=int, default=default("grid"),
                         help=f"nodes per axis (default: {default('grid')}, 1 mm spacing)")
     parser.add_argument("--plate-size-mm", type=positive_float, default=default("plate_size_mm"),
@@ -36,8 +40,9 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.realism import REAL_PLATE_RANGES, plate_statistics
     from chladni_models.reference_plate import reference_plate
 
-    if args.grid < 2:
-        raise InputError(None, f"--grid must be at least 2, got {args.grid}")
+    if not 2 <= args.grid <= MAX_GRID:
+        raise InputError(None, f"--grid must be 2-{MAX_GRID}, got {args.grid} (a plate of {MAX_GRID}x{MAX_GRID} "
+                               f"nodes takes about 2 GB to build)")
     if not 1 <= args.notes <= 128:
         raise InputError(None, f"--notes must be 1-128, got {args.notes}")
     check_output_file(args.out)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import check_minimums, default_of
+from ._common import check_minimums, default_of, random_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"balls on the plate (default: {default('n_particles')})")
     parser.add_argument("--plays-per-note", type=int, default=default("plays_per_note"),
                         help=f"plays of each note (default: {default('plays_per_note')})")
-    parser.add_argument("--seed", type=int, default=default("seed"), help=f"random seed (default: {default('seed')})")
+    parser.add_argument("--seed", type=random_seed, default=default("seed"),
+                        help=f"random seed (default: {default('seed')})")
     scale = parser.add_mutually_exclusive_group()
     scale.add_argument("--size", type=int, default=None, metavar="PX",
                        help=f"frame side in pixels (default: {default('size_px')})")

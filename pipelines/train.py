@@ -21,7 +21,7 @@ import json
 import logging
 from typing import Any
 
-from ._common import check_minimums, default_of, positions, positive_float
+from ._common import check_minimums, default_of, positions, positive_float, random_seed
 
 logger = logging.getLogger(__name__)
 
@@ -93,7 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", type=_setting, action=_GivenAppend, default=[], metavar="KEY=VALUE",
                         help="override a field of the algorithm's configuration (repeatable), e.g. --set "
                              "rbf_ridge=0.1")
-    parser.add_argument("--seed", type=int, default=0, action=_Given, help="random seed (default: 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, action=_Given, help="random seed (default: 0)")
     parser.add_argument("--out", metavar="RUN_DIR",
                         help="output folder (required unless --resume); refused if it exists, unless --force")
     parser.add_argument("--force", action="store_true",

@@ -1,4 +1,5 @@
-"""The learners' configurations check their values when built (``CheckedConfig``): every numeric or string field
+"""The learners' configurations check their values when built (``CheckedConfig``, raising
+``InvalidParameterError`` as ``PlateFitter`` does): every numeric or string field
 has a range or choices, each range's edges are where they say, types are those of the annotations, and settings
 too large for the task are refused before the memory is taken. The command line's side is in
 tests/test_train_cli.py."""
@@ -13,7 +14,8 @@ import numpy as np
 import pytest
 
 from chladni_models import learning
-from chladni_models.learning import ConfigError, Interval
+from chladni_models.errors import InvalidParameterError
+from chladni_models.learning import Interval
 from chladni_models.task import Task
 
 TASK = Task(target_mm=np.array([[40.0, 10.0]]), tolerance_mm=2.0, plate_size_mm=(50.0, 50.0),
@@ -67,7 +69,7 @@ def test_a_range_accepts_its_edges_and_refuses_beyond_them(algo, name, value, ac
     if accepted:
         assert getattr(cls(**{name: value}), name) == value
     else:
-        with pytest.raises(ConfigError, match=rf"^{name}('s entries)? must be "):
+        with pytest.raises(InvalidParameterError, match=rf"^{name} must be "):
             cls(**{name: value})
 
 
@@ -80,12 +82,12 @@ def test_a_range_accepts_its_edges_and_refuses_beyond_them(algo, name, value, ac
     ("plan", {"max_value_plays": math.inf}, "max_value_plays must be finite, got Infinity"),
     ("nfq", {"objective": 3}, "objective must be a string, got 3"),
     ("nfq", {"objective": "distance"}, 'objective must be one of "progress", "squared_distance", "auto"'),
-    ("nfq-mlp", {"hidden": [64, 0]}, "hidden's entries must be in [1, 4096], got [64, 0]"),
+    ("nfq-mlp", {"hidden": [64, 0]}, "hidden must be a list of entries in [1, 4096], got [64, 0]"),
     ("nfq-mlp", {"hidden": [64, "a"]}, 'hidden must be a list of ints, got [64, "a"]'),
     ("nfq-paper", {"validation_fraction": 1}, "validation_fraction must be in [0, 1), got 1"),
 ])
 def test_a_wrong_type_or_choice_is_refused_by_name(algo, settings, message):
-    with pytest.raises(ConfigError) as info:
+    with pytest.raises(InvalidParameterError) as info:
         learning.config_from_dict(algo, settings)
     assert str(info.value).startswith(message)
 
@@ -95,7 +97,8 @@ def test_an_int_is_a_float_setting_and_keeps_its_value():
 
 
 def test_a_lattice_too_fine_for_memory_is_refused_before_it_is_built():
-    with pytest.raises(ConfigError, match=r"lattice_mm 0.01 over the 46 x 16 mm box gives 7,366,201 lattice nodes"):
+    with pytest.raises(InvalidParameterError, match=r"lattice_mm 0.01 over the 46 x 16 mm box gives 7,366,201 "
+                                                    r"lattice nodes"):
         learning.make_learner(TASK, 52, learning.PlanConfig(lattice_mm=0.01), seed=0)
     learning.make_learner(TASK, 52, learning.PlanConfig(lattice_mm=0.25), seed=0)   # 185 x 65 nodes: fine
 
@@ -103,8 +106,8 @@ def test_a_lattice_too_fine_for_memory_is_refused_before_it_is_built():
 @pytest.mark.parametrize("algo", ["nfq", "plan"])
 def test_an_rbf_network_too_large_for_memory_is_refused_before_it_is_built(algo):
     config = learning.config_from_dict(algo, {"rbf_spacing_mm": 0.3})
-    with pytest.raises(ConfigError, match=r"rbf_spacing_mm 0.3 over the 46 x 16 mm box gives 8,316 features per "
-                                          r"note, whose 52 inverses would need 28.8 GB"):
+    with pytest.raises(InvalidParameterError, match=r"rbf_spacing_mm 0.3 over the 46 x 16 mm box gives 8,316 "
+                                                    r"features per note, whose 52 inverses would need 28.8 GB"):
         learning.make_learner(TASK, 52, config, seed=0)
     finer = learning.config_from_dict(algo, {"rbf_spacing_mm": 1.5})   # 31 x 11 units: 48 MB of inverses
     assert learning.make_learner(TASK, 52, finer, seed=0) is not None

@@ -313,6 +313,41 @@ def test_a_dp_lattice_without_a_target_node_names_the_lattice_that_has_one(capsy
     assert "next finer lattice that has one is 9x9" in err[0]
 
 
+def test_a_dp_lattice_too_large_for_memory_is_refused_before_it_is_built(capsys, tmp_path):
+    model = small_model()
+    with pytest.raises(InputError, match=r"^the DP lattice of 100000x100000 nodes: its transitions for \d+ notes "
+                                         r"would take [\d.]+ GB \(at most 2 GB, \d+x\d+ nodes\)$"):
+        DPController(model, (20.0, 20.0), grid=100_000)
+    path = model.write(tmp_path / "plate.parquet")
+    assert main(["simulate", "--model", str(path), "--controller", "dp", "--start", "10,10", "--target", "20,20",
+                 "--dp-grid", "100000"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("chladni simulate: error: the DP lattice of 100000x100000 nodes")
+
+
+@pytest.mark.parametrize("grid", ["1", "302", "100000"])
+def test_synth_plate_refuses_a_grid_it_cannot_build(capsys, tmp_path, grid):
+    assert main(["synth-plate", "--grid", grid, "--out", str(tmp_path / "plate.parquet")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"chladni synth-plate: error: --grid must be 2-301, got {grid} (a plate of 301x301 nodes takes "
+                   f"about 2 GB to build)"]
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("command", ["assemble", "control", "evaluate", "report", "simulate", "synth-plate",
+                                     "synth-recording", "train"])
+@pytest.mark.parametrize("value", ["-1", "4294967296", "1.5", "x"])
+def test_every_seed_option_refuses_what_no_generator_takes(capsys, command, value):
+    # Refused by argparse (whose errors exit from the parser), before the command's other (here missing)
+    # arguments are looked at.
+    with pytest.raises(SystemExit) as info:
+        main([command, "--seed", value])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    refusal = "must be 0 to 4294967295 (2^32 - 1)" if value in ("-1", "4294967296") else "not a whole number"
+    assert len(err) == 1 and f"argument --seed: {refusal}" in err[0], err
+
+
 @pytest.mark.parametrize(("start", "message"), [
     ([(80.0, 80.0)], r"options\['start'\]: start positions must lie on the 50x40 mm plate"),
     ([(10.0, 40.5)], r"options\['start'\]: start positions must lie on the 50x40 mm plate"),

@@ -182,7 +182,7 @@ def test_an_existing_run_folder_is_refused_and_replaced_only_with_force_once_com
     ("plan", "plan_every=2.5", "--set: plan_every must be an integer, got 2.5"),
     ("plan", 'combine="mean"', '--set: combine must be one of "summed", "squared", got "mean"'),
     ("nfq", "explore_goal_steps=0", "--set: explore_goal_steps must be >= 1, got 0"),
-    ("nfq-mlp", "hidden=[16,0]", "--set: hidden's entries must be in [1, 4096], got [16, 0]"),
+    ("nfq-mlp", "hidden=[16,0]", "--set: hidden must be a list of entries in [1, 4096], got [16, 0]"),
     # Too large for the task: found when the learner is built, after the run folder's place was taken.
     ("plan", "lattice_mm=0.01", "the plan configuration: lattice_mm 0.01 over the 26 x 16 mm box gives "
                                 "4,164,201 lattice nodes (at most 100,000)"),

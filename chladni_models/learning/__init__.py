@@ -36,7 +36,6 @@ from typing import Any, NamedTuple
 from ..task import Task
 from .base import (
     CheckedConfig,
-    ConfigError,
     EpisodeRecord,
     Interval,
     Learner,
@@ -58,7 +57,6 @@ __all__ = [
     "DEFAULT_ALGORITHM",
     "Algorithm",
     "CheckedConfig",
-    "ConfigError",
     "EnsembleMLP",
     "EpisodeRecord",
     "EvaluationResult",
@@ -172,7 +170,8 @@ def config_from_dict(algo: str, values: dict[str, Any] | None = None) -> Any:
     ------
     ValueError
         An unknown algorithm, or keys that are no field of its configuration (the message names them); a
-        :class:`ConfigError` for a value out of its range or of the wrong type (:class:`CheckedConfig`).
+        :class:`~chladni_models.errors.InvalidParameterError` for a value out of its range or of the wrong type
+        (:class:`CheckedConfig`).
     """
     cls = _algorithm(algo).config_class
     values = dict(values or {})

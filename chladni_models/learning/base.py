@@ -1,7 +1,7 @@
 """What the learners share: transition batches, the learning-log record, input scaling, probe states, the
 :class:`Learner` protocol, the checks of the configurations' values (:class:`CheckedConfig`), the linear epsilon
-decay of the ``nfq`` and ``nfq-mlp`` configurations, the errors of a configuration or training state that does
-not fit, and the conversions of training state (numpy arrays and generators) to what
+decay of the ``nfq`` and ``nfq-mlp`` configurations, the error of a training state that does not fit, and the
+conversions of training state (numpy arrays and generators) to what
 ``torch.load(weights_only=True)`` reads back.
 
 Positions are mm (origin at the plate's top-left corner, x right, y down); a batch of ``n`` states of ``P``
@@ -23,11 +23,11 @@ from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from ..errors import InvalidParameterError
 from ..task import Task
 
 __all__ = [
     "CheckedConfig",
-    "ConfigError",
     "EpisodeRecord",
     "Interval",
     "Learner",
@@ -46,11 +46,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-
-class ConfigError(ValueError):
-    """A learner's configuration with a value out of its range or of the wrong type, or one that does not fit the
-    task (a network or lattice too large for memory); the message names the setting."""
 
 
 class TrainingStateError(ValueError):
@@ -121,8 +116,8 @@ class CheckedConfig:
 
     Raises
     ------
-    ConfigError
-        The first field whose value is wrong, by name, the rule and the value.
+    InvalidParameterError
+        The first field whose value is wrong: its name, the rule and the value.
     """
 
     _parameter_constraints: ClassVar[dict[str, Any]] = {}
@@ -134,18 +129,18 @@ class CheckedConfig:
             shown = _shown(value)
             problem = _type_problem(value, hints[field.name])
             if problem is not None:
-                raise ConfigError(f"{field.name} {problem}, got {shown}")
+                raise InvalidParameterError(field.name, f"{problem}, got {shown}")
             rule = self._parameter_constraints.get(field.name)
             values = value if isinstance(value, tuple) else (value,)
             if isinstance(rule, Interval):
-                entries = "'s entries" if isinstance(value, tuple) else ""
+                entries = "a list of entries " if isinstance(value, tuple) else ""
                 for v in values:
                     if not math.isfinite(v):
-                        raise ConfigError(f"{field.name}{entries} must be finite, got {shown}")
+                        raise InvalidParameterError(field.name, f"must be {entries}finite, got {shown}")
                     if v not in rule:
-                        raise ConfigError(f"{field.name}{entries} must be {rule}, got {shown}")
+                        raise InvalidParameterError(field.name, f"must be {entries}{rule}, got {shown}")
             elif isinstance(rule, tuple) and value not in rule:
-                raise ConfigError(f"{field.name} must be one of {', '.join(map(_shown, rule))}, got {shown}")
+                raise InvalidParameterError(field.name, f"must be one of {', '.join(map(_shown, rule))}, got {shown}")
 
 
 def _shown(value: Any) -> str:

@@ -339,7 +339,7 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
 
     Raises
     ------
-    ConfigError
+    InvalidParameterError
         ``config`` does not fit ``task`` (a network or lattice too large; a :class:`ValueError`).
     TrainingStateError
         ``resume`` is not a state of this algorithm and task, or is past ``episodes`` (a :class:`ValueError`).

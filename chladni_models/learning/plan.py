@@ -52,6 +52,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from ..errors import InvalidParameterError
 from ..task import Task, reached
 from .base import (
     AT_LEAST_ONE,
@@ -59,7 +60,6 @@ from .base import (
     POSITIVE,
     PROBABILITY,
     CheckedConfig,
-    ConfigError,
     TrainingStateError,
     Transitions,
     array_like,
@@ -398,9 +398,10 @@ class PlanLearner:
         lo, hi = lo.min(axis=0), hi.max(axis=0)
         ny, nx = Lattice.grid_shape(lo, hi, config.lattice_mm)
         if ny * nx > MAX_LATTICE_NODES:  # each node holds every note's statistics and transitions: kB a node
-            raise ConfigError(f"lattice_mm {config.lattice_mm:g} over the {hi[0] - lo[0]:g} x {hi[1] - lo[1]:g} mm "
-                              f"box gives {ny * nx:,} lattice nodes (at most {MAX_LATTICE_NODES:,}): a larger "
-                              f"lattice_mm or a smaller rbf_margin_mm")
+            raise InvalidParameterError("lattice_mm", f"{config.lattice_mm:g} over the {hi[0] - lo[0]:g} x "
+                                                      f"{hi[1] - lo[1]:g} mm box gives {ny * nx:,} lattice nodes (at "
+                                                      f"most {MAX_LATTICE_NODES:,}): a larger lattice_mm or a smaller "
+                                                      f"rbf_margin_mm")
         self.lattice = Lattice(lo, hi, config.lattice_mm)
         self.targets = np.asarray(task.target_mm, float).reshape(-1, 2)
         self.start = None if task.start_mm is None else np.asarray(task.start_mm, float).reshape(-1, 2)

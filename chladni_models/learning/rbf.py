@@ -22,13 +22,13 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from ..errors import InvalidParameterError
 from ..task import Task, reached
 from .base import (
     AT_LEAST_ONE,
     NON_NEGATIVE,
     POSITIVE,
     PROBABILITY,
-    ConfigError,
     LinearEpsilonConfig,
     TrainingStateError,
     Transitions,
@@ -146,10 +146,11 @@ class RBFNetwork:
             self.objective = "progress" if task.n_particles == 1 else "squared_distance"
         f = len(self.centres) * (3 if self.local_linear else 1)
         if n_notes * f * f * 8 > MAX_INVERSE_BYTES:
-            raise ConfigError(f"rbf_spacing_mm {config.rbf_spacing_mm:g} over the {hi[0] - lo[0]:g} x "
-                              f"{hi[1] - lo[1]:g} mm box gives {f:,} features per note, whose {n_notes} inverses "
-                              f"would need {n_notes * f * f * 8 / 1e9:.1f} GB (at most "
-                              f"{MAX_INVERSE_BYTES / 1e9:g} GB): a larger rbf_spacing_mm or a smaller rbf_margin_mm")
+            raise InvalidParameterError(
+                "rbf_spacing_mm", f"{config.rbf_spacing_mm:g} over the {hi[0] - lo[0]:g} x {hi[1] - lo[1]:g} mm box "
+                                  f"gives {f:,} features per note, whose {n_notes} inverses would need "
+                                  f"{n_notes * f * f * 8 / 1e9:.1f} GB (at most {MAX_INVERSE_BYTES / 1e9:g} GB): a "
+                                  f"larger rbf_spacing_mm or a smaller rbf_margin_mm")
         self.n_features = f
         # Per note, sum of phi [s' - s, lost]^T: the move and whether the episode ended with a particle lost (and
         # whatever else a subclass regresses on the same features, :meth:`_regressands`).

@@ -139,11 +139,13 @@ def _kind(value: Any) -> str:
             dict: "a table"}.get(type(value), type(value).__name__)
 
 
-def _int(path: Path, key: str, value: Any, least: int) -> int:
+def _int(path: Path, key: str, value: Any, least: int, most: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise _fail(path, key, f"must be a whole number, got {_kind(value)} {value!r}")
     if value < least:
         raise _fail(path, key, f"must be at least {least}, got {value}")
+    if most is not None and value > most:
+        raise _fail(path, key, f"must be at most {most}, got {value}")
     return value
 
 
@@ -326,6 +328,7 @@ def read_sweep(path: str | os.PathLike[str]) -> Sweep:
         (:func:`chladni_models.sweep.run_sweep`).
     """
     from ..learning import ALGORITHMS, config_from_dict
+    from ..runs import MAX_SEED
     from ..task import TOLERANCE_MM
 
     path = Path(path)
@@ -359,7 +362,7 @@ def read_sweep(path: str | os.PathLike[str]) -> Sweep:
         return value
 
     algos = _list(path, "algorithms", doc["algorithms"], algorithm)
-    seeds = _list(path, "seeds", doc["seeds"], lambda k, v: _int(path, k, v, 0))
+    seeds = _list(path, "seeds", doc["seeds"], lambda k, v: _int(path, k, v, 0, MAX_SEED))
     episodes = (_list(path, "episodes", doc["episodes"], lambda k, v: _int(path, k, v, 1)) if "episodes" in doc
                 else [None])
     settings = {}
