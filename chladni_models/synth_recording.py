@@ -56,8 +56,8 @@ from .synth_camera import (
 )
 from .tables import PLAYS, TRUTH_TRACKS, table_metadata
 
-__all__ = ["DUST_FILE", "TRUTH_FILE", "SynthRecordingParameters", "camera_options", "frame_size_px",
-           "synth_recording"]
+__all__ = ["DUST_FILE", "MAX_DUST", "TRUTH_FILE", "SynthRecordingParameters", "camera_options", "frame_size_px",
+           "max_particles", "synth_recording"]
 
 logger = logging.getLogger(__name__)
 
@@ -67,6 +67,8 @@ TRUTH_FILE = "truth_tracks.parquet"
 DUST_FILE = "truth_dust.csv"
 #: Dust specks on the plate in the realistic look unless told (the shared real footage shows about this many).
 DEFAULT_DUST = 12
+#: Dust specks at most (each is drawn as a patch of its own in every frame; the shared real footage has tens).
+MAX_DUST = 10_000
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,16 @@ class SynthRecordingParameters:
 def frame_size_px(px_per_mm: float, plate_size_mm: tuple[float, float], plate_fill: float = 0.86) -> int:
     """The square frame side (px) that puts ``px_per_mm`` on the plate when it spans ``plate_fill`` of the frame."""
     return math.ceil(px_per_mm * max(plate_size_mm) / plate_fill)
+
+
+def max_particles(plate_size_mm: tuple[float, float], p: SynthRecordingParameters) -> int:
+    """Balls that can be sprinkled at once on a plate of ``plate_size_mm`` (W, H) mm, each
+    ``p.min_separation_diameters`` diameters clear of the others and one diameter from the edge: 40 % of the
+    area covered by discs of that separation (random sprinkling jams at 55 %, and slows long before)."""
+    sep = p.min_separation_diameters * p.particle_diameter_mm
+    margin = p.particle_diameter_mm
+    area = max(plate_size_mm[0] - 2 * margin, 0.0) * max(plate_size_mm[1] - 2 * margin, 0.0)
+    return int(0.4 * area / (math.pi * sep ** 2 / 4))
 
 
 def camera_options(p: SynthRecordingParameters) -> dict[str, Any]:
@@ -348,6 +360,11 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
         raise ValueError(f"look must be one of {', '.join(LOOKS)}, got {p.look!r}")
     if not 0 <= p.touching_fraction <= 0.5:
         raise ValueError(f"touching_fraction must be 0-0.5, got {p.touching_fraction!r}")
+    if not 1 <= p.n_particles <= max_particles(truth.plate_size_mm, p):
+        raise ValueError(f"n_particles must be 1-{max_particles(truth.plate_size_mm, p)} on this plate, got "
+                         f"{p.n_particles}")
+    if p.dust is not None and not 0 <= p.dust <= MAX_DUST:
+        raise ValueError(f"dust must be 0-{MAX_DUST}, got {p.dust}")
     out = check_output_folder(out, force=force)
     touching = p.touching_fraction > 0
     rng = np.random.default_rng(p.seed)

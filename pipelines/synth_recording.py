@@ -79,10 +79,18 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.errors import InputError
     from chladni_models.fileio import check_output_folder
     from chladni_models.plate_model import PlateModel
-    from chladni_models.synth_recording import SynthRecordingParameters, frame_size_px, synth_recording
+    from chladni_models.synth_recording import (
+        MAX_DUST,
+        SynthRecordingParameters,
+        frame_size_px,
+        max_particles,
+        synth_recording,
+    )
 
     check_minimums(("--particles", args.particles, 1), ("--plays-per-note", args.plays_per_note, 1),
                    ("--dust", args.dust, 0))
+    if args.dust is not None and args.dust > MAX_DUST:
+        raise InputError(None, f"--dust must be 0-{MAX_DUST}, got {args.dust}")
     size = args.size
     if args.px_per_mm is not None:
         if not 1 <= args.px_per_mm <= 100:
@@ -114,6 +122,12 @@ def run(args: argparse.Namespace) -> int:
                                       reset_every=args.reset_every, fps=args.fps, look=args.look,
                                       polarity=args.polarity, dust=args.dust,
                                       touching_fraction=args.touching_fraction)
+    most = max_particles(truth.plate_size_mm, params)
+    if args.particles > most:
+        width, height = truth.plate_size_mm
+        raise InputError(args.truth, f"--particles {args.particles}: at most {most} balls of "
+                                     f"{params.particle_diameter_mm:g} mm, {params.min_separation_diameters:g} "
+                                     f"diameters apart, fit on its {width:g} x {height:g} mm plate")
     s = synth_recording(truth, out, params, progress=sys.stderr.isatty(), truth_source=args.truth, force=args.force)
     print(f"{out}: {s['layout']} recording, {args.look} look, {s['n_plays']} plays, {s['n_frames']} frames "
           f"{size}x{size} px ({s['px_per_mm']:.2f} px/mm), {s['n_particles_total']} balls sprinkled, "

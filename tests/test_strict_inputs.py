@@ -325,6 +325,32 @@ def test_a_dp_lattice_too_large_for_memory_is_refused_before_it_is_built(capsys,
     assert len(err) == 1 and err[0].startswith("chladni simulate: error: the DP lattice of 100000x100000 nodes")
 
 
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("--particles", "100000000", "{truth}: --particles 100000000: at most 1316 balls of 0.6 mm, 1.6 diameters apart, "
+                                 "fit on its 50 x 50 mm plate"),
+    ("--dust", "10001", "--dust must be 0-10000, got 10001"),
+])
+def test_synth_recording_refuses_more_balls_or_dust_than_it_can_draw(capsys, tmp_path, option, value, message):
+    truth = reference_plate(0, grid=11, n_notes=2).write(tmp_path / "truth.parquet")
+    out = tmp_path / "recording"
+    assert main(["synth-recording", "--truth", str(truth), "--out", str(out), option, value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"chladni synth-recording: error: {message.format(truth=truth)}"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["truth.parquet"]
+
+
+def test_the_balls_that_fit_grow_with_the_plate_and_bound_the_library_too(tmp_path):
+    from chladni_models.synth_recording import SynthRecordingParameters, max_particles, synth_recording
+
+    p = SynthRecordingParameters()
+    assert max_particles((50.0, 50.0), p) == 1316 and max_particles((100.0, 100.0), p) > 4 * 1316 - 100
+    assert max_particles((30.0, 30.0), p) < p.n_particles < max_particles((40.0, 40.0), p)
+    truth = reference_plate(0, grid=11, n_notes=2, plate_size_mm=30.0)
+    with pytest.raises(ValueError, match=r"n_particles must be 1-458 on this plate, got 600"):
+        synth_recording(truth, tmp_path / "recording", p)
+    assert not (tmp_path / "recording").exists()
+
+
 @pytest.mark.parametrize("grid", ["1", "302", "100000"])
 def test_synth_plate_refuses_a_grid_it_cannot_build(capsys, tmp_path, grid):
     assert main(["synth-plate", "--grid", grid, "--out", str(tmp_path / "plate.parquet")]) == 2
