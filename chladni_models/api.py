@@ -27,7 +27,7 @@ from .notes import (
 )
 
 # --- Plate models: the format, comparison, plots, realism statistics
-from .plate_model import COLUMNS, FIELDS, FORMAT_VERSION, MIN_NODE_SPACING_FRACTION, PlateModel
+from .plate_model import COLUMNS, FIELDS, FORMAT_VERSION, MAX_GRID, MIN_NODE_SPACING_FRACTION, PlateModel
 from .compare import compare_models, weighted_median
 from .plotting import FIGURE_FORMATS, check_figure_path, note_label, plate_axes, plot_fields, save_figure
 from .realism import REAL_PLATE_RANGES, plate_statistics
@@ -49,7 +49,8 @@ from .synth_camera import (
     separate_balls, touching_mask,
 )
 from .synth_recording import (
-    DUST_FILE, TRUTH_FILE, SynthRecordingParameters, camera_options, frame_size_px, synth_recording,
+    DUST_FILE, MAX_DUST, TRUTH_FILE, SynthRecordingParameters, camera_options, frame_size_px, max_particles,
+    synth_recording,
 )
 from .tracking import (
     TRACK_COLUMNS, DetectionParameters, ball_counts, detect_frame, detect_frames, detection_parameters, link_pairs,
@@ -76,8 +77,8 @@ from .task import (
 from .simulator import MAX_TABLE_BYTES, NOISE_MODES, Simulator, load_model
 from .envs import ENV_ID, PlateEnv, PlateVectorEnv, Rig, SimulatedRig
 from .controllers import (
-    CONTROLLERS, DP_BYTES_PER_TRANSITION, DP_MAX_BYTES, Controller, DPController, GreedyController, RandomController,
-    RolloutResult, make_controller, rollout,
+    CONTROLLERS, DP_BYTES_PER_TRANSITION, DP_MAX_BYTES, ROLLOUT_MAX_BYTES, Controller, DPController,
+    GreedyController, RandomController, RolloutResult, check_rollout_memory, make_controller, rollout,
 )
 
 # --- Learning, run folders, evaluation and the report
@@ -95,8 +96,8 @@ from .policy import (
     run_model_path, save_checkpoint, save_policy, save_snapshots, training_lock, write_training,
 )
 from .runs import (
-    MAX_SEED, OPTION_KEYS, SNAPSHOT_EPISODES, EnvFactory, TrainingRun, blas_threads, check_positions, evaluate_into,
-    interrupted_run, new_run, rig_envs, run_summary, simulated_envs, train_run,
+    MAX_EVAL_ROLLOUTS, MAX_SEED, OPTION_KEYS, SNAPSHOT_EPISODES, EnvFactory, TrainingRun, blas_threads,
+    check_positions, evaluate_into, interrupted_run, new_run, rig_envs, run_summary, simulated_envs, train_run,
 )
 from .evaluation import (
     BASELINES, RunEvaluation, evaluate_run, evaluation_frame, export_csv, read_evaluation, wilson_interval,
@@ -171,6 +172,9 @@ __all__ = [
     "KINDS",
     "LEARNING_LOG",
     "LOOKS",
+    "MAX_DUST",
+    "MAX_EVAL_ROLLOUTS",
+    "MAX_GRID",
     "MAX_SEED",
     "MAX_TABLE_BYTES",
     "METADATA_KEY",
@@ -199,6 +203,7 @@ __all__ = [
     "RIG_FORMAT_VERSION",
     "RIG_LOST_PLAYS",
     "ROBUST_CUTOFF",
+    "ROLLOUT_MAX_BYTES",
     "SAMPLES",
     "SAMPLES_TABLE_COLUMNS",
     "SAMPLE_COLUMNS",
@@ -328,6 +333,7 @@ __all__ = [
     "check_output_files",
     "check_output_folder",
     "check_positions",
+    "check_rollout_memory",
     "check_session_folder",
     "chromatic_notes",
     "cluster_frames",
@@ -381,6 +387,7 @@ __all__ = [
     "make_detector",
     "make_learner",
     "map_ordered",
+    "max_particles",
     "mm_to_px",
     "model_record",
     "new_run",

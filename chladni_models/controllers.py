@@ -9,6 +9,10 @@ note index per plate ``(B,)`` out. :func:`rollout` runs a controller on a batch 
 - :class:`DPController` (one particle) knows the whole model, noise included: value iteration on a fine grid
   over the plate gives the minimum expected number of plays to reach the target from every grid point and
   the policy that achieves it.
+
+Why this module is long: the three controllers and :func:`rollout` are one yardstick, read together (the same
+protocol, the same episode rules, the memory guards of the DP lattice and of the rollouts' trajectories beside
+what they guard); the seam along which it would split is the DP controller, two thirds of it.
 """
 
 from __future__ import annotations
@@ -41,8 +45,9 @@ from .task import (
     summarise,
 )
 
-__all__ = ["CONTROLLERS", "DP_BYTES_PER_TRANSITION", "DP_MAX_BYTES", "Controller", "DPController",
-           "GreedyController", "RandomController", "RolloutResult", "make_controller", "rollout"]
+__all__ = ["CONTROLLERS", "DP_BYTES_PER_TRANSITION", "DP_MAX_BYTES", "ROLLOUT_MAX_BYTES", "Controller",
+           "DPController", "GreedyController", "RandomController", "RolloutResult", "check_rollout_memory",
+           "make_controller", "rollout"]
 
 logger = logging.getLogger(__name__)
 
@@ -54,6 +59,9 @@ DP_BYTES_PER_TRANSITION = 16 * 12
 #: The most memory the DP controller's transitions may take, bytes (52 notes: grids up to 447 nodes per axis; the
 #: default 201 takes 0.4 GB).
 DP_MAX_BYTES = 2e9
+#: The most memory the trajectories of a batch of :func:`rollout` may take, bytes (32 bytes a play of one particle:
+#: 10,000 rollouts of 300 plays take 0.1 GB).
+ROLLOUT_MAX_BYTES = 2e9
 
 
 class Controller(Protocol):
@@ -472,6 +480,21 @@ class RolloutResult:
         }, columns=list(TRAJECTORY_COLUMNS))
 
 
+def check_rollout_memory(rollouts: int, max_plays: int, n_particles: int) -> None:
+    """Refuse a batch of :func:`rollout` whose trajectories (every rollout's positions, notes and rewards after
+    every play, all kept) would take more than :data:`ROLLOUT_MAX_BYTES`.
+
+    Raises
+    ------
+    InputError
+        Naming the rollouts, the plays and the memory they would take.
+    """
+    need = (max_plays + 1) * rollouts * n_particles * 16 + max_plays * rollouts * 16
+    if need > ROLLOUT_MAX_BYTES:
+        raise InputError(None, f"{rollouts} rollouts of up to {max_plays} plays would keep {need / 1e9:.1f} GB of "
+                               f"trajectories (at most {ROLLOUT_MAX_BYTES / 1e9:g} GB): fewer rollouts or plays")
+
+
 def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any,
             tolerance_mm: float = TOLERANCE_MM, max_plays: int = EVAL_MAX_PLAYS, rng: np.random.Generator | None = None,
             progress: bool = False) -> RolloutResult:
@@ -496,6 +519,11 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         Randomness of the controller (default: the simulator's stream).
     progress : bool
         Show a progress bar on stderr.
+
+    Raises
+    ------
+    InputError
+        The trajectories would take more than :data:`ROLLOUT_MAX_BYTES`.
     """
     from tqdm import tqdm
 
@@ -505,6 +533,7 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         raise ValueError(f"start_mm must be (B, P, 2), got {xy.shape}")
     target = np.asarray(target_mm, dtype=float).reshape(-1, 2)
     b = xy.shape[0]
+    check_rollout_memory(b, max_plays, xy.shape[1])
     positions = np.empty((max_plays + 1, *xy.shape))
     positions[0] = xy
     notes = np.full((max_plays, b), -1, dtype=np.int64)

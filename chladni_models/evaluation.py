@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .controllers import CONTROLLERS, make_controller, rollout
+from .controllers import CONTROLLERS, check_rollout_memory, make_controller, rollout
 from .errors import InputError
 from .fileio import atomic_path, check_output_file, read_parquet_table
 from .plate_model import PlateModel
@@ -222,6 +222,8 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
     if plate.n_notes != learner.n_notes:
         raise InputError(None if isinstance(model, PlateModel) else model,
                          f"has {plate.n_notes} notes but the policy plays {learner.n_notes}")
+    if baselines:  # all of a controller's rollouts are played together: checked before the policy's are played
+        check_rollout_memory(rollouts, max_plays, len(target))
     # The policy's rollouts are played EVAL_COPIES at a time on a vector env (one simulator call per play, the
     # numbers of one rollout at a time: learning.evaluate), a batch at a time to show progress.
     env = gymnasium.make_vec("chladni/PlateManipulation-v0", num_envs=min(EVAL_COPIES, rollouts),

@@ -35,7 +35,7 @@ from .errors import InputError, InvalidParameterError
 from .fileio import provenance as make_provenance
 from .loess import AUTO_SPANS, ROBUST_CUTOFF, FitSettings, NoteFit, engine_version, fit_note
 from .notes import DEFAULT_N_NOTES, chromatic_notes
-from .plate_model import PlateModel
+from .plate_model import MAX_GRID, PlateModel
 from .tables import PLATE_FIELDS, SAMPLES, normalise_notes
 from .workers import process_pool
 
@@ -218,7 +218,7 @@ class PlateFitter:
             raise InvalidParameterError("span", f"must be a fraction in (0, 1] or 'auto', got {span!r}")
         checks = (
             ("degree", _is_int(self.degree) and self.degree in (1, 2), "must be 1 or 2"),
-            ("grid", _is_int(self.grid) and self.grid >= 2, "must be an integer of at least 2"),
+            ("grid", _is_int(self.grid) and 2 <= self.grid <= MAX_GRID, f"must be an integer 2-{MAX_GRID}"),
             ("iterations", _is_int(self.iterations) and 0 <= self.iterations <= 10, "must be an integer 0-10"),
             ("noise_span_factor", _is_number(self.noise_span_factor) and 0 < self.noise_span_factor <= 100,
              "must be positive (at most 100)"),

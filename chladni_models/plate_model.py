@@ -27,7 +27,7 @@ from .fileio import write_parquet_table
 from .notes import as_note_indices, chromatic_notes
 from .tables import PLATE_FIELDS, PLATE_MODEL, normalise_notes, read_table, table_metadata
 
-__all__ = ["COLUMNS", "FIELDS", "FORMAT_VERSION", "MIN_NODE_SPACING_FRACTION", "PlateModel"]
+__all__ = ["COLUMNS", "FIELDS", "FORMAT_VERSION", "MAX_GRID", "MIN_NODE_SPACING_FRACTION", "PlateModel"]
 
 logger = logging.getLogger(__name__)
 
@@ -56,6 +56,10 @@ def _lerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
 #: simulator resamples a non-uniform grid onto a uniform one at its smallest spacing, so its tables grow as
 #: (plate / spacing)^2 cells per note: two nodes 1e-9 mm apart on a 50 mm plate asked for 373 GiB.
 MIN_NODE_SPACING_FRACTION = 1e-3
+#: Nodes per axis at most of the plate models the library builds (chladni synth-plate, chladni fit): building a
+#: 52-note model takes about 22 kB a node (201 x 201: 0.9 GB, measured), so 301 x 301 is about 2 GB; 0.17 mm on
+#: the lab's 50 mm plate, finer than the tracking resolves.
+MAX_GRID = 301
 
 #: Fields that are NaN exactly where the node has no data (the standard errors may also be NaN: unknown).
 _SUPPORT_FIELDS = ("dx_mm", "dy_mm", "std_x_mm", "std_y_mm")

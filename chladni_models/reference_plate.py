@@ -33,7 +33,7 @@ import numpy as np
 
 from .fileio import provenance
 from .notes import chromatic_notes
-from .plate_model import PlateModel
+from .plate_model import MAX_GRID, PlateModel
 
 __all__ = ["ReferencePlateParameters", "draw_parameters", "reference_plate"]
 
@@ -155,8 +155,8 @@ def reference_plate(seed: int = 0, grid: int = 51, plate_size_mm: float = 50.0, 
         Fields on a ``grid x grid`` lattice covering the plate, ``n_samples = -1`` (exact, no samples),
         per-axis noise ``std = scatter / sqrt(2)``, standard errors 0.
     """
-    if grid < 2:
-        raise ValueError("grid needs at least 2 nodes per axis")
+    if not 2 <= grid <= MAX_GRID:
+        raise ValueError(f"grid must be 2-{MAX_GRID} nodes per axis, got {grid}")
     params = draw_parameters(seed, n_notes)
     notes = chromatic_notes(n_notes, duration_ms=duration_ms)
     gain = np.asarray(params.note_gain)

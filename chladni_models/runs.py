@@ -63,15 +63,18 @@ from .policy import (
 from .tables import LEARNING_LOG
 from .task import EVAL_MAX_PLAYS, TOLERANCE_MM, TRAIN_MAX_PLAYS, Task
 
-__all__ = ["MAX_SEED", "OPTION_KEYS", "SNAPSHOT_EPISODES", "EnvFactory", "TrainingRun", "blas_threads",
-           "check_positions", "evaluate_into", "interrupted_run", "new_run", "rig_envs", "run_summary",
-           "simulated_envs", "train_run"]
+__all__ = ["MAX_EVAL_ROLLOUTS", "MAX_SEED", "OPTION_KEYS", "SNAPSHOT_EPISODES", "EnvFactory", "TrainingRun",
+           "blas_threads", "check_positions", "evaluate_into", "interrupted_run", "new_run", "rig_envs",
+           "run_summary", "simulated_envs", "train_run"]
 
 logger = logging.getLogger(__name__)
 
 #: The largest seed of a command or sweep cell (numpy takes any seed >= 0, torch's generators none past 2^63;
 #: 32 bits, as most tools take, leaves room for the seeds derived from it).
 MAX_SEED = 2**32 - 1
+#: Rollouts of a training run's evaluations at most: they are played together on one vector environment, about
+#: 7 kB each (100,000 rollouts: 0.75 GB, measured).
+MAX_EVAL_ROLLOUTS = 100_000
 #: Episodes after which the weights are kept in q_snapshots.pt (the paper's Fig. 4a and 5).
 SNAPSHOT_EPISODES = (1, 5, 10, 20, 50, 100, 150, 200, 500, 1000, 2000, 5000)
 #: Keys of the options a run keeps in RUN_DIR.partial/training.json (everything that decides its numbers).
@@ -211,7 +214,8 @@ def new_run(out: str | os.PathLike[str], model_path: str | os.PathLike[str],
         ``out`` cannot be built (a file, exists without ``force``, an interrupted run waits in
         ``RUN_DIR.partial``), an unknown setting, an unreadable model, positions off the plate.
     ValueError
-        A number out of range (episodes < 1, ...).
+        A number out of range (episodes < 1, eval_rollouts > :data:`MAX_EVAL_ROLLOUTS`, a seed beyond
+        :data:`MAX_SEED`, ...).
     """
     out = check_output_folder(out, force=force)  # a mistyped out fails now, not after the training
     partial = partial_path(out)
@@ -226,6 +230,10 @@ def new_run(out: str | os.PathLike[str], model_path: str | os.PathLike[str],
                                ("checkpoint_every", checkpoint_every, 0)):
         if value < least:
             raise ValueError(f"{name} must be at least {least}, got {value}")
+    if eval_rollouts > MAX_EVAL_ROLLOUTS:
+        raise ValueError(f"eval_rollouts must be at most {MAX_EVAL_ROLLOUTS}, got {eval_rollouts}")
+    if not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"seed must be 0 to {MAX_SEED}, got {seed}")
     try:
         config = learning.config_from_dict(algo, dict(settings or {}))
     except (ValueError, TypeError) as exc:

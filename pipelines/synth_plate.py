@@ -11,9 +11,6 @@ import argparse
 
 from ._common import default_of, positive_float, random_seed
 
-#: Nodes per axis at most: building a plate takes about 22 kB a node (201 x 201: 0.9 GB, measured).
-MAX_GRID = 301
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from chladni_models.reference_plate import reference_plate
@@ -37,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from chladni_models.errors import InputError
     from chladni_models.fileio import check_output_file
+    from chladni_models.plate_model import MAX_GRID
     from chladni_models.realism import REAL_PLATE_RANGES, plate_statistics
     from chladni_models.reference_plate import reference_plate
 

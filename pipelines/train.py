@@ -154,7 +154,7 @@ def _fresh(args: argparse.Namespace) -> Any:
     from chladni_models.fileio import check_output_folder
     from chladni_models.learning import ALGORITHMS, config_from_dict
     from chladni_models.plate_model import PlateModel
-    from chladni_models.runs import check_positions, new_run
+    from chladni_models.runs import MAX_EVAL_ROLLOUTS, check_positions, new_run
 
     missing = [f"--{n}" for n in ("model", "start", "target", "out") if getattr(args, n) is None]
     if missing:
@@ -165,6 +165,9 @@ def _fresh(args: argparse.Namespace) -> Any:
                    ("--eval-every", args.eval_every, 0), ("--eval-rollouts", args.eval_rollouts, 1),
                    ("--eval-max-plays", args.eval_max_plays, 1))
     check_positions(args.start, args.target, names=("--start", "--target"))
+    if args.eval_rollouts > MAX_EVAL_ROLLOUTS:
+        raise InputError(None, f"--eval-rollouts must be at most {MAX_EVAL_ROLLOUTS:,} (they are played together), "
+                               f"got {args.eval_rollouts}")
     try:
         config_from_dict(args.algo, dict(args.set))
     except (ValueError, TypeError) as exc:

@@ -140,7 +140,8 @@ def test_missing_file_and_bad_options(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("option, value, message", [
-    ("--grid", "1", "--grid: must be an integer of at least 2, got 1"),
+    ("--grid", "1", "--grid: must be an integer 2-301, got 1"),
+    ("--grid", "100000", "--grid: must be an integer 2-301, got 100000"),
     ("--jobs", "0", "--jobs: must be a positive integer, got 0"),
     ("--iterations", "11", "--iterations: must be an integer 0-10, got 11"),
     ("--min-samples", "-1", "--min-samples: must be a non-negative integer, got -1"),

@@ -314,7 +314,7 @@ def test_set_params_round_trip_and_refusal():
 
 def test_check_params_validates_early():
     assert PlateFitter(grid=5).check_params().grid == 5
-    with pytest.raises(InvalidParameterError, match="grid must be an integer of at least 2, got 1"):
+    with pytest.raises(InvalidParameterError, match="grid must be an integer 2-301, got 1"):
         PlateFitter(grid=1).check_params()
 
 

@@ -351,6 +351,29 @@ def test_the_balls_that_fit_grow_with_the_plate_and_bound_the_library_too(tmp_pa
     assert not (tmp_path / "recording").exists()
 
 
+def test_rollouts_whose_trajectories_memory_cannot_hold_are_refused_before_any_is_played(capsys, tmp_path,
+                                                                                        monkeypatch):
+    from chladni_models import learning
+
+    model = small_model()
+    path = model.write(tmp_path / "plate.parquet")
+    task = ["--model", str(path), "--start", "10,10", "--target", "20,20"]
+    assert main(["simulate", *task, "--controller", "random", "--rollouts", "100000000"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "chladni simulate: error: 100000000 rollouts of up to 300 plays would keep 961.6 GB of trajectories (at most "
+        "2 GB): fewer rollouts or plays"]
+    assert main(["simulate", *task, "--controller", "greedy", "--rollouts", "1", "--max-plays", "100000000"]) == 2
+    assert "1 rollouts of up to 100000000 plays would keep 3.2 GB" in capsys.readouterr().err
+    # chladni evaluate: the baselines' rollouts are checked before the policy's (which would take hours) are played.
+    assert main(["train", *task, "--episodes", "1", "--max-plays", "5", "--eval-every", "0",
+                 "--out", str(tmp_path / "run")]) == 0
+    capsys.readouterr()
+    monkeypatch.setattr(learning, "evaluate", lambda *a, **k: pytest.fail("the policy's rollouts were played"))
+    assert main(["evaluate", str(tmp_path / "run"), "--model", str(path), "--rollouts", "100000000",
+                 "--baselines", "random"]) == 2
+    assert "100000000 rollouts of up to 300 plays would keep" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("grid", ["1", "302", "100000"])
 def test_synth_plate_refuses_a_grid_it_cannot_build(capsys, tmp_path, grid):
     assert main(["synth-plate", "--grid", grid, "--out", str(tmp_path / "plate.parquet")]) == 2

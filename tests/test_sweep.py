@@ -182,6 +182,8 @@ def test_an_interrupted_sweep_keeps_its_finished_cells_and_continues(folder, cap
     (lambda t: t.replace('baselines = ["random", "greedy"]', 'baselines = ["oracle"]'),
      "evaluation.baselines[0]: unknown controller 'oracle'"),
     (lambda t: t.replace("rollouts = 3", "rollout = 3"), "evaluation.rollout: unknown key"),
+    (lambda t: t.replace("eval_rollouts = 2", "eval_rollouts = 100001"),
+     "training.eval_rollouts: must be at most 100000, got 100001"),
     (lambda t: t.replace("target = [[20, 10]]", "target = [[90, 10]]"),
      "tasks.one.target positions must lie on the 50x50 mm plate of plates.ref"),
     (lambda t: t.replace("[tasks.one]", "[tasks.one"), "not valid TOML (Expected ']' at the end of a table "

@@ -203,6 +203,20 @@ def test_a_bad_setting_is_one_line_and_leaves_an_existing_run_as_it_was(plate, t
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]     # no partial run or temporary folder left
 
 
+def test_more_evaluation_rollouts_than_memory_holds_are_refused(plate, tmp_path, capsys):
+    assert _train(plate, tmp_path / "run", extra=["--eval-rollouts", "100001"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "chladni train: error: --eval-rollouts must be at most 100,000 (they are played together), got 100001"]
+    assert not list(tmp_path.iterdir())
+    from chladni_models.runs import new_run
+
+    for key, value, message in (("eval_rollouts", 100_001, "eval_rollouts must be at most 100000"),
+                                ("seed", 2**32, "seed must be 0 to 4294967295"), ("seed", -1, "seed must be 0")):
+        with pytest.raises(ValueError, match=message):
+            new_run(tmp_path / "run", plate, [(10, 10)], [(20, 10)], **{key: value})
+    assert not list(tmp_path.iterdir())
+
+
 def test_a_mistyped_out_fails_before_the_model_is_read_or_anything_trained(plate, tmp_path, capsys, monkeypatch):
     import functools
 

@@ -270,6 +270,7 @@ def _tasks(path: Path, raw: Any, tolerance_default: float) -> dict[str, dict[str
 def _options(path: Path, key: str, raw: Any, defaults: dict[str, Any]) -> dict[str, Any]:
     """A ``[training]`` or ``[evaluation]`` table: the given options checked, the others their defaults."""
     from ..controllers import CONTROLLERS
+    from ..runs import MAX_EVAL_ROLLOUTS, MAX_SEED
     from ..task import START_MODES
 
     table = _table(path, key, raw)
@@ -290,7 +291,8 @@ def _options(path: Path, key: str, raw: Any, defaults: dict[str, Any]) -> dict[s
             out[name] = _list(path, where, value, controller) if value != [] else []  # [] for none
         else:
             least = {"eval_every": 0, "checkpoint_every": 0, "seed": 0, "dp_grid": 3}.get(name, 1)
-            out[name] = _int(path, where, value, least)
+            most = {"eval_rollouts": MAX_EVAL_ROLLOUTS, "seed": MAX_SEED}.get(name)
+            out[name] = _int(path, where, value, least, most)
     return out
 
 
