@@ -114,6 +114,7 @@ def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str
     """Options shared by `chladni fit` and `chladni fit-video`; defaults are :class:`PlateFitter`'s (``span``:
     ``default_span`` when given)."""
     from chladni_models.fitting import PlateFitter
+    from chladni_models.plate_model import MAX_GRID
 
     span = default_of(PlateFitter, "span") if default_span is None else default_span
     degree, grid = default_of(PlateFitter, "degree"), default_of(PlateFitter, "grid")
@@ -123,8 +124,8 @@ def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str
                              f"by generalised cross-validation (default: {span})")
     parser.add_argument("--degree", type=int, choices=(1, 2), default=degree,
                         help=f"local polynomial degree (default: {degree})")
-    parser.add_argument("--grid", type=int, default=grid, help=f"grid nodes per axis (default: {grid}, as the "
-                                                               "lab's MATLAB maps)")
+    parser.add_argument("--grid", type=int, default=grid, help=f"grid nodes per axis, 2-{MAX_GRID} (default: {grid}, "
+                                                               "as the lab's MATLAB maps)")
     parser.add_argument("--iterations", type=int, default=iterations,
                         help=f"robustness (bisquare) iterations, 0 for least squares (default: {iterations})")
     parser.add_argument("--min-samples", type=int, default=min_samples,

@@ -19,6 +19,9 @@ logger = logging.getLogger(__name__)
 
 #: Balls the virtual operator puts on a virtual plate for the check, mm: the paper's start and two more.
 _VIRTUAL_BALLS = [(10.0, 10.0), (25.0, 25.0), (40.0, 10.0)]
+#: Frames a check grabs at most: it keeps them all, to measure the frame rate and to track the balls over them
+#: (4 MB a 1024 x 1024 frame).
+MAX_CHECK_FRAMES = 1000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("rig", metavar="RIG.json", help="the rig's configuration (docs/rig.md)")
     parser.add_argument("--out", default="rig-check.png", metavar="CHECK.png",
                         help="the frame with the plate outline and the detected balls (default: rig-check.png)")
-    parser.add_argument("--frames", type=int, default=30, help="frames to grab (default: 30)")
+    parser.add_argument("--frames", type=int, default=30, help=f"frames to grab, 2-{MAX_CHECK_FRAMES} (default: 30)")
     parser.add_argument("--note", default=None, metavar="NAME",
                         help="the test tone's note, a name such as A7 or an index (default: the middle note)")
     parser.add_argument("--no-tone", action="store_true", help="play no test tone")
@@ -68,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
     from ._common import print_json
 
     check_minimums(("--frames", args.frames, 2))
+    if args.frames > MAX_CHECK_FRAMES:
+        raise InputError(None, f"--frames must be at most {MAX_CHECK_FRAMES} (the check keeps every frame), got "
+                               f"{args.frames}")
     out = check_output_file(args.out)
     if out.suffix.lower() != ".png":
         raise InputError(out, "the check image is a PNG: give a file name ending in .png")

@@ -13,6 +13,7 @@ from ._common import default_of, positive_float, random_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from chladni_models.plate_model import MAX_GRID
     from chladni_models.reference_plate import reference_plate
 
     def default(name: str):
@@ -21,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=random_seed, default=default("seed"),
                         help=f"plate seed (default: {default('seed')})")
     parser.add_argument("--grid", type=int, default=default("grid"),
-                        help=f"nodes per axis (default: {default('grid')}, 1 mm spacing)")
+                        help=f"nodes per axis, 2-{MAX_GRID} (default: {default('grid')}, 1 mm spacing)")
     parser.add_argument("--plate-size-mm", type=positive_float, default=default("plate_size_mm"),
                         help=f"plate side (default: {default('plate_size_mm'):g})")
     parser.add_argument("--notes", type=int, default=default("n_notes"),

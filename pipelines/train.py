@@ -62,6 +62,7 @@ class _GivenAppend(_Given):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from chladni_models.learning import ALGORITHMS, DEFAULT_ALGORITHM, train
     from chladni_models.policy import CHECKPOINT_EVERY
+    from chladni_models.runs import MAX_EVAL_ROLLOUTS
     from chladni_models.task import START_MODES, TOLERANCE_MM, TRAIN_MAX_PLAYS
 
     episodes = ", ".join(f"{a.default_episodes} for {a.name}" for a in ALGORITHMS.values())
@@ -87,7 +88,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-every", type=int, default=eval_every, action=_Given,
                         help=f"greedy evaluation every N episodes and after the last (0: none; default: {eval_every})")
     parser.add_argument("--eval-rollouts", type=int, default=eval_rollouts, action=_Given,
-                        help=f"rollouts per evaluation (default: {eval_rollouts})")
+                        help=f"rollouts per evaluation, at most {MAX_EVAL_ROLLOUTS:,} (default: {eval_rollouts})")
     parser.add_argument("--eval-max-plays", type=int, default=eval_max_plays, action=_Given,
                         help=f"plays per evaluation rollout (default: {eval_max_plays})")
     parser.add_argument("--set", type=_setting, action=_GivenAppend, default=[], metavar="KEY=VALUE",

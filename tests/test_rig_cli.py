@@ -57,6 +57,7 @@ def test_rig_check_text_report_and_placed_particles(tmp_path, capsys):
 
 @pytest.mark.parametrize(("args", "parts"), [
     (["--frames", "1"], ["--frames must be at least 2, got 1"]),
+    (["--frames", "100000000"], ["--frames must be at most 1000 (the check keeps every frame), got 100000000"]),
     (["--note", "H9"], ["rig.json", "H9"]),
     (["--particles", "60,10"], ["--particles: (60, 10) is off the 50x50 mm plate"]),
     (["--out", "check.jpg"], ["check.jpg: the check image is a PNG"]),
