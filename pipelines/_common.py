@@ -102,12 +102,24 @@ def span_value(text: str) -> float | str:
 #: Worker processes of every command that takes --jobs (track, fit, fit-video) unless it says otherwise: the
 #: machine's cores (the library's own default is one process). Results do not depend on it: seeds decide.
 JOBS = os.cpu_count() or 1
+#: Worker processes at most (--jobs, --workers): more than a few per core only shares the cores, and each worker
+#: is a process of its own (a mistyped 100000 would start that many).
+MAX_JOBS = 8 * JOBS
+
+
+def check_workers(option: str, value: int | None) -> None:
+    """A number of worker processes (``--jobs``, ``--workers``) must be 1 to :data:`MAX_JOBS` (None: not given)."""
+    from chladni_models.errors import InputError
+
+    if value is not None and not 1 <= value <= MAX_JOBS:
+        raise InputError(None, f"{option}: must be 1-{MAX_JOBS} (8 per core of this machine), got {value}")
 
 
 def add_jobs_argument(parser: argparse.ArgumentParser) -> None:
-    """``--jobs N``: worker processes, default :data:`JOBS` (the machine's cores); the library checks the value."""
+    """``--jobs N``: worker processes, default :data:`JOBS` (the machine's cores), at most :data:`MAX_JOBS`
+    (:func:`check_workers`)."""
     parser.add_argument("--jobs", type=int, default=JOBS,
-                        help=f"worker processes (default: {JOBS}, the cores of this machine)")
+                        help=f"worker processes, 1-{MAX_JOBS} (default: {JOBS}, the cores of this machine)")
 
 
 def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str | None = None) -> None:
@@ -139,6 +151,7 @@ def fitter_from_args(args: argparse.Namespace, plate_size_mm: tuple[float, float
     from chladni_models.errors import InputError
     from chladni_models.fitting import InvalidParameterError, PlateFitter
 
+    check_workers("--jobs", args.jobs)
     fitter = PlateFitter(span=args.span, degree=args.degree, grid=args.grid, iterations=args.iterations,
                          min_samples=args.min_samples, plate_size_mm=plate_size_mm, jobs=args.jobs,
                          progress=sys.stderr.isatty())

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ._common import MAX_JOBS, check_workers
+
 logger = logging.getLogger(__name__)
 
 
@@ -24,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", metavar="ADDRESS",
                         help="address of a Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a local cluster)")
     parser.add_argument("--workers", type=int, metavar="N",
-                        help="worker processes of the local cluster (default: the cores of this machine)")
+                        help=f"worker processes of the local cluster, 1-{MAX_JOBS} (default: the cores of this "
+                             f"machine)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,8 +40,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.scheduler is not None:
         raise InputError(None, "--workers sizes the local cluster: the workers of --scheduler are started with "
                                "dask worker")
-    if args.workers is not None and args.workers < 1:
-        raise InputError(None, f"--workers must be at least 1, got {args.workers}")
+    check_workers("--workers", args.workers)
     if not args.out:
         raise InputError(None, "an output folder name is empty")
     if os.path.exists(args.out) and not os.path.isdir(args.out):

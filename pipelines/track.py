@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import add_jobs_argument, plate_size
+from ._common import add_jobs_argument, check_workers, plate_size
 
 
 def _corners(text: str) -> list[float]:
@@ -54,8 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.tables import TRACKS, table_metadata
     from chladni_models.tracking import track
 
-    if args.jobs < 1:
-        raise InputError(None, f"--jobs: must be a positive integer, got {args.jobs}")
+    check_workers("--jobs", args.jobs)
     check_output_file(args.out)
     paths = expand_recordings(args.recordings)
     recordings = [open_recording(r, corners_px=args.corners_px, plate_size_mm=args.plate_size_mm) for r in paths]

@@ -16,6 +16,7 @@ from chladni_models.fileio import sha256_file, write_parquet_table
 from chladni_models.plate_model import PlateModel
 from chladni_models.reference_plate import reference_plate
 from chladni_models.synthetic_samples import draw_samples, samples_metadata
+from pipelines._common import MAX_JOBS
 from pipelines.cli import main
 
 
@@ -142,7 +143,8 @@ def test_missing_file_and_bad_options(tmp_path, capsys):
 @pytest.mark.parametrize("option, value, message", [
     ("--grid", "1", "--grid: must be an integer 2-301, got 1"),
     ("--grid", "100000", "--grid: must be an integer 2-301, got 100000"),
-    ("--jobs", "0", "--jobs: must be a positive integer, got 0"),
+    ("--jobs", "0", f"--jobs: must be 1-{MAX_JOBS} (8 per core of this machine), got 0"),
+    ("--jobs", "100000", f"--jobs: must be 1-{MAX_JOBS} (8 per core of this machine), got 100000"),
     ("--iterations", "11", "--iterations: must be an integer 0-10, got 11"),
     ("--min-samples", "-1", "--min-samples: must be a non-negative integer, got -1"),
 ])

@@ -374,6 +374,16 @@ def test_rollouts_whose_trajectories_memory_cannot_hold_are_refused_before_any_i
     assert "100000000 rollouts of up to 300 plays would keep" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("jobs", ["0", "100000"])
+def test_track_refuses_more_workers_than_the_machine_can_run(capsys, tmp_path, jobs):
+    from pipelines._common import MAX_JOBS
+
+    # Checked before the recording is read (here there is none).
+    assert main(["track", str(tmp_path / "none"), "--out", str(tmp_path / "t.parquet"), "--jobs", jobs]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"chladni track: error: --jobs: must be 1-{MAX_JOBS} (8 per core of this machine), got {jobs}"]
+
+
 @pytest.mark.parametrize("grid", ["1", "302", "100000"])
 def test_synth_plate_refuses_a_grid_it_cannot_build(capsys, tmp_path, grid):
     assert main(["synth-plate", "--grid", grid, "--out", str(tmp_path / "plate.parquet")]) == 2

@@ -205,7 +205,8 @@ def test_bad_files_and_options_are_refused_before_anything_runs(folder, capsys):
         (["sweep", str(folder), "--out", str(folder / "o")], "is a folder, expected a sweep file"),
         (["sweep", str(folder / "plate.parquet"), "--out", str(folder / "o")], "not a text file"),
         (["sweep", str(sweep), "--out", str(folder / "plate.parquet")], "plate.parquet: is a file; give a folder"),
-        (["sweep", str(sweep), "--out", str(folder / "o"), "--workers", "0"], "--workers must be at least 1, got 0"),
+        (["sweep", str(sweep), "--out", str(folder / "o"), "--workers", "0"], "--workers: must be 1-"),
+        (["sweep", str(sweep), "--out", str(folder / "o"), "--workers", "100000"], "--workers: must be 1-"),
         (["sweep", str(sweep), "--out", str(folder / "o"), "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"],
          "--workers sizes the local cluster"),
     ]

@@ -472,7 +472,8 @@ def detect_frames(recording: Recording, params: DetectionParameters, *, frames: 
 
         # Not fork: OpenCV's thread pool in this process would deadlock the children. The fork server
         # imports the package once and forks the workers from that clean process.
-        with process_pool(jobs, "forkserver", initializer=_worker_init, preload=["chladni_models.tracking"]) as pool:
+        with process_pool(min(jobs, len(tasks)), "forkserver", initializer=_worker_init,
+                          preload=["chladni_models.tracking"]) as pool:
             for (a, b), res in zip(ranges, pool.imap(_detect_chunk, tasks), strict=True):
                 results.append(res)
                 bar.update(b - a)
