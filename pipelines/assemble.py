@@ -102,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.assembly import (
         ASSEMBLY_MAX_PLAYS,
         assembly_summary,
+        check_assembly,
         read_points_csv,
         run_assembly,
         target_points,
@@ -139,10 +140,11 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, "give --particles N (or --start CSV with the start positions)")
     n = int(args.particles if args.particles is not None else start.shape[0])
     try:
-        target_points(shape, n, args.size_mm, 0)  # a shape that cannot take n points fails here, in a second
+        points = target_points(shape, n, args.size_mm, 0)  # a shape that cannot take n points fails here, in a second
     except ValueError as exc:
         raise InputError(shape if not isinstance(shape, str) else None, f"--shape {args.shape}: {exc}") from None
     plate = PlateModel.read(args.model)
+    check_assembly(plate.plate_size_mm, points, args.plays)  # before a rig is opened
     if config is not None:
         if plate.n_notes != len(config.notes):
             raise InputError(args.model, f"has {plate.n_notes} notes but the rig plays {len(config.notes)}")

@@ -114,6 +114,9 @@ def test_start_positions_from_a_csv_and_a_shape_from_a_png(plate, tmp_path, caps
     (["--frames", "1"], ["--frames must be at least 2"]),
     (["--particles", "20000"], ["letter_l", "inside pixels"]),
     (["--size-mm", "-3"], ["--size-mm", "must be positive"]),
+    # A shape larger than the plate (letter_l at 1000 mm), and more plays than memory keeps.
+    (["--size-mm", "1000"], ["the shape spans", "more than the 50 x 50 mm plate: a smaller size"]),
+    (["--plays", "100000000"], ["100000000 plays of 6 particles would keep 23.6 GB of trajectories (at most 2 GB)"]),
     (["--controller", "magic"], ["--controller", "magic"]),
 ])
 def test_bad_options_are_one_line_errors(plate, tmp_path, capsys, extra, words):

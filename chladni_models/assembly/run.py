@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..controllers import ROLLOUT_MAX_BYTES
+from ..errors import InputError
 from ..plate_model import PlateModel
 from ..simulator import Simulator, load_model
 from .baseline import AcoShapeController, AssemblyResult, rollout_assembly
@@ -34,6 +36,7 @@ __all__ = [
     "AssemblyRun",
     "assembly_frame",
     "assembly_summary",
+    "check_assembly",
     "make_assembly_controller",
     "run_assembly",
     "uniform_start",
@@ -119,6 +122,28 @@ class _RigPlays:
         return np.asarray(new, float)[None], off[None]
 
 
+def check_assembly(plate_size_mm: tuple[float, float], targets_mm: np.ndarray, max_plays: int) -> None:
+    """Refuse a run that cannot be made before anything is played: a shape (its target points ``targets_mm``,
+    (N, 2) mm, centred anywhere) larger than the plate, or more plays than memory can keep the trajectories of
+    (34 bytes a play and particle, at most :data:`~chladni_models.controllers.ROLLOUT_MAX_BYTES`).
+
+    Raises
+    ------
+    InputError
+        Naming the shape's extent and the plate's, or the plays and the memory they would take.
+    """
+    targets = np.asarray(targets_mm, float).reshape(-1, 2)
+    extent = targets.max(axis=0) - targets.min(axis=0)
+    width, height = plate_size_mm
+    if extent[0] > width or extent[1] > height:
+        raise InputError(None, f"the shape spans {extent[0]:.1f} x {extent[1]:.1f} mm, more than the {width:g} x "
+                               f"{height:g} mm plate: a smaller size")
+    need = (max_plays + 1) * (34 * len(targets) + 32)
+    if need > ROLLOUT_MAX_BYTES:
+        raise InputError(None, f"{max_plays} plays of {len(targets)} particles would keep {need / 1e9:.1f} GB of "
+                               f"trajectories (at most {ROLLOUT_MAX_BYTES / 1e9:g} GB): fewer plays")
+
+
 def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_particles: int, *, controller: str,
                  max_plays: int, seed: int = 0, size_mm: float = DEFAULT_SIZE_MM, start_xy: Any = None,
                  noise: str = "gaussian", progress: Any = None, options: dict[str, Any] | None = None,
@@ -158,10 +183,16 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
         tracked positions) instead of simulating ``model``; ``noise`` is then not used. The rig's
         ``max_plays_per_episode`` safety limit applies to the whole run. A particle leaves the shape when the
         tracker sees it off the plate or has lost it after :data:`RIG_LOST_PLAYS` plays in a row.
+
+    Raises
+    ------
+    InputError
+        A shape larger than the plate, or more plays than memory can keep (:func:`check_assembly`).
     """
     plate = load_model(model)
     start_seed, sim_seed, ctrl_seed, shape_seed = np.random.SeedSequence(int(seed)).spawn(4)
     targets = target_points(shape, int(n_particles), size_mm, np.random.default_rng(shape_seed))
+    check_assembly(plate.plate_size_mm, targets, max_plays)
     if start_xy is None:
         start = uniform_start(n_particles, plate.plate_size_mm, np.random.default_rng(start_seed))
     else:

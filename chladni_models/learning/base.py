@@ -1,8 +1,8 @@
 """What the learners share: transition batches, the learning-log record, input scaling, probe states, the
 :class:`Learner` protocol, the checks of the configurations' values (:class:`CheckedConfig`), the linear epsilon
 decay of the ``nfq`` and ``nfq-mlp`` configurations, the error of a training state that does not fit, and the
-conversions of training state (numpy arrays and generators) to what
-``torch.load(weights_only=True)`` reads back.
+conversions of training state (numpy arrays and generators) to what ``torch.load(weights_only=True)`` reads
+back.
 
 Positions are mm (origin at the plate's top-left corner, x right, y down); a batch of ``n`` states of ``P``
 particles is an array (n, P, 2).
