@@ -360,9 +360,9 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
         raise ValueError(f"look must be one of {', '.join(LOOKS)}, got {p.look!r}")
     if not 0 <= p.touching_fraction <= 0.5:
         raise ValueError(f"touching_fraction must be 0-0.5, got {p.touching_fraction!r}")
-    if not 1 <= p.n_particles <= max_particles(truth.plate_size_mm, p):
-        raise ValueError(f"n_particles must be 1-{max_particles(truth.plate_size_mm, p)} on this plate, got "
-                         f"{p.n_particles}")
+    most = max_particles(truth.plate_size_mm, p)
+    if not 1 <= p.n_particles <= most:
+        raise ValueError(f"n_particles must be 1-{most} on this plate, got {p.n_particles}")
     if p.dust is not None and not 0 <= p.dust <= MAX_DUST:
         raise ValueError(f"dust must be 0-{MAX_DUST}, got {p.dust}")
     out = check_output_folder(out, force=force)

@@ -126,21 +126,21 @@ class CheckedConfig:
         hints = _field_types(type(self))
         for field in dataclasses.fields(self):  # type: ignore[arg-type]
             value = getattr(self, field.name)
-            shown = _shown(value)
             problem = _type_problem(value, hints[field.name])
             if problem is not None:
-                raise InvalidParameterError(field.name, f"{problem}, got {shown}")
+                raise InvalidParameterError(field.name, f"{problem}, got {_shown(value)}")
             rule = self._parameter_constraints.get(field.name)
             values = value if isinstance(value, tuple) else (value,)
             if isinstance(rule, Interval):
                 entries = "a list of entries " if isinstance(value, tuple) else ""
                 for v in values:
                     if not math.isfinite(v):
-                        raise InvalidParameterError(field.name, f"must be {entries}finite, got {shown}")
+                        raise InvalidParameterError(field.name, f"must be {entries}finite, got {_shown(value)}")
                     if v not in rule:
-                        raise InvalidParameterError(field.name, f"must be {entries}{rule}, got {shown}")
+                        raise InvalidParameterError(field.name, f"must be {entries}{rule}, got {_shown(value)}")
             elif isinstance(rule, tuple) and value not in rule:
-                raise InvalidParameterError(field.name, f"must be one of {', '.join(map(_shown, rule))}, got {shown}")
+                raise InvalidParameterError(field.name, f"must be one of {', '.join(map(_shown, rule))}, got "
+                                                        f"{_shown(value)}")
 
 
 def _shown(value: Any) -> str:

@@ -359,7 +359,7 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
     else:
         if not 1 <= resume.episode <= episodes or len(resume.log) != resume.episode:
             raise TrainingStateError(f"cannot resume a run of {episodes} episodes after episode {resume.episode} "
-                             f"(log of {len(resume.log)} episodes)")
+                                     f"(log of {len(resume.log)} episodes)")
         learner.load_training_state(resume.learner)
         if learner.episode != resume.episode:
             raise TrainingStateError(f"the learner's state is at episode {learner.episode}, the loop's at "

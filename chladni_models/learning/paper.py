@@ -329,7 +329,7 @@ class PaperLearner:
         params = state["params"]
         if tuple(params.shape) != tuple(self.nets.params.shape) or params.dtype != torch.float64:
             raise TrainingStateError(f"training state: params {params.dtype} {tuple(params.shape)}, expected "
-                             f"{self.nets.params.dtype} {tuple(self.nets.params.shape)}")
+                                     f"{self.nets.params.dtype} {tuple(self.nets.params.shape)}")
         self.nets.params = params.clone()
         self.data = Transitions.from_tensors(state["data"])
         self.episode = int(state["episode"])
