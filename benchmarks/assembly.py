@@ -48,14 +48,14 @@ FIELDS = ("plate", "particles", "shape", "seed", "controller", "final_rms_mm", "
 def load_plate(name: str):
     """``real2020`` (the lab's 2020 maps, from ../shared/real_plates) or ``refN`` (reference plate of seed N)."""
     if name == "real2020":
-        from chladni_models.matlab import read_mat_maps
+        from chladni_models.plates.matlab import read_mat_maps
 
         path = SHARED / "maps-2020-5.mat"
         if not path.exists():
             raise SystemExit(f"{path}: missing (the 2020 real plate lives outside the repository)")
         return read_mat_maps(path)
     if name.startswith("ref") and name[3:].isdigit():
-        from chladni_models.reference_plate import reference_plate
+        from chladni_models.plates.reference import reference_plate
 
         return reference_plate(int(name[3:]))
     raise SystemExit(f"unknown plate {name!r}: use real2020 or refN")
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from tqdm import tqdm
 
-    from chladni_models.workers import process_pool
+    from chladni_models.core.workers import process_pool
 
     cases = [(pl, int(n), sh, s, args.max_plays, args.planner_options) for pl in args.plates.split(",")
              for n in args.particles.split(",") for sh in args.shapes.split(",") for s in args.seeds]

@@ -80,7 +80,7 @@ def load_recording(folder: Path, max_frames: int = 140) -> tuple[np.ndarray, np.
     """Grey frames of a synthetic recording (its first ``max_frames``) and the plate mask."""
     import cv2
 
-    from chladni_models.recording import open_recording
+    from chladni_models.recordings.folder import open_recording
 
     rec = open_recording(folder)
     frames = np.array([f for _, f in rec.frames.iter_frames(0, min(max_frames, rec.frames.n_frames))

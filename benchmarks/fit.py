@@ -30,12 +30,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from chladni_models.compare import compare_models  # noqa: E402
-from chladni_models.fitting import PlateFitter  # noqa: E402
-from chladni_models.loess import loess_predict, skmisc_points  # noqa: E402
-from chladni_models.plate_model import PlateModel  # noqa: E402
-from chladni_models.reference_plate import reference_plate  # noqa: E402
-from chladni_models.synthetic_samples import draw_samples  # noqa: E402
+from chladni_models.fitting.fitter import PlateFitter  # noqa: E402
+from chladni_models.fitting.loess import loess_predict, skmisc_points  # noqa: E402
+from chladni_models.fitting.synthetic import draw_samples  # noqa: E402
+from chladni_models.plates.compare import compare_models  # noqa: E402
+from chladni_models.plates.model import PlateModel  # noqa: E402
+from chladni_models.plates.reference import reference_plate  # noqa: E402
 
 REAL = REPO.parent / "shared" / "real_plates"
 
@@ -114,7 +114,7 @@ def main() -> int:
     if not args.no_real:
         maps, info = REAL / "maps-2020-5.mat", REAL / "modeInfo.mat"
         if maps.exists() and info.exists():
-            from chladni_models.matlab import read_mat_maps
+            from chladni_models.plates.matlab import read_mat_maps
 
             truths.append(("real 2020 plate (21x21 maps)", read_mat_maps(maps, plate_size_mm=50.0, mode_info=info),
                            21))

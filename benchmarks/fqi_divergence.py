@@ -37,10 +37,10 @@ from learn import SHARED, TASKS, _plate_path
 
 
 def _run(plate: Path, gamma: float, episodes: int, every: int, seed: int) -> None:
-    import chladni_models.envs  # noqa: F401  (registers the environment)
+    import chladni_models.simulation.env  # noqa: F401  (registers the environment)
     from chladni_models import learning
+    from chladni_models.core.task import TRAIN_MAX_PLAYS, Task
     from chladni_models.sweep import pin_threads
-    from chladni_models.task import TRAIN_MAX_PLAYS, Task
 
     pin_threads()
     start, target, tol = TASKS["one"]

@@ -151,11 +151,11 @@ def _plate_path(name: str, folder: Path) -> Path:
     if path.exists():
         return path
     if name == "real":
-        from chladni_models.matlab import read_mat_maps
+        from chladni_models.plates.matlab import read_mat_maps
 
         read_mat_maps(SHARED / "maps-2020-5.mat", plate_size_mm=50.0, mode_info=SHARED / "modeInfo.mat").write(path)
     else:
-        from chladni_models.reference_plate import reference_plate
+        from chladni_models.plates.reference import reference_plate
 
         reference_plate(int(name.removeprefix("ref"))).write(path)
     return path
@@ -184,10 +184,10 @@ def speed(plate: Path, episodes: int, algos: tuple[str, ...]) -> None:
     import gymnasium
     from scipy.optimize import least_squares
 
-    import chladni_models.envs  # noqa: F401
+    import chladni_models.simulation.env  # noqa: F401
     from chladni_models import learning
+    from chladni_models.core.task import TRAIN_MAX_PLAYS, Task
     from chladni_models.sweep import pin_threads
-    from chladni_models.task import TRAIN_MAX_PLAYS, Task
 
     pin_threads()  # one torch and BLAS thread, as on a sweep's workers
     START, TARGET, TOL = TASKS["one"]

@@ -148,9 +148,9 @@ def _run(job: tuple) -> dict:
     plate, name, agent, seed, budget, rollouts, task_name = job
     import torch
 
-    import chladni_models.envs  # noqa: F401
+    import chladni_models.simulation.env  # noqa: F401
     from chladni_models import learning
-    from chladni_models.task import EVAL_MAX_PLAYS, Task
+    from chladni_models.core.task import EVAL_MAX_PLAYS, Task
 
     torch.set_num_threads(1)
     start, target, tol = TASKS[task_name]
@@ -194,9 +194,10 @@ def _run(job: tuple) -> dict:
 
 def _dp_plays(plate: Path, rollouts: int) -> float:
     """Median plays of the DP controller (which knows the model) from the start."""
-    from chladni_models.controllers import make_controller, rollout
-    from chladni_models.simulator import Simulator
-    from chladni_models.task import EVAL_MAX_PLAYS
+    from chladni_models.core.task import EVAL_MAX_PLAYS
+    from chladni_models.simulation.controllers import make_controller
+    from chladni_models.simulation.rollout import rollout
+    from chladni_models.simulation.simulator import Simulator
 
     start, target, tol = TASKS["one"]
     res = rollout(Simulator(plate, seed=1), make_controller("dp", plate, target, tolerance_mm=tol),

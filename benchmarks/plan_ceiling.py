@@ -93,12 +93,13 @@ def _greedy(learner, eval_env, task, rollouts: int) -> tuple[float, float]:
 
 
 def _cell(plate: Path, seed: int, args: argparse.Namespace, overrides: dict) -> dict:
-    import chladni_models.envs  # noqa: F401  (registers the environment)
+    import chladni_models.simulation.env  # noqa: F401  (registers the environment)
     from chladni_models import learning
-    from chladni_models.controllers import DPController, rollout
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.simulator import Simulator
-    from chladni_models.task import TRAIN_MAX_PLAYS, Task
+    from chladni_models.core.task import TRAIN_MAX_PLAYS, Task
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.simulation.dp import DPController
+    from chladni_models.simulation.rollout import rollout
+    from chladni_models.simulation.simulator import Simulator
 
     start, target, tol = TASKS["one"]
     model = PlateModel.read(plate)

@@ -118,8 +118,8 @@ def latency_summary(rig) -> dict:
 
 def on_rig(config, model, session: Path, start, target, choose_for, runs: int, max_plays: int,
            tolerance_mm: float = 1.5) -> tuple[dict, dict]:
-    from chladni_models.envs import PlateEnv
     from chladni_models.rig import open_rig
+    from chladni_models.simulation.env import PlateEnv
 
     with open_rig(config, session=session, plate_model=model) as rig:
         env = PlateEnv(rig=rig, start=start, target=target, tolerance_mm=tolerance_mm)
@@ -134,20 +134,21 @@ def policy_on_rig(run: Path, model, config, session: Path, runs: int, max_plays:
     The task (start, target, tolerance) is the run's own (``policy.json``); the plate of both is ``model`` (the
     2020 real plate), and the run must have been trained on that plate: its model's mean fields must equal it.
     """
-    from chladni_models.envs import PlateEnv
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.policy import load_policy, run_model_path
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.runs.folder import RunFolder
+    from chladni_models.simulation.env import PlateEnv
 
-    learner, doc = load_policy(run)
-    env = doc["env"]
-    start, target, tolerance_mm = env["start"], env["target"], float(env["tolerance_mm"])
+    folder = RunFolder(run)
+    learner, task = folder.learner, folder.task
+    start, target = task.start_mm.tolist(), task.target_mm.tolist()
+    tolerance_mm = float(task.tolerance_mm)
     if particles is not None and len(start) != particles:
         raise SystemExit(f"{run}: a policy for {len(start)} particle(s), not {particles}")
-    trained_on = PlateModel.read(run_model_path(run, doc))
+    trained_on = PlateModel.read(folder.model_path())
     same_plate = all(np.array_equal(trained_on.fields[k], model.fields[k])
                      for k in ("dx_mm", "dy_mm", "std_x_mm", "std_y_mm"))
     if not same_plate:
-        raise SystemExit(f"{run}: trained on {env['model']}, not on the 2020 real plate")
+        raise SystemExit(f"{run}: trained on {folder.model_name()}, not on the 2020 real plate")
 
     def choose_for():
         return lambda xy: learner.act(np.asarray(xy, float), explore=False)
@@ -157,7 +158,7 @@ def policy_on_rig(run: Path, model, config, session: Path, runs: int, max_plays:
     t0 = time.perf_counter()
     rig, latency = on_rig(config, model, session, start, target, choose_for, runs, max_plays, tolerance_mm)
     ratio = (rig["mean_plays"] / sim["mean_plays"]) if rig["mean_plays"] and sim["mean_plays"] else None
-    return {"run": str(run), "algo": doc["algo"], "episodes": doc["episodes"], "seed": doc.get("seed"),
+    return {"run": str(run), "algo": folder.spec.algo, "episodes": folder.spec.episodes, "seed": folder.spec.seed,
             "start_mm": start, "target_mm": target, "tolerance_mm": tolerance_mm, "max_plays": max_plays,
             "simulation": sim, "virtual_rig": rig, "rig_mean_plays_over_simulation": ratio,
             "seeds_with_the_same_plays": int(sum(a == b for a, b in zip(sim["plays"], rig["plays"], strict=True))),
@@ -194,8 +195,8 @@ def refit_model(demo_samples: Path, session_samples: list[Path]):
     own; the virtual rig played 0.5 full scale): the virtual plate's response does not depend on the amplitude,
     so the rows are pooled under the demo's note table.
     """
-    from chladni_models.fileio import read_parquet_table
-    from chladni_models.fitting import PlateFitter
+    from chladni_models.core.fileio import read_parquet_table
+    from chladni_models.fitting.fitter import PlateFitter
 
     frame, meta = read_parquet_table(demo_samples)
     frames = [frame] + [pd.read_parquet(p) for p in session_samples]
@@ -205,10 +206,10 @@ def refit_model(demo_samples: Path, session_samples: list[Path]):
 
 def gap(args: argparse.Namespace, work: Path) -> dict:
     """The sim-to-real gap on the virtual rig whose plate is the demo's truth; see the module's notes."""
-    from chladni_models.controllers import GreedyController
-    from chladni_models.envs import PlateEnv
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.policy import load_policy
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.runs.folder import load_policy
+    from chladni_models.simulation.controllers import GreedyController
+    from chladni_models.simulation.env import PlateEnv
 
     truth = PlateModel.read(args.truth)
     config = rig_config(work, Path(args.truth).resolve(), args.frame_px)
@@ -262,9 +263,9 @@ def gap(args: argparse.Namespace, work: Path) -> dict:
 def greedy_policy_results(learner, task, config, model, session: Path) -> dict:
     """A learner's greedy policy on the paper's task: 100 rollouts in simulation (``learning.loop.evaluate``, seeds
     from 1000) and 5 closed-loop runs on the rig of ``config``."""
-    from chladni_models.envs import PlateEnv
     from chladni_models.learning.loop import evaluate
     from chladni_models.rig import open_rig
+    from chladni_models.simulation.env import PlateEnv
 
     def act(xy):
         return learner.act(np.asarray(xy, float), explore=False)
@@ -285,11 +286,11 @@ def train_on_rig(config, model, work: Path, seeds: tuple[int, ...] = (0, 1, 2, 3
 
     import torch
 
-    from chladni_models.envs import PlateEnv
+    from chladni_models.core.task import Task
     from chladni_models.learning import config_from_dict
     from chladni_models.learning.loop import train
     from chladni_models.rig import open_rig
-    from chladni_models.task import Task
+    from chladni_models.simulation.env import PlateEnv
 
     def run(seed: int, name: str, episodes: int = 20, resume=None, keep=None):
         with open_rig(config, session=work / f"s-train-{name}", plate_model=model) as rig:
@@ -328,8 +329,8 @@ def train_cli(config, model, model_path: Path, work: Path, seeds: tuple[int, ...
 
     import torch
 
-    from chladni_models.policy import load_policy
-    from chladni_models.task import Task
+    from chladni_models.core.task import Task
+    from chladni_models.runs.folder import load_policy
 
     rig_json = config.path
     options = ["--rig", rig_json, "--model", model_path, "--start", "10,10", "--target", "40,10", "--episodes", "20",
@@ -403,9 +404,9 @@ def main() -> None:
     import cv2
     import torch
 
-    from chladni_models.controllers import GreedyController
-    from chladni_models.envs import PlateEnv
-    from chladni_models.matlab import read_mat_maps
+    from chladni_models.plates.matlab import read_mat_maps
+    from chladni_models.simulation.controllers import GreedyController
+    from chladni_models.simulation.env import PlateEnv
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)

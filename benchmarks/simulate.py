@@ -26,10 +26,12 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np
 
-from chladni_models.controllers import DPController, GreedyController, RandomController, rollout
-from chladni_models.plate_model import PlateModel
-from chladni_models.reference_plate import reference_plate
-from chladni_models.simulator import Simulator
+from chladni_models.plates.model import PlateModel
+from chladni_models.plates.reference import reference_plate
+from chladni_models.simulation.controllers import GreedyController, RandomController
+from chladni_models.simulation.dp import DPController
+from chladni_models.simulation.rollout import rollout
+from chladni_models.simulation.simulator import Simulator
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "real_plates"
 START, TARGET, TOL = (10.0, 10.0), (40.0, 10.0), 1.5
@@ -128,7 +130,7 @@ def main() -> int:
           f"OMP/BLAS threads 1); load average at start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     real = None
     if (SHARED / "maps-2020-5.mat").exists():
-        from chladni_models.matlab import read_mat_maps
+        from chladni_models.plates.matlab import read_mat_maps
 
         real = read_mat_maps(SHARED / "maps-2020-5.mat", 50.0, SHARED / "modeInfo.mat")
     else:

@@ -84,7 +84,7 @@ def main() -> int:
     parser.add_argument("--rollouts", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
-    from chladni_models.reference_plate import reference_plate
+    from chladni_models.plates.reference import reference_plate
 
     folder = Path(tempfile.mkdtemp(prefix="chladni-sweep-bench-"))
     reference_plate(0).write(folder / "ref0.parquet")

@@ -68,12 +68,13 @@ def main() -> None:
     import cv2
     import trackpy
 
-    from chladni_models.recording import open_recording
-    from chladni_models.reference_plate import reference_plate
-    from chladni_models.samples import displacement_errors, samples_from_recording
-    from chladni_models.synth_recording import TRUTH_FILE, SynthRecordingParameters, synth_recording
+    from chladni_models.fitting.samples import displacement_errors, samples_from_recording
+    from chladni_models.plates.reference import reference_plate
+    from chladni_models.recordings.folder import open_recording
+    from chladni_models.recordings.synthetic import TRUTH_FILE, SynthRecordingParameters, synth_recording
     from chladni_models.tracking import calibrate, detection_parameters, link_video, track
-    from chladni_models.tracking.detection import _plate_mask, make_detector
+    from chladni_models.tracking.detect import make_detector
+    from chladni_models.tracking.detection import _plate_mask
 
     trackpy.quiet()
     cv2.setNumThreads(1)

@@ -61,7 +61,7 @@ def _score(found: list[np.ndarray], truth: list[np.ndarray], match_px: float) ->
 
 
 def _sample_figures(samples: pd.DataFrame, true_samples: pd.DataFrame, dust_mm: np.ndarray) -> dict[str, float]:
-    from chladni_models.samples import displacement_errors
+    from chladni_models.fitting.samples import displacement_errors
 
     err = displacement_errors(samples, true_samples, match_radius_mm=0.05)
     # The errors come in the order of samples.groupby("play"); a spurious sample is "at dust" within 0.1 mm of a speck.
@@ -85,12 +85,13 @@ def _recording(px_per_mm: float, args: argparse.Namespace, tmp: Path) -> tuple[d
     import cv2
     import trackpy
 
-    from chladni_models.recording import open_recording
-    from chladni_models.reference_plate import reference_plate
-    from chladni_models.samples import samples_from_recording
-    from chladni_models.synth_recording import DUST_FILE, TRUTH_FILE, SynthRecordingParameters, synth_recording
+    from chladni_models.fitting.samples import samples_from_recording
+    from chladni_models.plates.reference import reference_plate
+    from chladni_models.recordings.folder import open_recording
+    from chladni_models.recordings.synthetic import DUST_FILE, TRUTH_FILE, SynthRecordingParameters, synth_recording
     from chladni_models.tracking import calibrate, detection_parameters, track
-    from chladni_models.tracking.detection import _plate_mask, make_detector
+    from chladni_models.tracking.detect import make_detector
+    from chladni_models.tracking.detection import _plate_mask
 
     size = round(50 * px_per_mm / 0.86)
     size += size % 2
@@ -182,9 +183,9 @@ def _packed_disc(rng: np.random.Generator, centre: np.ndarray, n: int = 50, diam
 def _clusters(px_per_mm: float, args: argparse.Namespace) -> dict[str, float]:
     """50 balls packed in a 6 mm disc (centres at least one diameter apart), on a camera calibrated beforehand
     on a spread-out frame of the same look."""
-    from chladni_models.synth_camera import SyntheticCamera
+    from chladni_models.recordings.camera import SyntheticCamera
     from chladni_models.tracking import DetectionParameters, calibrate
-    from chladni_models.tracking.detection import make_detector
+    from chladni_models.tracking.detect import make_detector
 
     size = round(50 * px_per_mm / 0.86)
     cam = SyntheticCamera(plate_size_mm=(50.0, 50.0), frame_px=size, particle_diameter_mm=0.6, look="realistic",
@@ -195,7 +196,7 @@ def _clusters(px_per_mm: float, args: argparse.Namespace) -> dict[str, float]:
     d_px = 0.6 * cam.px_per_mm
     p = calibrate([cam.render(spread, rng=rng)], DetectionParameters(diameter_px=d_px))
     det = make_detector(p.resolved())
-    from chladni_models.recording import mm_to_px
+    from chladni_models.recordings.homography import mm_to_px
 
     found, truth = [], []
     for _ in range(args.clusters):

@@ -1,485 +1,97 @@
-"""Public API, grouped by pipeline stage: every public name of the library (import from here in other lab tools).
+"""The public API for other lab tools, by pipeline stage: the few dozen names a script needs.
 
-Each name is the one its module lists in ``__all__`` (``tests/test_api.py`` checks that this module exports
-exactly their union); the modules' docstrings say what each stage does.
+Everything else is importable from its stage package (``chladni_models.tracking``, ``chladni_models.runs``, ...),
+whose ``__all__`` lists what it offers; those names may move between releases more freely than these.
+
+Example::
+
+    from chladni_models import api
+
+    model = api.fit_video(["raw_videos/session1"]).model
+    run = api.new_run("out/run", "plate.parquet", start=[(10, 10)], target=[(40, 10)])
+    api.train_run(run)
+    print(api.evaluate_run("out/run", model).success_rate)
 """
 
 # isort: skip_file
 # (the grouping by stage is the point of this module, so imports are not sorted alphabetically)
 
+# --- Foundations: errors, the chromatic scale, table contracts, the episode rules
+from .core.errors import InputError
+from .core.notes import chromatic_notes
+from .core.tables import read_table
+from .core.task import TOLERANCE_MM, Task, progress_reward
 
-# --- Errors, file IO and provenance, worker pools, table contracts, notes
-from .errors import InputError
-from .fileio import (
-    METADATA_KEY, atomic_folder, atomic_path, atomic_paths, check_output_file, check_output_files,
-    check_output_folder, interrupts_deferred, json_safe, provenance, read_parquet_table, sha256_file, source_record,
-    write_parquet_table,
-)
-from .workers import process_pool
-from .tables import (
-    ASSEMBLY_TRAJECTORIES, KINDS, LEARNING_LOG, NOTES, PLATE_FIELDS, PLATE_MODEL, PLAYS, SAMPLES, TRACKS,
-    TRAJECTORIES, TRAJECTORY_COLUMNS, TRUTH_TRACKS, TableKind, normalise_notes, notes_records, read_table,
-    table_metadata,
-)
-from .notes import (
-    DEFAULT_DURATION_MS, DEFAULT_N_NOTES, NOTE_COLUMNS, as_note_indices, chromatic_notes, frequency_to_name,
-    note_name, notes_table, parse_note, resolve_notes,
-)
+# --- Plate models: the format, the lab's MATLAB maps, a synthetic truth, comparison and figures
+from .plates.model import PlateModel
+from .plates.matlab import read_mat_maps, write_mat_maps
+from .plates.reference import reference_plate
+from .plates.compare import compare_models
+from .plates.plotting import plot_fields
 
-# --- Plate models: the format, comparison, plots, realism statistics
-from .plate_model import COLUMNS, FIELDS, FORMAT_VERSION, MAX_GRID, MIN_NODE_SPACING_FRACTION, PlateModel
-from .compare import compare_models, weighted_median
-from .plotting import FIGURE_FORMATS, check_figure_path, note_label, plate_axes, plot_fields, save_figure
-from .realism import REAL_PLATE_RANGES, plate_statistics
+# --- Recordings: reading one, and synthetic recordings with known truth
+from .recordings.folder import Recording, open_recording
+from .recordings.synthetic import synth_recording
 
-# --- Import of the lab's MATLAB maps
-from .matlab import read_mat_maps, read_mode_info, write_mat_maps
+# --- Tracking: recordings to particle tracks
+from .tracking import track, track_recording
 
-# --- Physical reference plate (ground truth)
-from .reference_plate import ReferencePlateParameters, draw_parameters, reference_plate
+# --- Fitting: tracks to displacement samples to a plate model; the lab's one command
+from .fitting.samples import extract_samples, samples_from_recording
+from .fitting.fitter import PlateFitter
+from .fitting.video import fit_video
 
-# --- Recordings, synthetic recordings, tracking and samples
-from .recording import (
-    DEFAULT_PARTICLE_DIAMETER_MM, IMAGE_SUFFIXES, PAIR_PATTERN, PLAYS_COLUMNS, RECORDING_FORMAT_VERSION,
-    VIDEO_SUFFIXES, FrameSource, Recording, corner_list, homography, load_json, mm_to_px, notes_from_info,
-    open_recording, pair_filename, plate_size_from_info, px_to_mm, read_plays,
-)
-from .synth_camera import (
-    DEFAULT_LOOK, LOOKS, POLARITIES, REALISTIC_NOISE, SHADOWED_LIGHT, CameraLook, SyntheticCamera, cluster_frames,
-    separate_balls, touching_mask,
-)
-from .synth_recording import (
-    DUST_FILE, MAX_DUST, TRUTH_FILE, SynthRecordingParameters, camera_options, frame_size_px, max_particles,
-    synth_recording,
-)
-from .tracking import (
-    TRACK_COLUMNS, DetectionParameters, ball_counts, detect_frame, detect_frames, detection_parameters, link_pairs,
-    link_video, make_detector, predictive_match, read_footage, track, track_recording,
-)
-from .samples import (
-    SAMPLE_COLUMNS, STILL_MM, STILL_PLAYS, displacement_errors, extract_samples, pool_samples, samples_from_recording,
-    stuck_particles,
-)
-from .synthetic_samples import SAMPLES_TABLE_COLUMNS, draw_samples, samples_metadata
+# --- Simulation: the simulator, the Gymnasium environment, the reference controllers
+from .simulation.simulator import Simulator
+from .simulation.env import ENV_ID, PlateEnv
+from .simulation.controllers import GreedyController, RandomController, make_controller
+from .simulation.dp import DPController
+from .simulation.rollout import rollout
 
-# --- Plate-model fitting: the LOESS engine and the fitter
-from .loess import (
-    AUTO_SPANS, ROBUST_CUTOFF, FitSettings, NoteFit, engine_version, fit_note, loess_fit, loess_predict,
-    skmisc_points,
-)
-from .fitting import InvalidParameterError, NotFittedError, PlateFitter
+# --- Learning: the learners by name
+from .learning import ALGORITHMS, config_from_dict, make_learner, train
 
-# --- Episode rules, simulation, the Gymnasium environment and the reference controllers
-from .task import (
-    EVAL_MAX_PLAYS, START_MODES, TOLERANCE_MM, TRAIN_MAX_PLAYS, EpisodeSummary, Task, as_positions,
-    distance_to_target, draw_starts, episode_end, keep_last_known, progress_reward, reached, summarise,
-)
-from .simulator import MAX_TABLE_BYTES, NOISE_MODES, Simulator, load_model
-from .envs import ENV_ID, PlateEnv, PlateVectorEnv, Rig, SimulatedRig
-from .controllers import (
-    CONTROLLERS, DP_BYTES_PER_TRANSITION, DP_MAX_BYTES, ROLLOUT_MAX_BYTES, Controller, DPController,
-    GreedyController, RandomController, RolloutResult, check_rollout_memory, make_controller, rollout,
-)
+# --- Runs: a learner trained into a run folder and evaluated beside the controllers
+from .runs.training import new_run, train_run
+from .runs.folder import load_policy
+from .runs.evaluation import evaluate_run, read_evaluation
 
-# --- Learning, run folders, evaluation and the report
-from .learning import (
-    ALGORITHMS, DEFAULT_ALGORITHM, Algorithm, CheckedConfig, EnsembleMLP, EpisodeRecord, EvaluationResult,
-    Interval, Lattice, Learner, LinearEpsilonConfig, MLPConfig, MLPLearner, MoveStatistics, PaperConfig, PaperLearner,
-    PaperNetworks, PlanConfig, PlanLearner, RBFConfig, RBFLearner, RBFNetwork, TrainingResult, TrainingState,
-    TrainingStateError, Transitions, algorithm_of,
-    config_from_dict, config_to_dict, evaluate, levenberg_marquardt, make_learner, probe_states, q_targets_paper,
-    run_episode, scale_inputs, solve_values, train,
-)
-from .policy import (
-    CHECKPOINT_EVERY, CHECKPOINT_FILE, PARTIAL_SUFFIX, POLICY_FILE, POLICY_VERSION, SNAPSHOTS_FILE, TRAINING_FILE,
-    WEIGHTS_FILE, load_checkpoint, load_policy, locate_model, model_record, partial_path, read_training,
-    run_model_path, save_checkpoint, save_policy, save_snapshots, training_lock, write_training,
-)
-from .runs import (
-    MAX_EVAL_ROLLOUTS, MAX_SEED, OPTION_KEYS, SNAPSHOT_EPISODES, EnvFactory, TrainingRun, blas_threads,
-    check_positions, evaluate_into, interrupted_run, new_run, rig_envs, run_summary, simulated_envs, train_run,
-)
-from .evaluation import (
-    BASELINES, RunEvaluation, evaluate_run, evaluation_frame, export_csv, read_evaluation, wilson_interval,
-)
-from .report import DIVERGENCE_FACTOR, PAPER, write_report
+# --- Report: the HTML page of a run
+from .report import write_report
 
-# --- Assembly of many particles into a shape
-from .assembly import (
-    ANIMATION_FRAMES, ASSEMBLY_CONTROLLERS, ASSEMBLY_ENV_ID, ASSEMBLY_MAX_PLAYS, BUILTIN_SHAPES, DEFAULT_SIZE_MM,
-    INNER_FRACTION, RIG_LOST_PLAYS, AcoShapeController, AssemblyPlanner, AssemblyResult, AssemblyRun, Placement,
-    Controllability, ShapeAssemblyEnv,
-    aligned_cost, assembly_frame, assembly_summary, assign, best_placement, builtin_mask, check_assembly,
-    controllability, drop_strays, feasible_rotations, kabsch, kabsch_cost, kabsch_fit, make_assembly_controller,
-    quiet_placement, read_mask, read_points_csv,
-    refine_placement, rollout_assembly, rotation_matrix, run_assembly, target_points, uniform_start,
-    write_assembly_outputs,
-)
+# --- Rig: the closed loop on a real or virtual plate
+from .rig import open_rig, read_rig_config
 
-# --- The rig: configuration, signal outputs, cameras, the live tracker, camera and virtual rigs, sessions
-from .rig import (
-    CAMERA_BACKENDS, DEFAULT_FRAME_PX, DEFAULT_GATE_MM, DEFAULT_MAX_LOST_FRAMES, DEFAULT_RAMP_MS, DEFAULT_SETTLE_MS,
-    MIN_SAMPLES_PER_CYCLE, PLAYS_FILE, RIG_FORMAT_VERSION, SIGNAL_BACKENDS, TRACKER_COLUMNS, TRACKER_FILE,
-    VIRTUAL_LOOKS, Camera, CameraConfig, CameraRig, LiveTracker, NidaqmxOutput, NullOutput, OpenCVCamera, PlayRecord,
-    ReplayCamera, RigConfig, SafetyConfig, SessionWriter, SignalConfig, SignalOutput, SoundDeviceOutput, TrackState,
-    VirtualCamera, VirtualOutput, VirtualPlate, VirtualRig, ask_operator, check_session_folder, open_camera, open_rig,
-    open_signal_output, read_rig_config, repair_session, rig_plate_model, tone,
-)
+# --- Assembly: many particles into a shape
+from .assembly import ASSEMBLY_ENV_ID, run_assembly, target_points
 
-# --- Sweeps and batches of recordings on Dask
-from .sweep import (
-    RESULTS_COLUMNS, RESULTS_FILE, Cell, Sweep, SweepOutcome, dask_client, map_ordered, pin_threads, read_sweep,
-    restore_allocator, results_frame, run_cell, run_sweep,
-)
+# --- Sweeps on Dask
+from .sweep import read_sweep, run_sweep
 
-__all__ = [
-    "ALGORITHMS",
-    "ANIMATION_FRAMES",
-    "ASSEMBLY_CONTROLLERS",
-    "ASSEMBLY_ENV_ID",
-    "ASSEMBLY_MAX_PLAYS",
-    "ASSEMBLY_TRAJECTORIES",
-    "AUTO_SPANS",
-    "BASELINES",
-    "BUILTIN_SHAPES",
-    "CAMERA_BACKENDS",
-    "CHECKPOINT_EVERY",
-    "CHECKPOINT_FILE",
-    "COLUMNS",
-    "CONTROLLERS",
-    "DEFAULT_ALGORITHM",
-    "DEFAULT_DURATION_MS",
-    "DEFAULT_FRAME_PX",
-    "DEFAULT_GATE_MM",
-    "DEFAULT_LOOK",
-    "DEFAULT_MAX_LOST_FRAMES",
-    "DEFAULT_N_NOTES",
-    "DEFAULT_PARTICLE_DIAMETER_MM",
-    "DEFAULT_RAMP_MS",
-    "DEFAULT_SETTLE_MS",
-    "DEFAULT_SIZE_MM",
-    "DIVERGENCE_FACTOR",
-    "DP_BYTES_PER_TRANSITION",
-    "DP_MAX_BYTES",
-    "DUST_FILE",
-    "ENV_ID",
-    "EVAL_MAX_PLAYS",
-    "FIELDS",
-    "FIGURE_FORMATS",
-    "FORMAT_VERSION",
-    "IMAGE_SUFFIXES",
-    "INNER_FRACTION",
-    "KINDS",
-    "LEARNING_LOG",
-    "LOOKS",
-    "MAX_DUST",
-    "MAX_EVAL_ROLLOUTS",
-    "MAX_GRID",
-    "MAX_SEED",
-    "MAX_TABLE_BYTES",
-    "METADATA_KEY",
-    "MIN_NODE_SPACING_FRACTION",
-    "MIN_SAMPLES_PER_CYCLE",
-    "NOISE_MODES",
-    "NOTES",
-    "NOTE_COLUMNS",
-    "OPTION_KEYS",
-    "PAIR_PATTERN",
-    "PAPER",
-    "PARTIAL_SUFFIX",
-    "PLATE_FIELDS",
-    "PLATE_MODEL",
-    "PLAYS",
-    "PLAYS_COLUMNS",
-    "PLAYS_FILE",
-    "POLARITIES",
-    "POLICY_FILE",
-    "POLICY_VERSION",
-    "REALISTIC_NOISE",
-    "REAL_PLATE_RANGES",
-    "RECORDING_FORMAT_VERSION",
-    "RESULTS_COLUMNS",
-    "RESULTS_FILE",
-    "RIG_FORMAT_VERSION",
-    "RIG_LOST_PLAYS",
-    "ROBUST_CUTOFF",
-    "ROLLOUT_MAX_BYTES",
-    "SAMPLES",
-    "SAMPLES_TABLE_COLUMNS",
-    "SAMPLE_COLUMNS",
-    "SHADOWED_LIGHT",
-    "SIGNAL_BACKENDS",
-    "SNAPSHOTS_FILE",
-    "SNAPSHOT_EPISODES",
-    "START_MODES",
-    "STILL_MM",
-    "STILL_PLAYS",
-    "TOLERANCE_MM",
-    "TRACKER_COLUMNS",
-    "TRACKER_FILE",
-    "TRACKS",
-    "TRACK_COLUMNS",
-    "TRAINING_FILE",
-    "TRAIN_MAX_PLAYS",
-    "TRAJECTORIES",
-    "TRAJECTORY_COLUMNS",
-    "TRUTH_FILE",
-    "TRUTH_TRACKS",
-    "VIDEO_SUFFIXES",
-    "VIRTUAL_LOOKS",
-    "WEIGHTS_FILE",
-    "AcoShapeController",
-    "Algorithm",
-    "AssemblyPlanner",
-    "AssemblyResult",
-    "AssemblyRun",
-    "Camera",
-    "CameraConfig",
-    "CameraLook",
-    "CameraRig",
-    "Cell",
-    "CheckedConfig",
-    "Controllability",
-    "Controller",
-    "DPController",
-    "DetectionParameters",
-    "EnsembleMLP",
-    "EnvFactory",
-    "EpisodeRecord",
-    "EpisodeSummary",
-    "EvaluationResult",
-    "FitSettings",
-    "FrameSource",
-    "GreedyController",
-    "InputError",
-    "Interval",
-    "InvalidParameterError",
-    "Lattice",
-    "Learner",
-    "LinearEpsilonConfig",
-    "LiveTracker",
-    "MLPConfig",
-    "MLPLearner",
-    "MoveStatistics",
-    "NidaqmxOutput",
-    "NotFittedError",
-    "NoteFit",
-    "NullOutput",
-    "OpenCVCamera",
-    "PaperConfig",
-    "PaperLearner",
-    "PaperNetworks",
-    "Placement",
-    "PlanConfig",
-    "PlanLearner",
-    "PlateEnv",
-    "PlateFitter",
-    "PlateModel",
-    "PlateVectorEnv",
-    "PlayRecord",
-    "RBFConfig",
-    "RBFLearner",
-    "RBFNetwork",
-    "RandomController",
-    "Recording",
-    "ReferencePlateParameters",
-    "ReplayCamera",
-    "Rig",
-    "RigConfig",
-    "RolloutResult",
-    "RunEvaluation",
-    "SafetyConfig",
-    "SessionWriter",
-    "ShapeAssemblyEnv",
-    "SignalConfig",
-    "SignalOutput",
-    "SimulatedRig",
-    "Simulator",
-    "SoundDeviceOutput",
-    "Sweep",
-    "SweepOutcome",
-    "SynthRecordingParameters",
-    "SyntheticCamera",
-    "TableKind",
-    "Task",
-    "TrackState",
-    "TrainingResult",
-    "TrainingRun",
-    "TrainingState",
-    "TrainingStateError",
-    "Transitions",
-    "VirtualCamera",
-    "VirtualOutput",
-    "VirtualPlate",
-    "VirtualRig",
-    "algorithm_of",
-    "aligned_cost",
-    "as_note_indices",
-    "as_positions",
-    "ask_operator",
-    "assembly_frame",
-    "assembly_summary",
-    "assign",
-    "atomic_folder",
-    "atomic_path",
-    "atomic_paths",
-    "ball_counts",
-    "best_placement",
-    "blas_threads",
-    "builtin_mask",
-    "camera_options",
-    "check_assembly",
-    "check_figure_path",
-    "check_output_file",
-    "check_output_files",
-    "check_output_folder",
-    "check_positions",
-    "check_rollout_memory",
-    "check_session_folder",
-    "chromatic_notes",
-    "cluster_frames",
-    "compare_models",
-    "config_from_dict",
-    "config_to_dict",
-    "controllability",
-    "corner_list",
-    "dask_client",
-    "detect_frame",
-    "detect_frames",
-    "detection_parameters",
-    "displacement_errors",
-    "distance_to_target",
-    "draw_parameters",
-    "draw_samples",
-    "draw_starts",
-    "drop_strays",
-    "engine_version",
-    "episode_end",
-    "evaluate",
-    "evaluate_into",
-    "evaluate_run",
-    "evaluation_frame",
-    "export_csv",
-    "extract_samples",
-    "feasible_rotations",
-    "fit_note",
-    "frame_size_px",
-    "frequency_to_name",
-    "homography",
-    "interrupted_run",
-    "interrupts_deferred",
-    "json_safe",
-    "kabsch",
-    "kabsch_cost",
-    "kabsch_fit",
-    "keep_last_known",
-    "levenberg_marquardt",
-    "link_pairs",
-    "link_video",
-    "load_checkpoint",
-    "load_json",
-    "load_model",
-    "load_policy",
-    "locate_model",
-    "loess_fit",
-    "loess_predict",
-    "make_assembly_controller",
-    "make_controller",
-    "make_detector",
-    "make_learner",
-    "map_ordered",
-    "max_particles",
-    "mm_to_px",
-    "model_record",
-    "new_run",
-    "normalise_notes",
-    "note_label",
-    "note_name",
-    "notes_from_info",
-    "notes_records",
-    "notes_table",
-    "open_camera",
-    "open_recording",
-    "open_rig",
-    "open_signal_output",
-    "pair_filename",
-    "parse_note",
-    "partial_path",
-    "pin_threads",
-    "plate_axes",
-    "plate_size_from_info",
-    "plate_statistics",
-    "plot_fields",
-    "pool_samples",
-    "predictive_match",
-    "probe_states",
-    "process_pool",
-    "progress_reward",
-    "provenance",
-    "px_to_mm",
-    "q_targets_paper",
-    "quiet_placement",
-    "reached",
-    "read_evaluation",
-    "read_footage",
-    "read_mask",
-    "read_mat_maps",
-    "read_mode_info",
-    "read_parquet_table",
-    "read_plays",
-    "read_points_csv",
-    "read_rig_config",
-    "read_sweep",
-    "read_table",
-    "read_training",
-    "reference_plate",
-    "refine_placement",
-    "repair_session",
-    "resolve_notes",
-    "restore_allocator",
-    "results_frame",
-    "rig_envs",
-    "rig_plate_model",
+__all__ = [  # noqa: RUF022 (grouped by stage, as the imports)
+    # foundations
+    "InputError", "chromatic_notes", "read_table", "TOLERANCE_MM", "Task", "progress_reward",
+    # plates
+    "PlateModel", "read_mat_maps", "write_mat_maps", "reference_plate", "compare_models", "plot_fields",
+    # recordings
+    "Recording", "open_recording", "synth_recording",
+    # tracking
+    "track", "track_recording",
+    # fitting
+    "extract_samples", "samples_from_recording", "PlateFitter", "fit_video",
+    # simulation
+    "Simulator", "ENV_ID", "PlateEnv", "GreedyController", "RandomController", "make_controller", "DPController",
     "rollout",
-    "rollout_assembly",
-    "rotation_matrix",
-    "run_assembly",
-    "run_cell",
-    "run_episode",
-    "run_model_path",
-    "run_summary",
-    "run_sweep",
-    "samples_from_recording",
-    "samples_metadata",
-    "save_checkpoint",
-    "save_figure",
-    "save_policy",
-    "save_snapshots",
-    "scale_inputs",
-    "separate_balls",
-    "sha256_file",
-    "simulated_envs",
-    "skmisc_points",
-    "solve_values",
-    "source_record",
-    "stuck_particles",
-    "summarise",
-    "synth_recording",
-    "table_metadata",
-    "target_points",
-    "tone",
-    "touching_mask",
-    "track",
-    "track_recording",
-    "train",
-    "train_run",
-    "training_lock",
-    "uniform_start",
-    "weighted_median",
-    "wilson_interval",
-    "write_assembly_outputs",
-    "write_mat_maps",
-    "write_parquet_table",
+    # learning
+    "ALGORITHMS", "config_from_dict", "make_learner", "train",
+    # runs
+    "new_run", "train_run", "load_policy", "evaluate_run", "read_evaluation",
+    # report
     "write_report",
-    "write_training",
+    # rig
+    "open_rig", "read_rig_config",
+    # assembly
+    "ASSEMBLY_ENV_ID", "run_assembly", "target_points",
+    # sweeps
+    "read_sweep", "run_sweep",
 ]

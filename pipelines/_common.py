@@ -10,7 +10,7 @@ import os
 import sys
 from typing import Any
 
-from chladni_models.fileio import json_safe
+from chladni_models.core.fileio import json_safe
 
 
 def positive_float(text: str) -> float:
@@ -25,8 +25,8 @@ def positive_float(text: str) -> float:
 
 
 def random_seed(text: str) -> int:
-    """argparse type: a random seed, a whole number 0 to :data:`chladni_models.runs.MAX_SEED`."""
-    from chladni_models.runs import MAX_SEED
+    """argparse type: a random seed, a whole number 0 to :data:`chladni_models.runs.training.MAX_SEED`."""
+    from chladni_models.runs.spec import MAX_SEED
 
     try:
         value = int(text)
@@ -79,7 +79,7 @@ def print_json(data: Any) -> None:
 
 def write_json(path: str, data: Any) -> None:
     """Write ``data`` as :func:`print_json` prints it to the file ``path``, atomically."""
-    from chladni_models.fileio import atomic_path
+    from chladni_models.core.fileio import atomic_path
 
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(json_safe(data), indent=2, sort_keys=False) + "\n")
@@ -109,7 +109,7 @@ MAX_JOBS = 8 * JOBS
 
 def check_workers(option: str, value: int | None) -> None:
     """A number of worker processes (``--jobs``, ``--workers``) must be 1 to :data:`MAX_JOBS` (None: not given)."""
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
 
     if value is not None and not 1 <= value <= MAX_JOBS:
         raise InputError(None, f"{option}: must be 1-{MAX_JOBS} (8 per core of this machine), got {value}")
@@ -125,8 +125,8 @@ def add_jobs_argument(parser: argparse.ArgumentParser) -> None:
 def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str | None = None) -> None:
     """Options shared by `chladni fit` and `chladni fit-video`; defaults are :class:`PlateFitter`'s (``span``:
     ``default_span`` when given)."""
-    from chladni_models.fitting import PlateFitter
-    from chladni_models.plate_model import MAX_GRID
+    from chladni_models.fitting.fitter import PlateFitter
+    from chladni_models.plates.model import MAX_GRID
 
     span = default_of(PlateFitter, "span") if default_span is None else default_span
     degree, grid = default_of(PlateFitter, "degree"), default_of(PlateFitter, "grid")
@@ -146,10 +146,10 @@ def add_fit_arguments(parser: argparse.ArgumentParser, default_span: float | str
 
 
 def fitter_from_args(args: argparse.Namespace, plate_size_mm: tuple[float, float] | None = None) -> Any:
-    """A :class:`~chladni_models.fitting.PlateFitter` configured from the parsed options, its parameters checked
+    """A :class:`~chladni_models.fitting.fitter.PlateFitter` configured from the parsed options, its parameters checked
     (a bad one is an :class:`InputError` naming its option, before any input is read)."""
-    from chladni_models.errors import InputError
-    from chladni_models.fitting import InvalidParameterError, PlateFitter
+    from chladni_models.core.errors import InputError
+    from chladni_models.fitting.fitter import InvalidParameterError, PlateFitter
 
     check_workers("--jobs", args.jobs)
     fitter = PlateFitter(span=args.span, degree=args.degree, grid=args.grid, iterations=args.iterations,
@@ -183,8 +183,8 @@ def fit_summary_line(out: str, fitter: Any, elapsed_s: float) -> str:
 
 def add_task_arguments(parser: argparse.ArgumentParser) -> None:
     """The options that name a task on a plate model: ``--model``, ``--start``, ``--target``, ``--tolerance-mm``
-    (the tolerance's default from :data:`chladni_models.task.TOLERANCE_MM`)."""
-    from chladni_models.task import TOLERANCE_MM
+    (the tolerance's default from :data:`chladni_models.core.task.TOLERANCE_MM`)."""
+    from chladni_models.core.task import TOLERANCE_MM
 
     parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
     parser.add_argument("--start", type=positions, required=True, metavar="X,Y[;X,Y...]",
@@ -198,7 +198,7 @@ def add_task_arguments(parser: argparse.ArgumentParser) -> None:
 def check_minimums(*options: tuple[str, int | None, int]) -> None:
     """Each ``(name, value, least)``: a value below its least is a one-line error naming the option (None: not
     given, not checked). The one check of the stages' whole-number options."""
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
 
     for name, value, least in options:
         if value is not None and value < least:
@@ -219,7 +219,7 @@ def rig_session(given: str | None, name: str) -> Any:
 def rig_play_limit(config: Any, option: str, value: int | None) -> int:
     """Plays allowed by ``option`` on the rig of ``config``: ``value``, or the rig's safety limit when None; a
     one-line error for a value above it."""
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
 
     limit = config.safety.max_plays_per_episode
     if value is not None and value > limit:

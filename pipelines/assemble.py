@@ -71,7 +71,7 @@ def _shape(text: str):
     from pathlib import Path
 
     from chladni_models.assembly import BUILTIN_SHAPES
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
 
     if text in BUILTIN_SHAPES:
         return text
@@ -108,9 +108,9 @@ def run(args: argparse.Namespace) -> int:
         target_points,
     )
     from chladni_models.assembly.report import write_assembly_outputs
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import atomic_folder, check_output_folder
-    from chladni_models.plate_model import PlateModel
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import atomic_folder, check_output_folder
+    from chladni_models.plates.model import PlateModel
 
     from ._common import print_json
 

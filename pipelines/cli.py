@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 from chladni_models import __version__
-from chladni_models.errors import InputError
+from chladni_models.core.errors import InputError
 
 __all__ = ["COMMANDS", "Command", "build_parser", "main"]
 
@@ -92,7 +92,10 @@ def _global_parser() -> argparse.ArgumentParser:
         prog="chladni",
         description="Plate models for acoustic manipulation on Chladni plates: import, synthesise, track, "
                     "fit, simulate, learn and report.",
-        epilog="Run 'chladni COMMAND --help' for a command's options. Bad input exits with code 2.")
+        epilog="Run 'chladni COMMAND --help' for a command's options. Bad input exits with code 2. Each command "
+               "calls the library's stage package (chladni_models.plates, .recordings, .tracking, .fitting, "
+               ".simulation, .learning, .runs, .report, .rig, .assembly, .sweep; chladni_models.api lists the "
+               "public names).")
     parser.add_argument("--version", action="version", version=f"chladni-models {__version__}")
     _add_output_options(parser, default=None)
     return parser

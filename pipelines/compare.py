@@ -23,10 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.compare import compare_models
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_file
-    from chladni_models.plate_model import PlateModel
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_file
+    from chladni_models.plates.compare import compare_models
+    from chladni_models.plates.model import PlateModel
 
     if not 0 < args.inner_fraction <= 1:
         raise InputError(None, f"--inner-fraction must be in (0, 1], got {args.inner_fraction}")

@@ -21,8 +21,8 @@ logger = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.controllers import DPController
-    from chladni_models.task import TOLERANCE_MM
+    from chladni_models.core.task import TOLERANCE_MM
+    from chladni_models.simulation.dp import DPController
 
     from ._common import default_of
 
@@ -56,8 +56,8 @@ def _chooser(args: argparse.Namespace, n_notes: int):
     tolerance), and what to call at the start of each episode (a policy that remembers its episode; or None)."""
     import numpy as np
 
-    from chladni_models.errors import InputError
-    from chladni_models.plate_model import PlateModel
+    from chladni_models.core.errors import InputError
+    from chladni_models.plates.model import PlateModel
 
     model = PlateModel.read(args.model) if args.model else None
     if model is not None and model.n_notes != n_notes:
@@ -65,23 +65,24 @@ def _chooser(args: argparse.Namespace, n_notes: int):
     if args.policy:
         import torch
 
-        from chladni_models.policy import load_policy
+        from chladni_models.runs.folder import RunFolder
 
         torch.set_num_threads(1)
-        learner, doc = load_policy(args.policy)
+        learner = RunFolder(args.policy).learner
         if learner.n_notes != n_notes:
             raise InputError(args.policy, f"the policy plays {learner.n_notes} notes but the rig has {n_notes}")
-        env = doc["env"]
+        task = learner.task
         target = np.asarray(args.target, float)
-        if target.shape != np.asarray(env["target"], float).shape or not np.allclose(target, env["target"]):
+        if target.shape != np.shape(task.target_mm) or not np.allclose(target, task.target_mm):
             raise InputError(None, f"--target: the policy in {args.policy} was trained for target "
-                                   f"{np.asarray(env['target']).tolist()} mm, not {target.tolist()}")
+                                   f"{np.asarray(task.target_mm).tolist()} mm, not {target.tolist()}")
 
         def choose(xy):
             return learner.act(xy, explore=False)
 
-        return choose, model, env.get("start"), float(env["tolerance_mm"]), getattr(learner, "begin_rollout", None)
-    from chladni_models.controllers import make_controller
+        start = None if task.start_mm is None else np.asarray(task.start_mm).tolist()
+        return choose, model, start, float(task.tolerance_mm), getattr(learner, "begin_rollout", None)
+    from chladni_models.simulation.controllers import make_controller
 
     if model is None:
         raise InputError(None, f"--controller {args.controller} needs --model PLATE.parquet (the model it plans on)")
@@ -89,7 +90,7 @@ def _chooser(args: argparse.Namespace, n_notes: int):
         raise InputError(None, f"--controller {args.controller} needs --start X,Y[;X,Y...]")
     if args.controller == "dp" and len(args.target) != 1:
         raise InputError(None, "the dp controller moves one particle: give one --start and one --target")
-    from chladni_models.task import TOLERANCE_MM
+    from chladni_models.core.task import TOLERANCE_MM
 
     tolerance = args.tolerance_mm or TOLERANCE_MM
     options = {"grid": args.dp_grid, "progress": True} if args.controller == "dp" else {}
@@ -110,10 +111,10 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from chladni_models.envs import PlateEnv
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.task import RETURN_PLAYS, Task, distance_to_target, summarise
     from chladni_models.rig import open_rig, read_rig_config
-    from chladni_models.task import RETURN_PLAYS, Task, distance_to_target, summarise
+    from chladni_models.simulation.env import PlateEnv
 
     from ._common import print_json, rig_play_limit, rig_session
 

@@ -20,7 +20,7 @@ logger = logging.getLogger(__name__)
 
 
 def _baselines(text: str) -> list[str]:
-    from chladni_models.evaluation import BASELINES
+    from chladni_models.runs.evaluation import BASELINES
 
     names = [n for n in text.replace(" ", "").split(",") if n]
     if names == ["none"]:
@@ -33,8 +33,8 @@ def _baselines(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.controllers import DPController
-    from chladni_models.evaluation import evaluate_run
+    from chladni_models.runs.evaluation import evaluate_run
+    from chladni_models.simulation.dp import DPController
 
     rollouts = default_of(evaluate_run, "rollouts")
     max_plays = default_of(evaluate_run, "max_plays")
@@ -59,9 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import math
 
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_file
-    from chladni_models.runs import evaluate_into
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_file
+    from chladni_models.runs.training import evaluate_into
 
     from ._common import print_json
 

@@ -37,11 +37,11 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from chladni_models.errors import InputError
-    from chladni_models.evaluation import export_csv
-    from chladni_models.fileio import check_output_file
-    from chladni_models.matlab import write_mat_maps
-    from chladni_models.plate_model import PlateModel
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_file
+    from chladni_models.plates.matlab import write_mat_maps
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.runs.evaluation import export_csv
 
     out = check_output_file(args.out)
     implied = FORMATS.get(out.suffix.lower())

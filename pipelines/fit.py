@@ -28,8 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.fileio import check_output_file
-    from chladni_models.samples import pool_samples
+    from chladni_models.core.fileio import check_output_file
+    from chladni_models.fitting.samples import pool_samples
 
     fitter = fitter_from_args(args, args.plate_size_mm)
     check_output_file(args.out)

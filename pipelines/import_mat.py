@@ -16,7 +16,7 @@ logger = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.matlab import read_mat_maps
+    from chladni_models.plates.matlab import read_mat_maps
 
     size = default_of(read_mat_maps, "plate_size_mm")
     parser.add_argument("maps", metavar="MAPS.mat", help="MATLAB file with mapGrid(1..n)")
@@ -28,8 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.fileio import check_output_file
-    from chladni_models.matlab import read_mat_maps
+    from chladni_models.core.fileio import check_output_file
+    from chladni_models.plates.matlab import read_mat_maps
 
     check_output_file(args.out)
     model = read_mat_maps(args.maps, plate_size_mm=args.plate_size_mm, mode_info=args.mode_info)

@@ -19,12 +19,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.fileio import check_output_file
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.realism import plate_statistics
+    from chladni_models.core.fileio import check_output_file
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.plates.realism import plate_statistics
 
     if args.plot:
-        from chladni_models.plotting import check_figure_path
+        from chladni_models.plates.plotting import check_figure_path
 
         check_output_file(args.plot)  # as given: "fields.png/" names a folder (a Path would drop the slash)
         check_figure_path(args.plot)  # before any work: an unsupported suffix or an unwritable place
@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     summary = model.summary()
     summary["realism"] = plate_statistics(model)
     if args.plot:
-        from chladni_models.plotting import plot_fields
+        from chladni_models.plates.plotting import plot_fields
 
         plot_fields(model, args.plot, title=f"{args.plate}: mean displacement per play of each of the "
                                             f"{model.n_notes} notes")

@@ -25,8 +25,8 @@ from ._common import check_minimums, default_of, random_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.controllers import DPController
-    from chladni_models.evaluation import evaluate_run
+    from chladni_models.runs.evaluation import evaluate_run
+    from chladni_models.simulation.dp import DPController
 
     rollouts, max_plays, seed = (default_of(evaluate_run, k) for k in ("rollouts", "max_plays", "seed"))
     dp_grid = default_of(DPController, "grid")
@@ -66,10 +66,10 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.errors import InputError
-    from chladni_models.evaluation import read_evaluation
-    from chladni_models.fileio import check_output_folder
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_folder
     from chladni_models.report import write_report
+    from chladni_models.runs.evaluation import read_evaluation
 
     check_output_folder(args.out, force=args.force)
     check_minimums(("--rollouts", args.rollouts, 1), ("--max-plays", args.max_plays, 1), ("--dp-grid", args.dp_grid, 3))

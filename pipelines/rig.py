@@ -62,10 +62,10 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import atomic_path, check_output_file
-    from chladni_models.notes import resolve_notes
-    from chladni_models.recording import mm_to_px
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import atomic_path, check_output_file
+    from chladni_models.core.notes import resolve_notes
+    from chladni_models.recordings.homography import mm_to_px
     from chladni_models.rig import VirtualRig, open_rig, read_rig_config
 
     from ._common import print_json

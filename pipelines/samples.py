@@ -21,10 +21,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.fileio import check_output_file, provenance, write_parquet_table
-    from chladni_models.recording import open_recording
-    from chladni_models.samples import samples_from_recording
-    from chladni_models.tables import TRACKS, TRUTH_TRACKS, read_table
+    from chladni_models.core.fileio import check_output_file, provenance, write_parquet_table
+    from chladni_models.core.tables import TRACKS, TRUTH_TRACKS, read_table
+    from chladni_models.fitting.samples import samples_from_recording
+    from chladni_models.recordings.folder import open_recording
 
     check_output_file(args.out)
     # The true positions of a synthetic recording give its true samples.

@@ -18,9 +18,10 @@ from ._common import add_task_arguments, check_minimums, default_of, random_seed
 logger = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.controllers import CONTROLLERS, DPController
-    from chladni_models.evaluation import evaluate_run
-    from chladni_models.task import EVAL_MAX_PLAYS, START_MODES
+    from chladni_models.core.task import EVAL_MAX_PLAYS, START_MODES
+    from chladni_models.runs.evaluation import evaluate_run
+    from chladni_models.simulation.controllers import CONTROLLERS
+    from chladni_models.simulation.dp import DPController
 
     add_task_arguments(parser)
     parser.add_argument("--controller", choices=CONTROLLERS, default="greedy",
@@ -46,13 +47,14 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from chladni_models.controllers import make_controller, rollout
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_file, provenance, write_parquet_table
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.simulator import Simulator
-    from chladni_models.tables import TRAJECTORIES, table_metadata
-    from chladni_models.task import Task, draw_starts
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_file, provenance, write_parquet_table
+    from chladni_models.core.tables import TRAJECTORIES, table_metadata
+    from chladni_models.core.task import Task, draw_starts
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.simulation.controllers import make_controller
+    from chladni_models.simulation.rollout import rollout
+    from chladni_models.simulation.simulator import Simulator
 
     from ._common import print_json
 

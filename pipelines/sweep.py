@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     import os
     import sys
 
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
     from chladni_models.sweep import read_sweep, run_sweep
 
     if args.workers is not None and args.scheduler is not None:

@@ -13,8 +13,8 @@ from ._common import default_of, positive_float, random_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.plate_model import MAX_GRID
-    from chladni_models.reference_plate import reference_plate
+    from chladni_models.plates.model import MAX_GRID
+    from chladni_models.plates.reference import reference_plate
 
     def default(name: str):
         return default_of(reference_plate, name)
@@ -33,11 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_file
-    from chladni_models.plate_model import MAX_GRID
-    from chladni_models.realism import REAL_PLATE_RANGES, plate_statistics
-    from chladni_models.reference_plate import reference_plate
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_file
+    from chladni_models.plates.model import MAX_GRID
+    from chladni_models.plates.realism import REAL_PLATE_RANGES, plate_statistics
+    from chladni_models.plates.reference import reference_plate
 
     if not 2 <= args.grid <= MAX_GRID:
         raise InputError(None, f"--grid must be 2-{MAX_GRID}, got {args.grid} (a plate of {MAX_GRID}x{MAX_GRID} "

@@ -25,8 +25,8 @@ from ._common import check_minimums, default_of, random_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.synth_camera import LOOKS, POLARITIES
-    from chladni_models.synth_recording import DEFAULT_DUST, SynthRecordingParameters
+    from chladni_models.recordings.look import LOOKS, POLARITIES
+    from chladni_models.recordings.synthetic import DEFAULT_DUST, SynthRecordingParameters
 
     def default(name: str):
         return default_of(SynthRecordingParameters, name)
@@ -76,10 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_folder
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.synth_recording import (
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_folder
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.recordings.synthetic import (
         MAX_DUST,
         SynthRecordingParameters,
         frame_size_px,

@@ -46,12 +46,12 @@ def run(args: argparse.Namespace) -> int:
 
     import pandas as pd
 
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_file, provenance, write_parquet_table
-    from chladni_models.recording import open_recording
-    from chladni_models.sweep.batch import expand_recordings, track_batch
-    from chladni_models.sweep.cluster import dask_client
-    from chladni_models.tables import TRACKS, table_metadata
+    from chladni_models.core.cluster import dask_client
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_file, provenance, write_parquet_table
+    from chladni_models.core.tables import TRACKS, table_metadata
+    from chladni_models.fitting.batch import expand_recordings, track_batch
+    from chladni_models.recordings.folder import open_recording
     from chladni_models.tracking import track
 
     check_workers("--jobs", args.jobs)

@@ -21,7 +21,7 @@ import json
 import logging
 from typing import Any
 
-from ._common import check_minimums, default_of, positions, positive_float, random_seed
+from ._common import check_minimums, positions, positive_float, random_seed
 
 logger = logging.getLogger(__name__)
 
@@ -60,31 +60,31 @@ class _GivenAppend(_Given):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.learning import ALGORITHMS, DEFAULT_ALGORITHM, train
-    from chladni_models.policy import CHECKPOINT_EVERY
-    from chladni_models.runs import MAX_EVAL_ROLLOUTS
-    from chladni_models.task import START_MODES, TOLERANCE_MM, TRAIN_MAX_PLAYS
+    from chladni_models.core.task import START_MODES
+    from chladni_models.learning import ALGORITHMS, DEFAULT_ALGORITHM
+    from chladni_models.runs.folder import CHECKPOINT_EVERY
+    from chladni_models.runs.spec import MAX_EVAL_ROLLOUTS, RunSpec
 
     episodes = ", ".join(f"{a.default_episodes} for {a.name}" for a in ALGORITHMS.values())
     algos = "; ".join(f"{a.name}: {a.summary}" for a in ALGORITHMS.values())
-    eval_every, eval_rollouts, eval_max_plays = (default_of(train, k)
-                                                 for k in ("eval_every", "eval_rollouts", "eval_max_plays"))
+    eval_every, eval_rollouts, eval_max_plays = RunSpec.eval_every, RunSpec.eval_rollouts, RunSpec.eval_max_plays
+    tolerance_mm, max_plays, start_mode = RunSpec.tolerance_mm, RunSpec.max_plays, RunSpec.start_mode
     parser.add_argument("--model", action=_Given, metavar="PLATE.parquet",
                         help="plate model to simulate (required unless --resume)")
     parser.add_argument("--start", type=positions, action=_Given, metavar="X,Y[;X,Y...]",
                         help="start position of each particle, mm (required unless --resume)")
     parser.add_argument("--target", type=positions, action=_Given, metavar="X,Y[;X,Y...]",
                         help="target of each particle, mm (required unless --resume)")
-    parser.add_argument("--tolerance-mm", type=positive_float, default=TOLERANCE_MM, action=_Given,
-                        help=f"arrival radius, mm (default: {TOLERANCE_MM:g})")
+    parser.add_argument("--tolerance-mm", type=positive_float, default=tolerance_mm, action=_Given,
+                        help=f"arrival radius, mm (default: {tolerance_mm:g})")
     parser.add_argument("--episodes", type=int, default=None, action=_Given,
                         help=f"training episodes (default: {episodes})")
     parser.add_argument("--algo", choices=list(ALGORITHMS), default=DEFAULT_ALGORITHM, action=_Given,
                         help=f"learner (default: {DEFAULT_ALGORITHM}); {algos}")
-    parser.add_argument("--max-plays", type=int, default=TRAIN_MAX_PLAYS, action=_Given,
-                        help=f"plays per training episode (default: {TRAIN_MAX_PLAYS})")
-    parser.add_argument("--start-mode", choices=START_MODES, default="box", action=_Given,
-                        help="training starts (default: box, uniform between start and target)")
+    parser.add_argument("--max-plays", type=int, default=max_plays, action=_Given,
+                        help=f"plays per training episode (default: {max_plays})")
+    parser.add_argument("--start-mode", choices=START_MODES, default=start_mode, action=_Given,
+                        help=f"training starts (default: {start_mode}; box: uniform between start and target)")
     parser.add_argument("--eval-every", type=int, default=eval_every, action=_Given,
                         help=f"greedy evaluation every N episodes and after the last (0: none; default: {eval_every})")
     parser.add_argument("--eval-rollouts", type=int, default=eval_rollouts, action=_Given,
@@ -123,7 +123,7 @@ def _shown(name: str, value: Any) -> str:
 
 def _conflicts(args: argparse.Namespace, options: dict[str, Any], where: Any) -> None:
     """Refuse options given with --resume that differ from the run's own (raises InputError naming ``where``)."""
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
     from chladni_models.learning import config_from_dict, config_to_dict
 
     given = getattr(args, "given", set())
@@ -150,12 +150,13 @@ def _conflicts(args: argparse.Namespace, options: dict[str, Any], where: Any) ->
 
 
 def _fresh(args: argparse.Namespace) -> Any:
-    """Check a new run's options before any work; returns the :class:`~chladni_models.runs.TrainingRun`."""
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import check_output_folder
+    """Check a new run's options before any work; returns the :class:`~chladni_models.runs.training.TrainingRun`."""
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import check_output_folder
     from chladni_models.learning import ALGORITHMS, config_from_dict
-    from chladni_models.plate_model import PlateModel
-    from chladni_models.runs import MAX_EVAL_ROLLOUTS, check_positions, new_run
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.runs.spec import MAX_EVAL_ROLLOUTS
+    from chladni_models.runs.training import check_positions, new_run
 
     missing = [f"--{n}" for n in ("model", "start", "target", "out") if getattr(args, n) is None]
     if missing:
@@ -186,8 +187,8 @@ def _resumed(args: argparse.Namespace) -> Any:
     """Check an interrupted run's options (from RUN_DIR.partial/training.json) before any work."""
     from pathlib import Path
 
-    from chladni_models.errors import InputError
-    from chladni_models.runs import interrupted_run
+    from chladni_models.core.errors import InputError
+    from chladni_models.runs.training import interrupted_run
 
     if args.out is not None and Path(args.out) != Path(args.resume):
         raise InputError(None, f"--out {args.out} and --resume {args.resume}: a resumed run is built where it was "
@@ -202,9 +203,9 @@ def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
     environment (after every check), and closed by ``stack``."""
     from pathlib import Path
 
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
     from chladni_models.rig import open_rig, read_rig_config
-    from chladni_models.runs import rig_envs
+    from chladni_models.runs.training import rig_envs
 
     from ._common import rig_session
 
@@ -229,7 +230,7 @@ def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
 def run(args: argparse.Namespace) -> int:
     import contextlib
 
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
 
     if args.checkpoint_every < 0:
         raise InputError(None, f"--checkpoint-every must be 0 (none) or more, got {args.checkpoint_every}")
@@ -242,7 +243,7 @@ def run(args: argparse.Namespace) -> int:
 def _train(job: Any, make_env: Any) -> int:
     import sys
 
-    from chladni_models.runs import run_summary, train_run
+    from chladni_models.runs.training import run_summary, train_run
 
     try:
         result = train_run(job, make_env=make_env, progress=True,

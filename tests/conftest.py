@@ -24,7 +24,7 @@ def real_maps() -> tuple[Path, Path]:
 @pytest.fixture(scope="session")
 def real_model(real_maps):
     """The real 2020 plate imported as a PlateModel."""
-    from chladni_models.matlab import read_mat_maps
+    from chladni_models.plates.matlab import read_mat_maps
 
     return read_mat_maps(real_maps[0], plate_size_mm=50.0, mode_info=real_maps[1])
 
@@ -32,6 +32,6 @@ def real_model(real_maps):
 @pytest.fixture(scope="session")
 def reference0():
     """Reference plate of seed 0 on a coarse grid (fast)."""
-    from chladni_models.reference_plate import reference_plate
+    from chladni_models.plates.reference import reference_plate
 
     return reference_plate(0, grid=26)

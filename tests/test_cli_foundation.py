@@ -143,7 +143,7 @@ def test_an_input_error_survives_pickling():
     """Raised in a worker process (a Dask worker, a process pool), it reaches the command line as it was."""
     import pickle
 
-    from chladni_models.errors import InputError
+    from chladni_models.core.errors import InputError
 
     for error in (InputError("rec/plays.csv", "row 3: unknown note"), InputError(None, "--jobs must be at least 1")):
         back = pickle.loads(pickle.dumps(error))

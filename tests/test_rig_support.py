@@ -44,7 +44,7 @@ def write_rig(folder: Path, doc: dict[str, Any] | None = None, name: str = "rig.
 
 def plate_file(folder: Path, seed: int = 0, name: str = "plate.parquet") -> Path:
     """The reference plate of ``seed`` (the virtual rig's plate for seed 0) written as a plate model."""
-    from chladni_models.reference_plate import reference_plate
+    from chladni_models.plates.reference import reference_plate
 
     path = Path(folder) / name
     reference_plate(seed).write(path)

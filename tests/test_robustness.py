@@ -48,8 +48,8 @@ PREVIOUS = b"the previous output, which must survive\n"
 def inputs(tmp_path_factory) -> dict[str, Path]:
     """One small input of every kind the commands read: a plate model, lab maps, a recording, its tracks and
     samples, a trained run and its evaluation (about 10 s)."""
-    from chladni_models.reference_plate import reference_plate
-    from chladni_models.synth_recording import SynthRecordingParameters, synth_recording
+    from chladni_models.plates.reference import reference_plate
+    from chladni_models.recordings.synthetic import SynthRecordingParameters, synth_recording
 
     d = tmp_path_factory.mktemp("inputs")
     plate = reference_plate(0, grid=11, n_notes=3)
@@ -323,7 +323,7 @@ def test_output_fault(inputs, tmp_path, capsys, caplog, command, fault):
     # The message names the output (or, for a folder output, the file in it that failed).
     assert out.rstrip(os.sep) in lines[0], lines[0]
     # Nothing is left, RUN_DIR.partial included: a fresh run that failed before its first checkpoint has nothing
-    # to resume (an interrupted one keeps it, tested in tests/test_resume.py).
+    # to resume (an interrupted one keeps it, tested in tests/runs/test_resume.py).
     assert _tree(case) == before
     assert not _leftovers(tmp_path)
 
@@ -359,8 +359,8 @@ def test_fit_video_checks_every_output_before_tracking(inputs, tmp_path, capsys,
 
 # ------------------------------------------------------------------------------------------------ primitives
 def test_a_rename_that_fails_puts_back_the_outputs_already_renamed(tmp_path):
-    from chladni_models.errors import InputError
-    from chladni_models.fileio import atomic_paths
+    from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import atomic_paths
 
     first, fresh, second = tmp_path / "a.parquet", tmp_path / "new.parquet", tmp_path / "b.parquet"
     first.write_bytes(PREVIOUS)
@@ -380,7 +380,7 @@ def test_a_rename_that_fails_puts_back_the_outputs_already_renamed(tmp_path):
 
 
 def test_interrupts_deferred_delivers_a_signal_when_the_block_ends():
-    from chladni_models.fileio import interrupts_deferred
+    from chladni_models.core.fileio import interrupts_deferred
 
     reached = []
     # A run started in the background (CI) may have SIGINT ignored: give it Python's handler for this test.
@@ -510,9 +510,9 @@ def _kill_while_working(argv: list, cwd: Path, signum: int,
 @pytest.fixture(scope="module")
 def big_samples(tmp_path_factory) -> Path:
     """Samples that take `chladni fit --jobs 2 --span auto` several seconds (16 notes, 3,000 samples each)."""
-    from chladni_models.fileio import write_parquet_table
-    from chladni_models.reference_plate import reference_plate
-    from chladni_models.synthetic_samples import draw_samples, samples_metadata
+    from chladni_models.core.fileio import write_parquet_table
+    from chladni_models.fitting.synthetic import draw_samples, samples_metadata
+    from chladni_models.plates.reference import reference_plate
 
     truth = reference_plate(1, grid=21, n_notes=16)
     frame = draw_samples(truth, 3000, seed=1)
@@ -564,8 +564,8 @@ def test_signal_to_fit_ends_its_workers_and_keeps_the_output(big_samples, tmp_pa
 @pytest.fixture(scope="module")
 def big_recording(tmp_path_factory) -> Path:
     """A recording that takes `chladni track --jobs 2` several seconds (866 frames of 384 px)."""
-    from chladni_models.reference_plate import reference_plate
-    from chladni_models.synth_recording import SynthRecordingParameters, synth_recording
+    from chladni_models.plates.reference import reference_plate
+    from chladni_models.recordings.synthetic import SynthRecordingParameters, synth_recording
 
     folder = tmp_path_factory.mktemp("bigrec") / "rec"
     synth_recording(reference_plate(0, grid=11, n_notes=6), folder,
@@ -603,7 +603,7 @@ def test_sigterm_while_the_pool_starts_gives_one_line(big_recording, tmp_path):
 #: A parent that starts a pool, keeps one worker busy (a long sleep) and the other idle, and waits.
 POOL_PARENT = """
 import sys, time
-from chladni_models.workers import process_pool
+from chladni_models.core.workers import process_pool
 pool = process_pool(2, sys.argv[1])
 pool.apply_async(time.sleep, (60,))
 print("ready", flush=True)

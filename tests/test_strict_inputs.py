@@ -15,17 +15,18 @@ import pyarrow.parquet as pq
 import pytest
 import scipy.io
 
-import chladni_models.simulator as simulator_module
+import chladni_models.simulation.simulator as simulator_module
 from chladni_models import InputError, PlateModel
-from chladni_models.controllers import DPController, GreedyController, make_controller
-from chladni_models.envs import PlateEnv
-from chladni_models.fileio import METADATA_KEY
-from chladni_models.notes import chromatic_notes, parse_note, resolve_notes
-from chladni_models.recording import pair_filename
-from chladni_models.reference_plate import reference_plate
-from chladni_models.samples import extract_samples
-from chladni_models.simulator import Simulator
-from chladni_models.tables import PLATE_FIELDS
+from chladni_models.core.fileio import METADATA_KEY
+from chladni_models.core.notes import chromatic_notes, parse_note, resolve_notes
+from chladni_models.core.tables import PLATE_FIELDS
+from chladni_models.fitting.samples import extract_samples
+from chladni_models.plates.reference import reference_plate
+from chladni_models.recordings.folder import pair_filename
+from chladni_models.simulation.controllers import GreedyController, make_controller
+from chladni_models.simulation.dp import DPController
+from chladni_models.simulation.env import PlateEnv
+from chladni_models.simulation.simulator import Simulator
 from pipelines.cli import main
 
 TARGET = (40.0, 30.0)
@@ -340,7 +341,7 @@ def test_synth_recording_refuses_more_balls_or_dust_than_it_can_draw(capsys, tmp
 
 
 def test_the_balls_that_fit_grow_with_the_plate_and_bound_the_library_too(tmp_path):
-    from chladni_models.synth_recording import SynthRecordingParameters, max_particles, synth_recording
+    from chladni_models.recordings.synthetic import SynthRecordingParameters, max_particles, synth_recording
 
     p = SynthRecordingParameters()
     assert max_particles((50.0, 50.0), p) == 1316 and max_particles((100.0, 100.0), p) > 4 * 1316 - 100

@@ -34,7 +34,7 @@ squared distances in mm^2; every random choice comes from an explicit seed or Ge
 
 from __future__ import annotations
 
-from .alignment import (
+from chladni_models.assembly.alignment import (
     Placement,
     aligned_cost,
     assign,
@@ -46,15 +46,14 @@ from .alignment import (
     refine_placement,
     rotation_matrix,
 )
-from .baseline import AcoShapeController, AssemblyResult, drop_strays, rollout_assembly
-from .env import ASSEMBLY_ENV_ID, ASSEMBLY_MAX_PLAYS, ShapeAssemblyEnv
-from .planner import AssemblyPlanner, Controllability, controllability, quiet_placement
-from .report import ANIMATION_FRAMES, write_assembly_outputs
-from .run import (
+from chladni_models.assembly.baseline import AcoShapeController, AssemblyResult, drop_strays, rollout_assembly
+from chladni_models.assembly.env import ASSEMBLY_ENV_ID, ASSEMBLY_MAX_PLAYS, ShapeAssemblyEnv
+from chladni_models.assembly.planner import AssemblyPlanner, Controllability, controllability, quiet_placement
+from chladni_models.assembly.report import ANIMATION_FRAMES, write_assembly_outputs
+from chladni_models.assembly.run import (
     ASSEMBLY_CONTROLLERS,
     DEFAULT_SIZE_MM,
     INNER_FRACTION,
-    RIG_LOST_PLAYS,
     AssemblyRun,
     assembly_frame,
     assembly_summary,
@@ -63,7 +62,7 @@ from .run import (
     run_assembly,
     uniform_start,
 )
-from .shapes import BUILTIN_SHAPES, builtin_mask, read_mask, read_points_csv, target_points
+from chladni_models.assembly.shapes import BUILTIN_SHAPES, builtin_mask, read_mask, read_points_csv, target_points
 
 __all__ = [
     "ANIMATION_FRAMES",
@@ -73,7 +72,6 @@ __all__ = [
     "BUILTIN_SHAPES",
     "DEFAULT_SIZE_MM",
     "INNER_FRACTION",
-    "RIG_LOST_PLAYS",
     "AcoShapeController",
     "AssemblyPlanner",
     "AssemblyResult",

@@ -17,10 +17,16 @@ from typing import Any
 
 import numpy as np
 
-from ..plate_model import PlateModel
-from ..simulator import Simulator
-from .alignment import Placement, best_placement, feasible_rotations, kabsch_fit, refine_placement
-from .shapes import target_points
+from chladni_models.assembly.alignment import (
+    Placement,
+    best_placement,
+    feasible_rotations,
+    kabsch_fit,
+    refine_placement,
+)
+from chladni_models.assembly.shapes import target_points
+from chladni_models.plates.model import PlateModel
+from chladni_models.simulation.simulator import Simulator
 
 __all__ = ["AcoShapeController", "AssemblyResult", "drop_strays", "rollout_assembly"]
 

@@ -1,7 +1,6 @@
 """Gymnasium environment of the assembly task: many particles into a shape, one note per step.
 
-Registered as ``"chladni/ShapeAssembly-v0"`` by :mod:`chladni_models.envs` (entry point given as a string, so
-importing the package does not import this module)::
+Registered as ``"chladni/ShapeAssembly-v0"`` when this module is imported (``import chladni_models`` does)::
 
     import gymnasium
     import chladni_models  # noqa: F401  (registers the ids)
@@ -28,11 +27,11 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from ..plate_model import PlateModel
-from ..simulator import Simulator
-from .alignment import best_placement
-from .run import DEFAULT_SIZE_MM, uniform_start
-from .shapes import target_points
+from chladni_models.assembly.alignment import best_placement
+from chladni_models.assembly.run import DEFAULT_SIZE_MM, uniform_start
+from chladni_models.assembly.shapes import target_points
+from chladni_models.plates.model import PlateModel
+from chladni_models.simulation.simulator import Simulator
 
 __all__ = ["ASSEMBLY_ENV_ID", "ASSEMBLY_MAX_PLAYS", "ShapeAssemblyEnv"]
 
@@ -134,3 +133,8 @@ class ShapeAssemblyEnv(gymnasium.Env):
         self._plays += 1
         info = self._info(off)
         return self._observation(), float(before - self._cost), info["success"] or info["failure"], False, info
+
+
+if ASSEMBLY_ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ASSEMBLY_ENV_ID, entry_point=f"{__name__}:ShapeAssemblyEnv",
+                       max_episode_steps=ASSEMBLY_MAX_PLAYS)

@@ -29,11 +29,10 @@ every predicted configuration is the closed-form 2-D Kabsch optimum (:func:`.ali
 
 :func:`controllability` is the diagnostic of what any controller can still do at a configuration, to first order:
 the effective rank of the notes' displacements in the shape space (rigid motions removed) and the fraction of the
-aligned squared error that a non-negative combination of plays can remove. On the 2020 plate and reference plate 0
-the rank is 11-16 whatever the particle count (``2 P - 3`` dimensions), and at the configurations both controllers
-end in after 1,500 plays 0-10 % of the error is correctable (``docs/assembly.md``, "What the benchmark says").
-:func:`quiet_placement` is the placement of the shape that a mix of notes deforms least per play; the planner's
-``anchor_weight`` (off by default: it helps on one plate and not the other) pulls the shape towards it.
+aligned squared error that a non-negative combination of plays can remove. A rank far below the ``2 P - 3`` shape
+dimensions, or a small correctable fraction where the cost has stopped falling, says that a deeper search gains
+little there (what it finds on the lab's plates: ``docs/assembly.md``, "What the benchmark says").
+:func:`quiet_placement` is the placement of the shape that a mix of notes deforms least per play.
 """
 
 from __future__ import annotations
@@ -46,10 +45,10 @@ from typing import Any
 import numpy as np
 from scipy.optimize import nnls
 
-from ..plate_model import PlateModel
-from ..simulator import Simulator
-from .alignment import Placement, best_placement, kabsch_cost, refine_placement
-from .baseline import ShapeMembership
+from chladni_models.assembly.alignment import Placement, best_placement, kabsch_cost, refine_placement
+from chladni_models.assembly.baseline import ShapeMembership
+from chladni_models.plates.model import PlateModel
+from chladni_models.simulation.simulator import Simulator
 
 __all__ = ["AssemblyPlanner", "Controllability", "controllability", "quiet_placement"]
 
@@ -85,8 +84,6 @@ class AssemblyPlanner(ShapeMembership):
         When no sequence lowers the cost: ``escape_samples`` random openings of ``escape_random`` notes, each
         followed by ``escape_greedy`` plays of the one-play best note, are tried on the mean field, and the best
         that undercuts the current cost is followed (:meth:`escape`); 0 samples: a random note, as published.
-    per_play : bool
-        Score a sequence by its cost decrease per play instead of its lowest cost (measured: no better).
     commit : bool
         Play the chosen sequence out, re-checking before each play that what is left of it still promises to
         undercut the current cost (False: re-plan from scratch every play).
@@ -96,12 +93,6 @@ class AssemblyPlanner(ShapeMembership):
     edge_margin_mm, edge_weight : float
         Predicted particles closer to the plate's edge than the margin add ``edge_weight`` (mm^2 per mm^2)
         times the squared depth inside it to the score: the noise alone throws a particle there off the plate.
-    anchor_weight : float
-        Pull of the shape towards its quietest placement (:func:`quiet_placement`, found at the first play):
-        ``anchor_weight`` times ``n`` times the squared distance (mm^2) of the particles' mean from that
-        placement's centre is added to the score; the rotation stays free. 0 (default): no pull. Measured
-        (seed 0, 1,500 plays, ``docs/benchmarks.md``): 1.0 lowers the final RMS on reference plate 0 and raises it
-        on the 2020 plate, so it is off by default.
 
     Attributes
     ----------
@@ -116,9 +107,9 @@ class AssemblyPlanner(ShapeMembership):
     def __init__(self, *, model: PlateModel | str | os.PathLike[str] | Simulator, targets_mm: Any, depth: int = 4,
                  beam: int = 16, repeats: tuple[int, ...] = (1, 2, 4, 8, 16), noise_weight: float = 1.0,
                  search_every: int = 25, n_rotations: int = 16, escape_samples: int = 32,
-                 escape_random: int = 4, escape_greedy: int = 6, per_play: bool = False,
+                 escape_random: int = 4, escape_greedy: int = 6,
                  edge_margin_mm: float = 2.0, edge_weight: float = 100.0, commit: bool = True,
-                 hold: bool = True, anchor_weight: float = 0.0) -> None:
+                 hold: bool = True) -> None:
         self.simulator = model if isinstance(model, Simulator) else Simulator(model, noise="none", dtype=np.float64)
         self.n_notes = self.simulator.n_notes
         self.targets_mm = np.asarray(targets_mm, dtype=float).reshape(-1, 2)
@@ -135,14 +126,8 @@ class AssemblyPlanner(ShapeMembership):
         self.escape_samples, self.escape_random = int(escape_samples), int(escape_random)
         self.escape_greedy = int(escape_greedy)
         self._plan: list[int] = []
-        self.per_play = bool(per_play)
         self.edge_margin_mm, self.edge_weight = float(edge_margin_mm), float(edge_weight)
         self.commit, self.hold = bool(commit), bool(hold)
-        if not (np.isfinite(anchor_weight) and anchor_weight >= 0):
-            raise ValueError(f"anchor_weight must be a non-negative number, got {anchor_weight}")
-        self.anchor_weight = float(anchor_weight)
-        #: Centre of the quietest placement (mm), set at the first play when ``anchor_weight > 0``.
-        self.anchor_mm: np.ndarray | None = None
         self.best_path: list[int] = []
         self._current = float("nan")
         self.dropped: np.ndarray | None = None
@@ -165,11 +150,6 @@ class AssemblyPlanner(ShapeMembership):
         """
         xy = self._positions(xy_mm)
         kept = ~self.dropped
-        if self.anchor_weight > 0 and self.anchor_mm is None:
-            placed, drift = quiet_placement(self.simulator, self.targets_mm)
-            self.anchor_mm = placed.mean(0)
-            logger.info("anchoring the shape at (%.1f, %.1f) mm, first-order drift %.2g mm/play",
-                        *self.anchor_mm, drift)
         previous = None
         if self.last_placement is not None and self._kept is not None and self._kept.shape == kept.shape:
             # The assignment of the particles still in the shape (one that left frees its target).
@@ -198,7 +178,7 @@ class AssemblyPlanner(ShapeMembership):
         best = np.full(k, np.inf)
         # The noise variance each note adds, taken where the particles are now: the noise field varies over
         # millimetres, a few plays move the particles a fraction of that, and one evaluation instead of one per
-        # level halves the time of the search.
+        # level saves much of the search's time (docs/assembly.md, the planner's point 2).
         added = np.zeros(k)
         if self.noise_weight > 0:
             std = np.asarray(self.simulator.noise_std(np.broadcast_to(xy, (k, *xy.shape)), notes), dtype=float)
@@ -215,7 +195,7 @@ class AssemblyPlanner(ShapeMembership):
             score = kabsch_cost(source, predicted) + self.noise_weight * var + self._edge(predicted)
             score[off.any(-1) | ~np.isfinite(score)] = np.inf
             starts = np.broadcast_to(notes if level == 0 else first[:, None], (b, k)).ravel()
-            scaled = self._per_play(score, level + 1).ravel()
+            scaled = score.ravel()
             np.minimum.at(best, starts, scaled)
             children = np.column_stack([np.repeat(paths, k, axis=0), np.tile(notes, b)])
             top = int(np.argmin(scaled))
@@ -240,7 +220,7 @@ class AssemblyPlanner(ShapeMembership):
                     safe = np.where(alive[:, None, None], states, 0.0)
                     score = np.where(alive, kabsch_cost(source, safe) + self.noise_weight * r * added
                                      + self._edge(safe), np.inf)
-                    scaled = self._per_play(score, r)
+                    scaled = score
                     np.minimum(best, scaled, out=best)
                     top = int(np.argmin(scaled))
                     if scaled[top] < lowest:
@@ -249,23 +229,13 @@ class AssemblyPlanner(ShapeMembership):
 
     def _edge(self, xy: np.ndarray) -> np.ndarray:
         """The position penalty of configurations (..., n, 2), mm^2: ``edge_weight`` times the squared depth inside
-        the edge margin, plus the anchor's pull (``anchor_weight`` n |mean - anchor|^2) when there is one."""
-        anchor = np.zeros(xy.shape[:-2])
-        if self.anchor_mm is not None and self.anchor_weight > 0:
-            offset = xy.mean(-2) - self.anchor_mm
-            anchor = self.anchor_weight * xy.shape[-2] * np.sum(offset * offset, axis=-1)
+        the edge margin."""
         if self.edge_margin_mm <= 0 or self.edge_weight == 0:
-            return anchor
+            return np.zeros(xy.shape[:-2])
         w, h = self.simulator.plate_size_mm
         gap = np.minimum(np.minimum(xy[..., 0], w - xy[..., 0]), np.minimum(xy[..., 1], h - xy[..., 1]))
         depth = np.clip(self.edge_margin_mm - gap, 0.0, None)
-        return anchor + self.edge_weight * np.sum(depth * depth, axis=-1)
-
-    def _per_play(self, score: np.ndarray, plays: int) -> np.ndarray:
-        """A score reached after ``plays`` plays as the one-play score of the same rate of progress."""
-        if not self.per_play:
-            return score
-        return self._current - (self._current - score) / plays
+        return self.edge_weight * np.sum(depth * depth, axis=-1)
 
     def _path_cost(self, xy: np.ndarray, source: np.ndarray, notes: list[int]) -> float:
         """Lowest predicted cost along a sequence of notes from ``xy`` (inf once a particle leaves the plate)."""
@@ -345,7 +315,7 @@ class AssemblyPlanner(ShapeMembership):
             return self._plan.pop(0)
         if self.hold and np.isfinite(best[note]):
             # Nothing found lowers the cost: the note that raises it least holds the shape against the noise,
-            # where a random note (the published fallback) can undo hundreds of plays at once.
+            # where a random note (the published fallback) can undo the gains of many plays at once.
             return note
         return int(rng.integers(self.n_notes))
 
@@ -464,7 +434,7 @@ def quiet_placement(simulator: Any, targets_mm: Any, margin_mm: float = 3.0, n_t
     drift_mm : float
         Its drift, mm RMS per play (inf when every candidate takes a target off the plate).
     """
-    from .alignment import rotation_matrix
+    from chladni_models.assembly.alignment import rotation_matrix
 
     targets = np.asarray(targets_mm, dtype=float).reshape(-1, 2)
     if targets.shape[0] < 2 or not np.isfinite(targets).all():

@@ -1,26 +1,25 @@
 """The report of an assembly run: the configurations over the plate, the cost curve, an animation and the page.
 
 :func:`write_assembly_outputs` fills a folder (``chladni assemble --out RUN``; the caller builds it aside and
-swaps it in, :func:`chladni_models.fileio.atomic_folder`) with
+swaps it in, :func:`chladni_models.core.fileio.atomic_folder`) with
 
 - ``trajectories.parquet``: :data:`.run.ASSEMBLY_TRAJECTORIES`, with the run's parameters, measures and
-  provenance in its metadata (:func:`chladni_models.tables.table_metadata`);
+  provenance in its metadata (:func:`chladni_models.core.tables.table_metadata`);
 - ``cost.csv``: one row per time (``play`` 0 .. T): the note played next, the aligned cost (mm^2), the RMS
   distance (mm), the particles in the shape and the planning time of that play (ms, wall and CPU);
 - ``summary.json``: the parameters and measures (:func:`.run.assembly_summary`);
 - ``configurations.png`` (start, intermediate, final configuration over the plate with the aligned targets),
   ``cost.png`` (the RMS per play) and ``animation.gif`` (matplotlib's PillowWriter; ``animation.mp4`` by OpenCV
   when Pillow is missing);
-- ``index.html``: the page with the measures and every figure embedded, so it opens on its own.
+- ``index.html``: the page with the measures and every figure embedded, so it opens on its own (style,
+  skeleton, images and numbers from :mod:`chladni_models.report.kit`, as the other pages).
 
-Figures follow the plate conventions of :mod:`chladni_models.plotting`: axes in mm, origin at the plate's
+Figures follow the plate conventions of :mod:`chladni_models.plates.plotting`: axes in mm, origin at the plate's
 top-left corner, y down.
 """
 
 from __future__ import annotations
 
-import base64
-import datetime as _dt
 import html
 import json
 import logging
@@ -31,11 +30,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .._version import __version__
-from ..fileio import json_safe, provenance, write_parquet_table
-from ..plate_model import PlateModel
-from ..tables import ASSEMBLY_TRAJECTORIES, table_metadata
-from .run import ASSEMBLED_RMS_MM, AssemblyRun, assembly_frame, assembly_summary
+# Named as a module, so that tests/test_layering.py sees this page depend on the kit alone (imports of the
+# core only), not on the report package and its writer.
+import chladni_models.report.kit as kit
+from chladni_models.assembly.run import ASSEMBLED_RMS_MM, AssemblyRun, assembly_frame, assembly_summary
+from chladni_models.core.fileio import json_safe, provenance, write_parquet_table
+from chladni_models.core.tables import ASSEMBLY_TRAJECTORIES, table_metadata
+from chladni_models.plates.model import PlateModel
 
 __all__ = ["ANIMATION_FRAMES", "write_assembly_outputs"]
 
@@ -46,14 +47,14 @@ ANIMATION_FRAMES = 80
 
 
 def _plt() -> Any:
-    from ..plotting import pyplot
+    from chladni_models.plates.plotting import pyplot
 
     return pyplot()
 
 
 def _draw_configuration(ax: Any, run: AssemblyRun, t: int, plate_size_mm: tuple[float, float],
                         title: str, legend: bool) -> None:
-    from ..plotting import plate_axes
+    from chladni_models.plates.plotting import plate_axes
 
     r = run.result
     kept, lost = r.in_shape_mask[t], r.lost_mask[t]
@@ -75,7 +76,7 @@ def _draw_configuration(ax: Any, run: AssemblyRun, t: int, plate_size_mm: tuple[
 def fig_configurations(run: AssemblyRun, times: list[int],
                        plate_size_mm: tuple[float, float], path: Path) -> Path:
     """Start, intermediate and final configuration over the plate, side by side."""
-    from ..plotting import save_figure
+    from chladni_models.plates.plotting import save_figure
 
     plt = _plt()
     fig, axes = plt.subplots(1, len(times), figsize=(4.2 * len(times), 4.4))
@@ -88,7 +89,7 @@ def fig_configurations(run: AssemblyRun, times: list[int],
 
 def fig_cost(run: AssemblyRun, path: Path) -> Path:
     """RMS distance to the aligned targets after each play (log scale), with the 1 mm line."""
-    from ..plotting import save_figure
+    from chladni_models.plates.plotting import save_figure
 
     plt = _plt()
     r = run.result
@@ -159,62 +160,58 @@ def _cost_frame(run: AssemblyRun) -> pd.DataFrame:
                          "plan_cpu_ms": np.append(r.plan_cpu_ms, np.nan)})
 
 
-def _embed(path: Path, alt: str) -> str:
-    mime = {".png": "image/png", ".gif": "image/gif"}.get(path.suffix)
-    if mime is None:
-        return f'<p><a href="{html.escape(path.name)}">{html.escape(path.name)}</a> ({html.escape(alt)})</p>'
-    data = base64.b64encode(path.read_bytes()).decode()
-    return f'<img alt="{html.escape(alt)}" src="data:{mime};base64,{data}">'
-
-
-_STYLE = ("body{font-family:system-ui,sans-serif;max-width:1150px;margin:auto;padding:1em 1.5em;color:#1a1a1a;"
-          "line-height:1.45} table{border-collapse:collapse} td,th{border:1px solid #ccc;padding:4px 8px;"
-          "text-align:left} th{background:#f3f3f3} figure img{max-width:100%;height:auto} "
-          "figcaption{color:#333;font-size:.93em} code{font-size:.9em;overflow-wrap:anywhere}")
+def _media(path: Path, alt: str) -> str:
+    """An image embedded in the page; any other file (the MP4 written without Pillow) linked beside it."""
+    if path.suffix.lower() in kit.IMAGE_TYPES:
+        return kit.embed_image(path, alt)
+    # Not embedded: a video as a data URI would double the page's size and some browsers will not play it.
+    return f'<p><a href="{html.escape(path.name)}">{html.escape(path.name)}</a> ({html.escape(alt)})</p>'
 
 
 def _page(run: AssemblyRun, summary: dict[str, Any], figures: dict[str, Path], model_path: str | None,
           model_sha: str | None, command: str | None) -> str:
+    """The page (:func:`chladni_models.report.kit.page`): the measures in words and as a table, the figures and
+    the provenance."""
     p = run.parameters
     s = summary
-    reached = (f"did not reach {ASSEMBLED_RMS_MM:g} mm" if s["plays_to_1mm"] is None else
-               f"first reached {ASSEMBLED_RMS_MM:g} mm after {s['plays_to_1mm']} plays")
-    title = f"Assembly of {p['particles']} particles into {html.escape(str(p['shape']))}: {p['controller']}"
-    lead = (f"<p><b>Final RMS distance to the aligned targets {s['final_rms_mm']:.2f} mm</b> (from "
-            f"{s['start_rms_mm']:.2f} mm at the start) after {s['plays']} plays; {s['within_1mm_fraction']:.0%} of "
+    reached = (f"did not reach {kit.mm(ASSEMBLED_RMS_MM)}" if s["plays_to_1mm"] is None else
+               f"first reached {kit.mm(ASSEMBLED_RMS_MM)} after {s['plays_to_1mm']} plays")
+    title = f"Assembly of {p['particles']} particles into {p['shape']}: {p['controller']}"
+    # This page has always written its percentages without the space ("40%"): kept, so its numbers read the same.
+    within = kit.percent(s["within_1mm_fraction"], space=False)
+    lead = (f"<p><b>Final RMS distance to the aligned targets {kit.mm(s['final_rms_mm'], 2)}</b> (from "
+            f"{kit.mm(s['start_rms_mm'], 2)} at the start) after {s['plays']} plays; {within} of "
             f"the particles within 1 mm of their targets; the RMS {reached}; "
             f"{s['dropped']} particle(s) dropped from the shape, {s['lost']} of them off the plate.</p>")
-    rows = [("controller", p["controller"]), ("shape", f"{p['shape']}, {p['size_mm']:g} mm"),
+    rows = [("controller", p["controller"]), ("shape", f"{p['shape']}, {kit.mm(p['size_mm'])}"),
             ("particles", p["particles"]), ("start", p["start"]), ("plays", p["max_plays"]), ("seed", p["seed"]),
-            ("noise", p["noise"]), ("final RMS (mm)", f"{s['final_rms_mm']:.3f}"),
-            ("within 1 mm", f"{s['within_1mm_fraction']:.0%}"), ("dropped / lost", f"{s['dropped']} / {s['lost']}"),
-            ("plays to RMS <= 1 mm", "-" if s["plays_to_1mm"] is None else s["plays_to_1mm"]),
-            ("planning time per play (ms)", f"median {s['plan_ms_median']:.1f}, mean {s['plan_ms_mean']:.1f}, "
-                                            f"95th percentile {s['plan_ms_p95']:.1f} (wall); CPU median "
-                                            f"{s['plan_cpu_ms_median']:.1f}, mean {s['plan_cpu_ms_mean']:.1f}")]
+            ("noise", p["noise"]), ("final RMS (mm)", kit.fixed(s["final_rms_mm"], 3)),
+            ("within 1 mm", within), ("dropped / lost", f"{s['dropped']} / {s['lost']}"),
+            ("plays to RMS <= 1 mm", kit.MISSING if s["plays_to_1mm"] is None else s["plays_to_1mm"]),
+            ("planning time per play (ms)", f"median {kit.fixed(s['plan_ms_median'], 1)}, mean "
+                                            f"{kit.fixed(s['plan_ms_mean'], 1)}, 95th percentile "
+                                            f"{kit.fixed(s['plan_ms_p95'], 1)} (wall); CPU median "
+                                            f"{kit.fixed(s['plan_cpu_ms_median'], 1)}, mean "
+                                            f"{kit.fixed(s['plan_cpu_ms_mean'], 1)}")]
     if p.get("rig"):
         # A run on a rig (chladni assemble --rig): where it played, where its session is, the loop's latency.
         latency = p.get("latency_ms_p99")
         rows[1:1] = [("played on the rig", p["rig"]),
                      ("session", f"{p.get('session')} ({p.get('session_plays', 0)} plays recorded)"),
-                     ("loop latency, frame to note (ms)", "-" if latency is None else f"p99 {latency:.1f}")]
-    table = "<table>" + "".join(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(str(v))}</td></tr>"
-                                for k, v in rows) + "</table>"
+                     ("loop latency, frame to note (ms)", kit.MISSING if latency is None else
+                      f"p99 {kit.fixed(latency, 1)}")]
+    table = kit.table_html([(html.escape(str(k)), html.escape(str(v))) for k, v in rows], row_headers=True)
     figs = [("configurations", "Start, intermediate and final configuration over the plate: particles (dots) and "
                                "their targets after optimal assignment, rotation and translation (+)."),
             ("cost", "RMS distance of the particles in the shape to their aligned targets after each play."),
             ("animation", "The run, sampled evenly over the plays.")]
-    body = "".join(f"<figure>{_embed(figures[k], k)}<figcaption>{c}</figcaption></figure>" for k, c in figs
-                   if k in figures)
-    created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-    prov = (f"<h2>Provenance</h2><ul><li>command: <code>{html.escape(command or '-')}</code></li>"
-            f"<li>plate model: <code>{html.escape(str(model_path or 'given in memory'))}</code>"
-            + (f", sha256 <code>{model_sha}</code>" if model_sha else "") + "</li>"
-            f"<li>chladni-models {html.escape(__version__)}, {created}</li>"
-            "<li>files: <code>trajectories.parquet</code>, <code>cost.csv</code>, <code>summary.json</code></li>"
-            "</ul>")
-    return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{title}</title><style>{_STYLE}'
-            f"</style></head><body><h1>{title}</h1>{lead}{table}{body}{prov}</body></html>\n")
+    body = "".join(kit.figure(_media(figures[k], k), c) for k, c in figs if k in figures)
+    prov = kit.provenance_section([
+        f"command: <code>{html.escape(command or '-')}</code>",
+        f"plate model: {kit.source_html(model_path or 'given in memory', model_sha)}",
+        kit.package_line(),
+        "files: <code>trajectories.parquet</code>, <code>cost.csv</code>, <code>summary.json</code>"])
+    return kit.page(title, f"{lead}{table}{body}{prov}")
 
 
 def write_assembly_outputs(run: AssemblyRun, plate: PlateModel, folder: str | Path, *,

@@ -20,19 +20,19 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..controllers import ROLLOUT_MAX_BYTES
-from ..errors import InputError
-from ..plate_model import PlateModel
-from ..simulator import Simulator, load_model
-from .baseline import AcoShapeController, AssemblyResult, rollout_assembly
-from .planner import AssemblyPlanner
-from .shapes import target_points
+from chladni_models.assembly.baseline import AcoShapeController, AssemblyResult, rollout_assembly
+from chladni_models.assembly.planner import AssemblyPlanner
+from chladni_models.assembly.shapes import target_points
+from chladni_models.core.errors import InputError
+from chladni_models.core.task import RIG_LOST_PLAYS
+from chladni_models.plates.model import PlateModel
+from chladni_models.simulation.rollout import ROLLOUT_MAX_BYTES
+from chladni_models.simulation.simulator import Simulator, load_model
 
 __all__ = [
     "ASSEMBLY_CONTROLLERS",
     "DEFAULT_SIZE_MM",
     "INNER_FRACTION",
-    "RIG_LOST_PLAYS",
     "AssemblyRun",
     "assembly_frame",
     "assembly_summary",
@@ -95,17 +95,14 @@ class AssemblyRun:
     parameters: dict[str, Any] = field(default_factory=dict)
 
 
-#: Plays in a row a particle may stay lost by a rig's tracker before it leaves the shape.
-RIG_LOST_PLAYS = 3
 
 
 class _RigPlays:
     """A rig in the place of the simulator of :func:`rollout_assembly`: ``step`` plays the note on the rig and
     returns the tracked positions. A particle seen off the plate leaves the shape, and so does one the tracker
     has lost (``TrackState.lost``) after each of ``lost_plays`` plays in a row: in a crowd a ball is missed for a
-    play's frames where it touches another and found again after the next play (measured on the virtual rig: 25
-    particles into a ring, every loss of 300 plays lasted one play), while the simulation's off-plate flag is for
-    good."""
+    play's frames where it touches another and found again after the next play (as measured on the virtual rig:
+    docs/assembly.md, "On a rig"), while the simulation's off-plate flag is for good."""
 
     def __init__(self, rig: Any, lost_plays: int = RIG_LOST_PLAYS) -> None:
         self.rig = rig
@@ -125,7 +122,7 @@ class _RigPlays:
 def check_assembly(plate_size_mm: tuple[float, float], targets_mm: np.ndarray, max_plays: int) -> None:
     """Refuse a run that cannot be made before anything is played: a shape (its target points ``targets_mm``,
     (N, 2) mm, centred anywhere) larger than the plate, or more plays than memory can keep the trajectories of
-    (34 bytes a play and particle, at most :data:`~chladni_models.controllers.ROLLOUT_MAX_BYTES`).
+    (34 bytes a play and particle, at most :data:`~chladni_models.simulation.rollout.ROLLOUT_MAX_BYTES`).
 
     Raises
     ------
@@ -178,11 +175,12 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
         Keyword arguments of the controller.
     shape_name : str, optional
         How the parameters name the shape (default: ``str(shape)``).
-    rig : chladni_models.envs.Rig, optional
+    rig : chladni_models.simulation.env.Rig, optional
         Play on this rig (its ``reset`` places or homes the particles at the start, its ``play`` returns the
         tracked positions) instead of simulating ``model``; ``noise`` is then not used. The rig's
         ``max_plays_per_episode`` safety limit applies to the whole run. A particle leaves the shape when the
-        tracker sees it off the plate or has lost it after :data:`RIG_LOST_PLAYS` plays in a row.
+        tracker sees it off the plate or has lost it after
+        :data:`~chladni_models.core.task.RIG_LOST_PLAYS` plays in a row.
 
     Raises
     ------

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..errors import InputError
+from chladni_models.core.errors import InputError
 
 __all__ = ["BUILTIN_SHAPES", "builtin_mask", "read_mask", "read_points_csv", "target_points"]
 

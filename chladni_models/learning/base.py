@@ -23,27 +23,11 @@ from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from ..errors import InvalidParameterError
-from ..task import Task
+from chladni_models.core.errors import InvalidParameterError
+from chladni_models.core.task import Task
 
-__all__ = [
-    "CheckedConfig",
-    "EpisodeRecord",
-    "Interval",
-    "Learner",
-    "LinearEpsilonConfig",
-    "TrainingStateError",
-    "Transitions",
-    "array_like",
-    "check_training_state",
-    "from_tensor",
-    "generator_state",
-    "probe_states",
-    "scale_inputs",
-    "set_generator_state",
-    "task_goals",
-    "to_tensor",
-]
+__all__ = ["CheckedConfig", "EpisodeRecord", "Interval", "Learner", "LinearEpsilonConfig", "TrainingStateError",
+           "Transitions", "probe_states", "scale_inputs"]
 
 logger = logging.getLogger(__name__)
 

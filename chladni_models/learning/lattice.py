@@ -1,6 +1,6 @@
-"""The planning tools of the ``plan`` learner: a regular lattice over a box with bilinear interpolation, the
-sigma points of a move's spread, and value iteration (modified policy iteration) of the expected plays to a
-target. Nothing here knows of plates: the transition matrices are built by the learner from what it learnt.
+"""The planning tools of the ``plan`` learner: a regular lattice over a box with bilinear interpolation and the
+sigma points of a move's spread (the value iteration is :mod:`chladni_models.core.value_iteration`). Nothing here
+knows of plates: the transition matrices are built by the learner from what it learnt.
 """
 
 from __future__ import annotations
@@ -8,9 +8,8 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import scipy.sparse as sp
 
-__all__ = ["Lattice", "sigma_coordinates", "sigma_points", "solve_values"]
+__all__ = ["Lattice"]
 
 logger = logging.getLogger(__name__)
 
@@ -141,52 +140,3 @@ def sigma_coordinates(mean_mm: np.ndarray, spread_mm: np.ndarray) -> np.ndarray:
     np.add(mean_mm[..., 0], _SIGNS_X.reshape(along) * spread_mm[..., 0], out=points[0])
     np.add(mean_mm[..., 1], _SIGNS_Y.reshape(along) * spread_mm[..., 1], out=points[1])
     return points
-
-
-def solve_values(matrix: sp.csr_matrix, cost: np.ndarray, target: np.ndarray, value: np.ndarray, tol: float,
-                 max_updates: int, sweeps: int, max_value: float) -> tuple[np.ndarray, int, float]:
-    """Expected plays to the target on a lattice, by modified policy iteration from ``value``.
-
-    ``V = min_a [cost_a + P_a V]`` with ``V = 0`` on the target nodes and ``V <= max_value`` (the cap keeps
-    nodes without a way to the target finite). Each round is one Bellman update over every note, then ``sweeps``
-    evaluations of the policy it chose.
-
-    Parameters
-    ----------
-    matrix : csr matrix (A S, S)
-        Row ``a S + s``: probabilities of the successors of playing note a at node s (rows may sum to less than 1).
-    cost : array (A, S)
-        Cost of each play, plays.
-    target : bool array (S,)
-        Absorbing nodes with value 0.
-    value : array (S,)
-        Start of the iteration (the previous plan's values, or zeros).
-    tol, max_updates, sweeps, max_value : float, int, int, float
-
-    Returns
-    -------
-    value : array (S,)
-    updates : int
-        Bellman updates made.
-    residual : float
-        Largest change of the last update, plays.
-    """
-    a, s = cost.shape
-    arange = np.arange(s)
-    value = np.minimum(np.where(target, 0.0, value), max_value)
-    keep = sp.diags((~target).astype(float))
-    residual, updates = np.inf, 0
-    for updates in range(1, max_updates + 1):                              # noqa: B007 (returned)
-        q = cost + (matrix @ value).reshape(a, s)
-        policy = q.argmin(0)
-        new = np.minimum(q[policy, arange], max_value)
-        new[target] = 0.0
-        residual = float(np.max(np.abs(new - value)))
-        value = new
-        if residual < tol:
-            break
-        p_pi = (keep @ matrix[policy * s + arange]).tocsr()
-        c_pi = np.where(target, 0.0, cost[policy, arange])
-        for _ in range(sweeps):
-            value = np.minimum(c_pi + p_pi @ value, max_value)
-    return value, updates, residual

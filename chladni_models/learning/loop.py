@@ -3,7 +3,7 @@
 Only ``env.reset``, ``env.step``, ``env.observation_space`` and ``env.action_space`` are used: the learners
 see observations (particle positions, mm), rewards and episode ends, never the plate. The episode rules
 (arrival, the play limits, the 60-play return, the summary of a set of episodes) are those of
-:mod:`chladni_models.task`.
+:mod:`chladni_models.core.task`.
 
 Checkpoints (:class:`TrainingState`, ``train(..., checkpoint_every=N, on_checkpoint=...)``) and resuming
 (``train(..., resume=state)``) are bookkeeping of the loop, not something the learner sees: besides the
@@ -25,8 +25,10 @@ import gymnasium
 import numpy as np
 import torch
 
-from ..task import (
+from chladni_models.core.task import (
+    EVAL_EVERY,
     EVAL_MAX_PLAYS,
+    EVAL_ROLLOUTS,
     RETURN_PLAYS,
     TRAIN_MAX_PLAYS,
     EpisodeSummary,
@@ -35,7 +37,16 @@ from ..task import (
     reached,
     summarise,
 )
-from .base import EpisodeRecord, Learner, TrainingStateError, Transitions, from_tensor, probe_states, to_tensor
+from chladni_models.learning.algorithms import make_learner
+from chladni_models.learning.base import (
+    EpisodeRecord,
+    Learner,
+    TrainingStateError,
+    Transitions,
+    from_tensor,
+    probe_states,
+    to_tensor,
+)
 
 __all__ = ["EvaluationResult", "TrainingResult", "TrainingState", "evaluate", "run_episode", "train"]
 
@@ -108,7 +119,7 @@ class EvaluationResult(NamedTuple):
     plays : int array
         Plays until the end of the rollout.
     return_60 : array
-        Summed reward of the first 60 plays (:data:`~chladni_models.task.RETURN_PLAYS`), mm.
+        Summed reward of the first 60 plays (:data:`~chladni_models.core.task.RETURN_PLAYS`), mm.
     off_plate : bool array
         Whether the rollout ended with a particle lost.
     max_plays : int
@@ -122,7 +133,7 @@ class EvaluationResult(NamedTuple):
     max_plays: int
 
     def summary(self) -> EpisodeSummary:
-        """The summary of the rollouts (:func:`chladni_models.task.summarise`)."""
+        """The summary of the rollouts (:func:`chladni_models.core.task.summarise`)."""
         return summarise(self.success, self.off_plate, self.plays, self.return_60, self.max_plays)
 
 
@@ -137,7 +148,7 @@ def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts
     """``rollouts`` episodes of ``policy`` from reset seeds ``seed, seed + 1, ...``, at most ``max_plays`` plays
     each: the per-rollout results. ``on_reset`` is called at the start of each (see :func:`run_episode`).
 
-    On a vector environment without autoreset (:class:`~chladni_models.envs.PlateVectorEnv`, as
+    On a vector environment without autoreset (:class:`~chladni_models.simulation.env.PlateVectorEnv`, as
     ``gymnasium.make_vec`` builds it) the rollouts are played ``env.num_envs`` at a time, rollout ``i`` still the
     episode of reset seed ``seed + i``: the same results as one at a time on the single environment, in a
     fraction of the time. ``batch_policy`` then chooses the notes of all the rollouts that go on at once (a
@@ -297,7 +308,8 @@ class TrainingState:
 
 
 def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays: int = TRAIN_MAX_PLAYS,
-          eval_env: Any = None, eval_every: int = 5, eval_rollouts: int = 10, eval_max_plays: int = EVAL_MAX_PLAYS,
+          eval_env: Any = None, eval_every: int = EVAL_EVERY, eval_rollouts: int = EVAL_ROLLOUTS,
+          eval_max_plays: int = EVAL_MAX_PLAYS,
           snapshot_episodes: tuple[int, ...] = (), progress: bool = False, checkpoint_every: int = 0,
           on_checkpoint: Callable[[TrainingState], None] | None = None,
           resume: TrainingState | None = None) -> TrainingResult:
@@ -345,8 +357,6 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
         ``resume`` is not a state of this algorithm and task, or is past ``episodes`` (a :class:`ValueError`).
     """
     from tqdm import tqdm
-
-    from . import make_learner  # the registry imports this module
 
     n_notes = int(env.action_space.n)
     learner = make_learner(task, n_notes, config, seed)

@@ -3,7 +3,7 @@ every note, with optimism where the data are thin driving the exploration.
 
 Still model-free in the paper's sense: it sees only the environment's transitions (positions before and after
 each play, the episode ends) and the task (targets, tolerance, nominal start), never a plate model. From the
-transitions it learns, per note, on the normalised RBF features of the ``nfq`` learner (:class:`~.rbf.RBFNetwork`,
+transitions it learns, per note, on the normalised RBF features of the ``nfq`` learner (:class:`~.nfq.RBFNetwork`,
 ridge regression with Woodbury updates): the mean move ``m_a(s)``, the mean squared move (hence the spread
 ``sigma_a(s)``), the risk of losing the particle, and a soft count ``n_a(s)`` of the plays made near ``s``. On a
 lattice over the manipulation box it then solves, per particle, the expected number of plays to the target
@@ -15,31 +15,19 @@ model). Plays choose the note of least ``1 + L r_a + E V(next)`` at the particle
 lookahead on the plan); for several particles the particles' values are summed (or their squares: far particles
 weigh more and an arrived one is held).
 
-Exploration is mostly optimism in the face of uncertainty: while training, a note played fewer
-than about ``prior_plays`` times near ``s`` is assumed to move the particle up to ``optimism_mm`` further along
-the plan's way to the target (``optimism_mm * prior / (prior + n_a(s))``), in the training plan's value
-iteration as well as in the choice of the play. The optimism thus propagates along the plan: a region is
-visited only when untried notes there could shorten the way to the target, so the plays concentrate around the
-route and the start rather than covering the box. Since the optimism only proposes notes that might move the
-particle towards the target, a fifth of the training plays after the first ``epsilon_from_episode`` episodes
-are random notes (``epsilon``), which also try the others. The evaluated (greedy) policy plans on the learnt statistics
-alone, corrected near where its episode has played by what those plays did (``memory_radius_mm``: where the RBF
-units blur a field that turns within a unit's width, it stops counting on a wrong move after a play or two
-instead of stalling). Training episodes can also first steer back to the nominal start (``start_fraction``), so
-that the route from the evaluation start is what gets explored, and some play the greedy policy
-(``greedy_fraction``), so that its mistakes become data where they matter. Optionally (``frontier_fraction``)
-stretches of training plays follow a third plan, to the nearest part of the box where little was played, and
-play random notes there: routes that lead away from the target first are found that way (measured in
-docs/benchmarks.md).
+Exploration is mostly optimism in the face of uncertainty: while training, a note played fewer than about
+``prior_plays`` times near ``s`` is assumed to move the particle up to ``optimism_mm`` further along the plan's
+way to the target (``optimism_mm * prior / (prior + n_a(s))``), in the training plan's value iteration as well as
+in the choice of the play, so the plays concentrate around the route and the start rather than covering the box.
+Random notes (``epsilon``, after ``epsilon_from_episode`` episodes) also try the notes that move the particle
+elsewhere. The evaluated (greedy) policy plans on the learnt statistics alone, corrected near where its episode
+has played by what those plays did (``memory_radius_mm``, :mod:`.plan_memory`). Training episodes can also first
+steer back to the nominal start (``start_fraction``), so that the route from the evaluation start is what gets
+explored, and some play the greedy policy (``greedy_fraction``), so that its mistakes become data where they
+matter.
 
-Read top to bottom: :class:`PlanConfig`, :class:`MoveStatistics` (the regression), :class:`EpisodeMemory` (the
-greedy policy's memory of its episode), :class:`PlanLearner` (planning, acting, learning, persistence); the
-lattice and the value iteration are :mod:`.lattice`.
-
-Why this module is long: it is one algorithm, read top to bottom as the project's learners are (one per file);
-its configuration documents every field, and the three plans (greedy, optimistic, the way back to the start)
-share the statistics and the lookahead. The seam along which it would split is the memory, which the learner
-alone uses.
+Read top to bottom: :class:`PlanConfig`, :class:`MoveStatistics` (the regression), :class:`PlanLearner`
+(planning, acting, learning, persistence); the lattice is :mod:`.lattice`.
 """
 
 from __future__ import annotations
@@ -52,9 +40,10 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from ..errors import InvalidParameterError
-from ..task import Task, reached
-from .base import (
+from chladni_models.core.errors import InvalidParameterError
+from chladni_models.core.task import Task, ended_lost, reached
+from chladni_models.core.value_iteration import ValueSolution, solve_values
+from chladni_models.learning.base import (
     AT_LEAST_ONE,
     NON_NEGATIVE,
     POSITIVE,
@@ -69,15 +58,15 @@ from .base import (
     task_goals,
     to_tensor,
 )
-from .lattice import Lattice, sigma_coordinates, sigma_points, solve_values
-from .rbf import RBFConfig, RBFNetwork
+from chladni_models.learning.lattice import Lattice, sigma_coordinates
+from chladni_models.learning.nfq import RBFConfig, RBFNetwork
+from chladni_models.learning.plan_memory import EpisodeMemory, correct_rollouts
 
 __all__ = ["MoveStatistics", "PlanConfig", "PlanLearner"]
 
 logger = logging.getLogger(__name__)
 
-#: Planning lattice nodes at most (each holds every note's learnt statistics and lattice transitions, 5-15 kB a
-#: node with 52 notes: 100,000 nodes are about a GB; the default box has 1,400).
+#: Planning lattice nodes at most (a node holds every note's statistics and transitions: 100,000 are about a GB).
 MAX_LATTICE_NODES = 100_000
 
 
@@ -89,12 +78,10 @@ class PlanConfig(CheckedConfig):
         "rbf_spacing_mm": POSITIVE, "rbf_width_mm": POSITIVE, "rbf_margin_mm": NON_NEGATIVE, "rbf_ridge": POSITIVE,
         "lattice_mm": POSITIVE, "loss_plays": NON_NEGATIVE, "wall_plays_per_mm": NON_NEGATIVE,
         "max_value_plays": POSITIVE, "optimism_mm": NON_NEGATIVE, "prior_plays": POSITIVE,
-        "greedy_prior_plays": NON_NEGATIVE, "greedy_spread": NON_NEGATIVE, "epsilon": PROBABILITY,
+        "greedy_prior_plays": NON_NEGATIVE, "epsilon": PROBABILITY,
         "epsilon_from_episode": NON_NEGATIVE, "start_fraction": PROBABILITY, "greedy_fraction": PROBABILITY,
         "greedy_from_episode": NON_NEGATIVE, "memory_radius_mm": NON_NEGATIVE, "memory_prior_plays": POSITIVE,
-        "memory_surprise": NON_NEGATIVE, "memory_reset_mm": POSITIVE, "frontier_fraction": PROBABILITY,
-        "frontier_plays": NON_NEGATIVE, "frontier_stretch_plays": AT_LEAST_ONE,
-        "frontier_from_episode": NON_NEGATIVE, "start_plays": NON_NEGATIVE, "start_radius_mm": POSITIVE,
+        "memory_reset_mm": POSITIVE, "start_plays": NON_NEGATIVE, "start_radius_mm": POSITIVE,
         "plan_dense_episodes": NON_NEGATIVE, "plan_every": AT_LEAST_ONE, "plan_fraction": NON_NEGATIVE,
         "combine": ("summed", "squared"), "plan_tol": POSITIVE, "plan_max_updates": AT_LEAST_ONE,
         "plan_sweeps": NON_NEGATIVE}
@@ -125,19 +112,14 @@ class PlanConfig(CheckedConfig):
     #: Pessimism of the greedy (evaluated) policy: a note's learnt move counts ``n / (n + greedy_prior_plays)``
     #: after a soft count of n plays nearby, so the plan keeps to where it has seen the notes work (0 = off).
     greedy_prior_plays: float = 1.0
-    #: More pessimism of the greedy policy: a note's move counts ``greedy_spread`` times its learnt spread (the
-    #: noise, and the misfit where the field turns within a unit's width) less along the plan's way (0 = off).
-    greedy_spread: float = 0.0
     #: Probability of a uniformly random note in a training play (see ``epsilon_from_episode``; 0 = none). The
     #: optimism only proposes notes that might move the particle towards the target; random notes also try
-    #: those that move it elsewhere, where the learnt route stalls or a shorter one begins (measured in
-    #: docs/benchmarks.md: 0.2 against 0-0.4 on reference plates 0-4, confirmed on plates 5-7).
+    #: those that move it elsewhere, where the learnt route stalls or a shorter one begins (docs/learning.md).
     epsilon: float = 0.2
     #: Random notes (``epsilon``) only in the episodes after this many: before, the plays are better spent on
-    #: the route the optimism finds (from the start, the real plate after 20 episodes needs 1.11x DP's plays
-    #: instead of 1.05x).
+    #: the route the optimism finds.
     epsilon_from_episode: int = 20
-    #: Probability that a training episode first steers back to the nominal start (see ``start_plan``) before it
+    #: Probability that a training episode first steers back to the nominal start (an optimistic plan to it) before it
     #: plans towards the target: the route from the evaluation start is what gets explored.
     start_fraction: float = 0.5
     #: Probability that a training episode plays the greedy (evaluated) policy, after its way back to the start
@@ -145,7 +127,7 @@ class PlanConfig(CheckedConfig):
     #: its plays there become data (0 = never).
     greedy_fraction: float = 0.25
     #: Greedy training episodes only from this episode on: before, the plan knows too little for its route to be
-    #: worth the plays (at 0: real plate, 20 episodes, 2 of 5 seeds at 0 %), and optimism explores instead.
+    #: worth the plays, and optimism explores instead.
     greedy_from_episode: int = 20
     #: The greedy policy remembers the plays of its episode and corrects the learnt moves by them near where they
     #: were made: note a's move at s becomes ``(memory_prior_plays m_a(s) + sum_j k_j d_j) / (memory_prior_plays
@@ -155,47 +137,23 @@ class PlanConfig(CheckedConfig):
     memory_radius_mm: float = 1.0
     #: Weight of the learnt move against the episode's plays, plays (see ``memory_radius_mm``).
     memory_prior_plays: float = 1.0
-    #: Only surprises are remembered: plays whose observed move differs from the learnt one by more than this
-    #: many times the learnt spread (at least 0.1 mm); where the learnt moves are right, the policy is then
-    #: what it is without memory (0 = every play is remembered).
-    memory_surprise: float = 0.0
     #: A position that differs from the last one plus the move expected of the last note by more than this, mm,
     #: starts a new episode for the memory (a reset: the policy is not told of them).
     memory_reset_mm: float = 2.0
-    #: Frontier exploration: probability that a stretch of ``frontier_stretch_plays`` optimistic training plays
-    #: (after ``frontier_from_episode`` episodes) instead follows a plan to the frontier, the lattice nodes near
-    #: which fewer than ``frontier_plays`` plays of any note were made, and plays random notes once there (0 =
-    #: never). The optimism and the random notes explore around the learnt route; the frontier plan takes the
-    #: particle beyond it, where a route that first leads away from the target may lie (docs/benchmarks.md:
-    #: 0.75 from episode 0 with ``rbf_margin_mm`` 12 takes reference plate 3 from 1.60x DP's plays to 1.41x;
-    #: not the default: the wider box costs the real plate's 20-episode target, and ref1 lost a seed's success).
-    frontier_fraction: float = 0.0
-    #: See ``frontier_fraction``: soft count of the plays of all notes near a node below which it is frontier.
-    frontier_plays: float = 3.0
-    #: See ``frontier_fraction``: plays per stretch (a new episode begins a new stretch).
-    frontier_stretch_plays: int = 25
-    #: See ``frontier_fraction``: frontier stretches only in the episodes after this many.
-    frontier_from_episode: int = 20
     #: Plays at most of the way back to the nominal start (the episode then plans towards the target).
     start_plays: int = 40
     #: Distance to the nominal start at which the way back ends, mm.
     start_radius_mm: float = 2.0
-    #: The way back to the start is planned as the way to the target is (optimistic value iteration towards the
-    #: start: one more plan per particle); False: myopic, the note of most optimistic progress towards it.
-    start_plan: bool = True
     #: Re-plan after every one of the first this many episodes ...
     plan_dense_episodes: int = 20
     #: ... and later after every this many episodes or ``plan_fraction`` of the episodes so far, whichever is more
     #: (the learnt statistics themselves update after every episode; the plans cost most of the training time).
     plan_every: int = 5
-    #: See ``plan_every``: 0.1 re-plans after episodes 1-20, 25, 30, ..., 50, 56, 63, 70, 78, ... (34 plans in 200).
+    #: See ``plan_every``: 0.1 re-plans after episodes 1-20, 25, 30, ..., 50, 56, 63, 70, 78, ...
     plan_fraction: float = 0.1
     #: Several particles: the plays still to go of the particles are "summed" or their squares ("squared":
     #: far particles weigh more, an arrived particle is held still).
     combine: str = "squared"
-    #: The plan's transitions spread each play over the four points mean +- spread (16 lattice nodes, 4 times the
-    #: work) instead of the mean alone (its 4 nodes); the choice of a play always uses the spread.
-    plan_spread: bool = False
     #: Stop the value iteration when no value changes by more than this, plays.
     plan_tol: float = 0.01
     #: Bellman updates per plan at most.
@@ -278,99 +236,6 @@ class MoveStatistics(RBFNetwork):
         return move, spread, risk, plays
 
 
-class EpisodeMemory:
-    """The plays of the current episode (positions, notes, observed moves), which correct the learnt moves near
-    where they were made (``PlanConfig.memory_radius_mm``). Episodes are told apart by :meth:`clear` (training)
-    or by a position that the last play cannot have led to (greedy rollouts, whose resets the policy does not
-    see)."""
-
-    def __init__(self) -> None:
-        self.clear()
-
-    def clear(self) -> None:
-        """Forget the episode."""
-        self._n = 0
-        self._xy = np.empty((16, 2))
-        self._note = np.empty(16, np.int64)
-        self._move = np.empty((16, 2))
-        self._last: tuple[np.ndarray, int, np.ndarray, np.ndarray] | None = None
-
-    def __len__(self) -> int:
-        """Plays remembered (one per particle and play)."""
-        return self._n
-
-    def _append(self, xy_mm: np.ndarray, note: int, move_mm: np.ndarray) -> None:
-        if self._n == len(self._note):          # grown by doubling: the arrays are read at every play
-            self._xy = np.concatenate([self._xy, np.empty_like(self._xy)])
-            self._note = np.concatenate([self._note, np.empty_like(self._note)])
-            self._move = np.concatenate([self._move, np.empty_like(self._move)])
-        self._xy[self._n] = xy_mm
-        self._note[self._n] = note
-        self._move[self._n] = move_mm
-        self._n += 1
-
-    def observe(self, xy_mm: np.ndarray, reset_mm: float, surprise: float) -> None:
-        """The particles are now at ``xy_mm`` (P, 2): the outcome of the last play, remembered where it differs
-        from the expected move by more than ``surprise`` times the expected spread (at least 0.1 mm), or (if no
-        play can have led there, by more than ``reset_mm``) the start of a new episode."""
-        if self._last is not None:
-            last_xy, note, expected, spread = self._last
-            move = xy_mm - last_xy
-            miss = np.sqrt(((move - expected) ** 2).sum(-1))                  # (P,) mm
-            if miss.max() > reset_mm:
-                self.clear()
-                return
-            limit = np.full_like(miss, -1.0)                  # without a threshold every play is remembered
-            if surprise > 0:
-                limit = surprise * np.maximum(np.sqrt((spread ** 2).sum(-1)), 0.1)
-            for p in np.flatnonzero(miss > limit):       # each particle's move is a sample of the note's field
-                self._append(last_xy[p], note, move[p])
-
-    def played(self, xy_mm: np.ndarray, note: int, expected_mm: np.ndarray, spread_mm: np.ndarray) -> None:
-        """Note ``note`` is played at ``xy_mm`` (P, 2), its expected moves ``expected_mm`` (P, 2) and their
-        spread ``spread_mm`` (P, 2)."""
-        self._last = (np.array(xy_mm, float), int(note), np.array(expected_mm, float), np.array(spread_mm, float))
-
-
-def correct_rollouts(memories: list[EpisodeMemory], xy_mm: np.ndarray, move: np.ndarray, radius_mm: float,
-                     prior_plays: float) -> np.ndarray:
-    """The learnt moves corrected by the episodes' plays near where they were made, for m rollouts at once:
-    rollout i's positions ``xy_mm[i]`` (P, 2) and learnt moves ``move[i P:(i + 1) P]`` (of (m P, A, 2)) by
-    ``memories[i]``, ``(prior * m_a + sum_k w_k d_k) / (prior + sum_k w_k)`` over that memory's plays k of note a,
-    ``w_k = exp(-|x - x_k|^2 / (2 radius^2))``; a rollout without plays keeps its moves. The numbers of one call
-    per rollout, bit for bit (one bincount whose bins are the rollouts' positions and notes: each bin sums its
-    rollout's plays in their order, as a bincount of that rollout alone does)."""
-    m, p_count = xy_mm.shape[:2]
-    n_notes = move.shape[1]
-    sizes = np.array([len(memory) for memory in memories])
-    if not sizes.any():
-        return move
-    # Pairs (position row q, entry e of q's rollout), row by row, each row's entries in their order.
-    rows = np.repeat(np.arange(m * p_count), np.repeat(sizes, p_count))
-    entries = [np.arange(n) for n in sizes]
-    entry_xy = np.concatenate([memory._xy[:n] for memory, n in zip(memories, sizes, strict=True)])
-    entry_note = np.concatenate([memory._note[:n] for memory, n in zip(memories, sizes, strict=True)])
-    entry_move = np.concatenate([memory._move[:n] for memory, n in zip(memories, sizes, strict=True)])
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    pick = np.concatenate([starts[i] + entries[i] for i in range(m) for _ in range(p_count)]).astype(np.intp)
-    flat_xy = xy_mm.reshape(-1, 2)
-    d2 = ((flat_xy[rows] - entry_xy[pick]) ** 2).sum(-1)
-    k = np.exp(-0.5 * d2 / radius_mm ** 2)
-    note = entry_note[pick]
-    seen = entry_move[pick]
-    base = rows * (3 * n_notes)
-    bins = np.concatenate([base + note, base + n_notes + note, base + 2 * n_notes + note])
-    sums = np.bincount(bins, np.concatenate([k, k * seen[:, 0], k * seen[:, 1]]),
-                       3 * n_notes * m * p_count).reshape(m * p_count, 3, n_notes)
-    weight = sums[:, 0]
-    total = np.stack([sums[:, 1], sums[:, 2]], axis=-1)
-    corrected = (prior_plays * move + total) / (prior_plays + weight)[..., None]
-    # A rollout without plays keeps the learnt moves as they are (prior * m / prior need not round to m).
-    empty = np.repeat(sizes == 0, p_count)
-    corrected[empty] = move[empty]
-    return corrected
-
-
 class PlanLearner:
     """The ``plan`` learner: one play of lookahead on value iteration over the learnt statistics.
 
@@ -417,10 +282,7 @@ class PlanLearner:
         self._start_nodes = dist <= config.start_radius_mm
         self.values_start = np.where(self._start_nodes, 0.0,
                                      np.maximum(dist - config.start_radius_mm, 0.0) / max(config.optimism_mm, 1e-3))
-        self.values_frontier = np.zeros_like(self.values_greedy)   # the frontier plan (``frontier_fraction``)
         self._update_gradients()
-        self._frontier_left = 0                      # plays left in the current stretch (``frontier_fraction``)
-        self._frontier_stretch = False               # the stretch follows the frontier plan
         self._returning = False                      # the episode is on its way back to the nominal start
         self._return_left = 0
         self._greedy_episode = False                 # the episode plays the greedy policy (``greedy_fraction``)
@@ -448,12 +310,8 @@ class PlanLearner:
             mean = mean + self._optimistic_shift(lat.nodes, grad, target, plays, optimism_mm)
         s, a = mean.shape[:2]
         mean = mean.transpose(1, 0, 2)                                         # (A, S, 2): rows a S + s
-        if c.plan_spread:
-            points = sigma_points(mean, np.minimum(spread.transpose(1, 0, 2), 4 * lat.h))  # (A, S, 4, 2)
-        else:
-            points = mean[..., None, :]                                         # (A, S, 1, 2)
-        idx, w = lat.weights(points)                                            # (A, S, K, 4)
-        w /= points.shape[-2]
+        points = mean[..., None, :]                                             # (A, S, 1, 2)
+        idx, w = lat.weights(points)                                            # (A, S, 1, 4)
         k = w.shape[-1] * w.shape[-2]
         # Duplicate entries (successors clipped onto an edge) add up in products: no need to sum them first.
         matrix = sp.csr_matrix((w.ravel(), idx.ravel(), np.arange(0, k * a * s + 1, k)), shape=(a * s, s))
@@ -465,16 +323,13 @@ class PlanLearner:
     def _trusted(self, xy_mm: np.ndarray, move: np.ndarray, spread: np.ndarray, plays: np.ndarray,
                  particle: int) -> np.ndarray:
         """The moves (m, A, 2) at positions (m, 2) that the greedy plan of ``particle`` counts on: in the box,
-        shrunk where seldom seen and ``greedy_spread`` times the spread shorter along the greedy plan's way."""
+        shrunk where seldom seen (``greedy_prior_plays``)."""
         c = self.config
         # Beyond the box (pushed out by noise) the moves are trusted as extrapolated: the way back is all that
         # matters there, and what was seldom seen is all there is.
         trusted = move
         if c.greedy_prior_plays > 0:
             trusted = trusted * (plays / (plays + c.greedy_prior_plays))[..., None]
-        if c.greedy_spread > 0:
-            way = self._descent(xy_mm, self._grad_greedy[particle], self.targets[particle])      # (m, 2)
-            trusted = trusted - c.greedy_spread * np.linalg.norm(spread, axis=-1, keepdims=True) * way[:, None, :]
         beyond = xy_mm - np.minimum(np.maximum(xy_mm, self.lattice.lo), self.lattice.hi)
         if not beyond.any():                                                    # (the usual case: all inside)
             return trusted
@@ -509,36 +364,26 @@ class PlanLearner:
         node_stats = self.stats.statistics(self.lattice.nodes)
         for p, target in enumerate(self.targets):
             shared, cost = self._transitions(node_stats, None, target, 0.0, p)
-            self.values_greedy[p], n_g, _ = solve_values(shared, cost, self._target_nodes[p], self.values_greedy[p],
-                                                         c.plan_tol, c.plan_max_updates, c.plan_sweeps,
-                                                         c.max_value_plays)
+            greedy = self._solve(shared, cost, self._target_nodes[p], self.values_greedy[p])
+            self.values_greedy[p] = greedy.value
             matrix, cost_o = self._transitions(node_stats, self._grad_explore[p], target, c.optimism_mm)
-            self.values_explore[p], n_o, _ = solve_values(matrix, cost_o, self._target_nodes[p],
-                                                          self.values_explore[p], c.plan_tol, c.plan_max_updates,
-                                                          c.plan_sweeps, c.max_value_plays)
+            explore = self._solve(matrix, cost_o, self._target_nodes[p], self.values_explore[p])
+            self.values_explore[p] = explore.value
             logger.debug("plan after episode %d, particle %d: %d greedy and %d optimistic updates", self.episode, p,
-                         n_g, n_o)
-            if c.frontier_fraction > 0 and p == 0:
-                # The frontier is where little was played, whichever particle played there: one plan for all.
-                frontier = self._frontier(node_stats[3])
-                matrix, cost_o = self._transitions(node_stats, self._grad_frontier[0], target, c.optimism_mm)
-                self.values_frontier[0], _, _ = solve_values(matrix, cost_o, frontier, self.values_frontier[0],
-                                                             c.plan_tol, c.plan_max_updates, c.plan_sweeps,
-                                                             c.max_value_plays)
-                self.values_frontier[1:] = self.values_frontier[0]
-            if c.start_plan and self.start is not None and c.start_fraction > 0:
+                         greedy.updates, explore.updates)
+            if self.start is not None and c.start_fraction > 0:
                 matrix, cost_o = self._transitions(node_stats, self._grad_start[p], self.start[p], c.optimism_mm)
-                self.values_start[p], _, _ = solve_values(matrix, cost_o, self._start_nodes[p], self.values_start[p],
-                                                          c.plan_tol, c.plan_max_updates, c.plan_sweeps,
-                                                          c.max_value_plays)
+                self.values_start[p] = self._solve(matrix, cost_o, self._start_nodes[p], self.values_start[p]).value
         self._plans += 1
         self._planned_at = self.episode
         self._update_gradients()
 
-    def _frontier(self, plays: np.ndarray) -> np.ndarray:
-        """Whether positions are on the frontier (``frontier_fraction``), from the soft counts (m, A) of every
-        note's plays near them: bool (m,)."""
-        return plays.sum(1) < self.config.frontier_plays
+    def _solve(self, matrix: sp.csr_matrix, cost: np.ndarray, target: np.ndarray, value: np.ndarray
+               ) -> ValueSolution:
+        """One plan's value iteration from its last values, with the configuration's tolerance and caps."""
+        c = self.config
+        return solve_values(matrix, cost, target, value, tol=c.plan_tol, max_updates=c.plan_max_updates,
+                            sweeps=c.plan_sweeps, max_value=c.max_value_plays)
 
     def _update_gradients(self) -> None:
         """What acting reads from the plans, derived from their values whenever they change: the gradients
@@ -548,21 +393,19 @@ class PlanLearner:
         self._grad_explore = np.stack([lat.gradient(v) for v in self.values_explore])
         self._grad_start = np.stack([lat.gradient(v) for v in self.values_start])
         self._grad_greedy = np.stack([lat.gradient(v) for v in self.values_greedy])
-        self._grad_frontier = np.stack([lat.gradient(v) for v in self.values_frontier])
         # Per plan, its gradients and its goals: the direction of its optimism (straight to the goals where flat).
         self._directions = {"greedy": (self._grad_greedy, self.targets), "explore": (self._grad_explore, self.targets),
-                            "start": (self._grad_start, self.start), "frontier": (self._grad_frontier, self.targets)}
+                            "start": (self._grad_start, self.start)}
         self._corners = {name: np.stack([lat.corners(v) for v in values]) for name, values in
                          (("greedy", self.values_greedy), ("explore", self.values_explore),
-                          ("start", self.values_start), ("frontier", self.values_frontier))}
+                          ("start", self.values_start))}
 
     # -- acting
     def _expected_costs(self, xy_mm: np.ndarray, plan: str,
                         stats: tuple[np.ndarray, ...] | None = None) -> np.ndarray:
         """Cost of every note at the states (n, P, 2) mm: the loss risk plus the combined expected plays still to
         go after the play, (n, A), on the plan ``plan``: "greedy" (the learnt statistics alone), "explore" (the
-        optimistic plan towards the targets), "start" (the optimistic way back to the nominal start) or
-        "frontier" (the optimistic way to where little was played, ``frontier_fraction``); the
+        optimistic plan towards the targets) or "start" (the optimistic way back to the nominal start); the
         optimistic ones add ``optimism_mm`` along their plan's gradient (straight to its goals where it is
         flat). ``stats``: the learnt statistics at the states (``MoveStatistics.statistics``), if known."""
         c = self.config
@@ -627,32 +470,15 @@ class PlanLearner:
                 self._returning = False
             else:
                 self._return_left -= 1
-                if not c.start_plan:
-                    return self._towards_start(xy_mm)
                 return self._least_cost(self._expected_costs(xy_mm[None], "start")[0])
         if self._greedy_episode:
             return self._greedy(xy_mm, self._memory[True])
-        if c.frontier_fraction > 0 and self.episode >= c.frontier_from_episode:
-            if self._frontier_left <= 0:             # a new stretch: drawn only when frontier stretches are on
-                self._frontier_left = c.frontier_stretch_plays
-                self._frontier_stretch = bool(self.rng.random() < c.frontier_fraction)
-            self._frontier_left -= 1
-            if self._frontier_stretch:
-                return self._to_frontier(xy_mm)
         return self._least_cost(self._expected_costs(xy_mm[None], "explore")[0])
 
     def _least_cost(self, cost: np.ndarray) -> int:
         """The note of least ``cost`` (A,) of a training play. Ties (every note unknown and as promising) are
         broken at random, not towards the lowest note."""
         return int(np.argmin(cost + 1e-9 * self.rng.random(self.n_notes)))
-
-    def _to_frontier(self, xy_mm: np.ndarray) -> int:
-        """A play of a frontier stretch at ``xy_mm`` (P, 2): a random note where every particle is on the
-        frontier, else the note of least expected plays to it on the frontier plan."""
-        stats = self.stats.statistics(xy_mm)
-        if self._frontier(stats[3]).all():
-            return int(self.rng.integers(self.n_notes))
-        return self._least_cost(self._expected_costs(xy_mm[None], "frontier", stats)[0])
 
     def _greedy(self, xy_mm: np.ndarray, memory: EpisodeMemory) -> int:
         """The greedy policy's note at ``xy_mm`` (P, 2), its learnt moves corrected by the episode's ``memory``
@@ -684,23 +510,13 @@ class PlanLearner:
         if c.memory_radius_mm <= 0:
             return np.argmin(self._expected_costs(xy_mm, "greedy", (move, spread, risk, plays)), axis=1)
         for i, memory in enumerate(memories):
-            memory.observe(xy_mm[i], c.memory_reset_mm, c.memory_surprise)
+            memory.observe(xy_mm[i], c.memory_reset_mm)
         move = correct_rollouts(memories, xy_mm, move, c.memory_radius_mm, c.memory_prior_plays)
         notes = np.argmin(self._expected_costs(xy_mm, "greedy", (move, spread, risk, plays)), axis=1)
         for i, memory in enumerate(memories):
             rows = slice(i * p_count, (i + 1) * p_count)
-            memory.played(xy_mm[i], int(notes[i]), move[rows, notes[i]], spread[rows, notes[i]])
+            memory.played(xy_mm[i], int(notes[i]), move[rows, notes[i]])
         return notes
-
-    def _towards_start(self, xy_mm: np.ndarray) -> int:
-        """The note of largest optimistic progress towards the nominal start (summed over particles)."""
-        move, _, _, plays = self.stats.statistics(xy_mm)
-        to_start = self.start - xy_mm
-        dist = np.linalg.norm(to_start, axis=1, keepdims=True)
-        unit = np.divide(to_start, dist, out=np.zeros_like(to_start), where=dist > 0)
-        u = self.config.prior_plays / (self.config.prior_plays + plays)
-        progress = np.einsum("pak,pk->pa", move, unit) + self.config.optimism_mm * u
-        return int(np.argmax(progress.sum(0) + 1e-9 * self.rng.random(self.n_notes)))
 
     # -- learning
     def add_episode(self, episode: Transitions) -> None:
@@ -711,14 +527,13 @@ class PlanLearner:
         for memory in self._memory.values():          # the next episode is a new one; the policy changes
             memory.clear()
         self._rollout_memories.clear()
-        lost = episode.terminal & ~reached(episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
+        lost = ended_lost(episode.terminal, episode.next_state_mm, episode.goal_mm, self.task.tolerance_mm)
         self.stats.add(episode.state_mm, episode.action, episode.next_state_mm, lost)
         gap = max(c.plan_every, 1, int(np.ceil(c.plan_fraction * self.episode)))
         if self.episode <= c.plan_dense_episodes or self.episode - self._planned_at >= gap:
             self.plan()
         self._returning = self.start is not None and bool(self.rng.random() < c.start_fraction)
         self._return_left = c.start_plays
-        self._frontier_left = 0                      # the next episode begins a new stretch
         # Drawn only when used, so that without it the generator's stream is what it was.
         self._greedy_episode = (c.greedy_fraction > 0 and self.episode >= c.greedy_from_episode
                                 and bool(self.rng.random() < c.greedy_fraction))
@@ -750,9 +565,7 @@ class PlanLearner:
                 "updates": to_tensor(st._updates), "inverse": to_tensor(st.inverse), "weights": st.weights.clone(),
                 "counts": to_tensor(st.counts), "values_explore": to_tensor(self.values_explore),
                 "values_start": to_tensor(self.values_start),
-                "values_greedy": to_tensor(self.values_greedy), "values_frontier": to_tensor(self.values_frontier),
-                "frontier_left": int(self._frontier_left), "frontier_stretch": bool(self._frontier_stretch),
-                "returning": bool(self._returning),
+                "values_greedy": to_tensor(self.values_greedy), "returning": bool(self._returning),
                 "return_left": int(self._return_left), "greedy_episode": bool(self._greedy_episode),
                 "plans": int(self._plans),
                 "planned_at": int(self._planned_at)}
@@ -775,11 +588,6 @@ class PlanLearner:
         st.set_weights(weights)
         self.values_explore, self.values_greedy = arrays["values_explore"], arrays["values_greedy"]
         self.values_start = arrays["values_start"]
-        # Absent from the states of older versions, which had no frontier plan.
-        if "values_frontier" in state:
-            self.values_frontier = array_like(state["values_frontier"], self.values_frontier, "values_frontier")
-        self._frontier_left = int(state.get("frontier_left", 0))
-        self._frontier_stretch = bool(state.get("frontier_stretch", False))
         self.data = Transitions.from_tensors(state["data"])
         self.episode = int(state["episode"])
         self._returning, self._return_left = bool(state["returning"]), int(state["return_left"])

@@ -17,7 +17,7 @@ interval, median plays, the ratio to the DP optimum), warns when training diverg
 Figures are numbered after the lab's paper (:data:`PAPER`). A section that cannot be drawn (Q and DP maps for
 several particles, Q maps without snapshots, the fit without a truth) is replaced by a note saying why. The
 numbers are those of ``chladni evaluate``: the evaluation document is given (:func:`write_report`'s
-``evaluation``) or made with :func:`~chladni_models.evaluation.evaluate_run`'s defaults. Images are PNGs in the
+``evaluation``) or made with :func:`~chladni_models.runs.evaluation.evaluate_run`'s defaults. Images are PNGs in the
 report folder, embedded in ``index.html`` as base64, so the page opens on its own; the folder is built aside and
 swapped in only when complete.
 
@@ -28,7 +28,7 @@ and the conventions the parts share), :mod:`.figures`, :mod:`.page` (words, tabl
 
 from __future__ import annotations
 
-from .inputs import DIVERGENCE_FACTOR, PAPER
-from .writer import write_report
+from chladni_models.report.inputs import DIVERGENCE_FACTOR, PAPER
+from chladni_models.report.writer import write_report
 
 __all__ = ["DIVERGENCE_FACTOR", "PAPER", "write_report"]

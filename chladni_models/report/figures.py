@@ -1,5 +1,5 @@
 """The report's figures of a run: learning curves, trajectories, Q-value maps and the DP optimum (each after a
-figure of the lab's paper where there is one), on the plate conventions of :mod:`chladni_models.plotting`."""
+figure of the lab's paper where there is one), on the plate conventions of :mod:`chladni_models.plates.plotting`."""
 
 from __future__ import annotations
 
@@ -11,21 +11,20 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..plate_model import PlateModel
-from .inputs import CONTROLLER_NAMES, CONTROLLER_STYLE, POLICY_COLOUR
+from chladni_models.plates.model import PlateModel
+from chladni_models.report.inputs import CONTROLLER_NAMES, CONTROLLER_STYLE, POLICY_COLOUR
 
-__all__ = ["controller_trajectory", "fig_delta_q", "fig_dp", "fig_q_maps", "fig_return", "fig_success",
-           "fig_trajectories", "policy_trajectory"]
+__all__ = []
 
 
 def _plt() -> Any:
-    from ..plotting import pyplot
+    from chladni_models.plates.plotting import pyplot
 
     return pyplot()
 
 
 def _save(fig: Any, path: Path) -> Path:
-    from ..plotting import save_figure
+    from chladni_models.plates.plotting import save_figure
 
     return save_figure(fig, path, dpi=110, bbox_inches="tight")
 
@@ -98,7 +97,7 @@ def fig_return(log: pd.DataFrame, ev: Mapping[str, Any], eval_rollouts: int, pat
 
 
 def fig_success(log: pd.DataFrame, ev: Mapping[str, Any], eval_rollouts: int, path: Path) -> Path:
-    from ..evaluation import wilson_interval
+    from chladni_models.runs.evaluation import wilson_interval
 
     plt = _plt()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.6), layout="constrained")
@@ -130,7 +129,7 @@ def fig_success(log: pd.DataFrame, ev: Mapping[str, Any], eval_rollouts: int, pa
 
 
 def policy_trajectory(learner: Any, state: Any, env: Any, max_plays: int, seed: int) -> tuple[np.ndarray, bool]:
-    from ..learning import run_episode
+    from chladni_models.learning import run_episode
 
     learner.load_state_dict(state)
     batch, ok = run_episode(env, lambda xy: learner.act(xy, explore=False), learner.task, max_plays, seed=seed)
@@ -139,8 +138,8 @@ def policy_trajectory(learner: Any, state: Any, env: Any, max_plays: int, seed: 
 
 def controller_trajectory(name: str, controller: Any, model: PlateModel, start: np.ndarray, target: np.ndarray,
                            tolerance: float, max_plays: int, seed: int) -> tuple[np.ndarray, bool]:
-    from ..controllers import rollout
-    from ..simulator import Simulator
+    from chladni_models.simulation.rollout import rollout
+    from chladni_models.simulation.simulator import Simulator
 
     sim_seed, ctrl_seed = np.random.SeedSequence([seed, 99, len(name)]).spawn(2)
     res = rollout(Simulator(model, seed=np.random.default_rng(sim_seed)), controller, start[None].copy(), target,
@@ -163,7 +162,7 @@ def fig_trajectories(paths: list[tuple[str, str, np.ndarray, bool]], start: np.n
                       tolerance: float, plate_size_mm: tuple[float, float], out: Path) -> Path:
     """One panel for one particle (a colour per policy, the controllers dashed); several particles: a panel per
     policy or controller, a colour per particle."""
-    from ..plotting import plate_axes
+    from chladni_models.plates.plotting import plate_axes
 
     plt = _plt()
     p = start.shape[0]
@@ -223,7 +222,7 @@ def fig_q_maps(learner: Any, states: list[tuple[str, Any]], note: int, notes: pd
                 out: Path, status: Any) -> Path:
     from matplotlib.colors import Normalize
 
-    from ..plotting import note_label, plate_axes
+    from chladni_models.plates.plotting import note_label, plate_axes
 
     plt = _plt()
     w, h = plate_size_mm
@@ -268,7 +267,7 @@ def fig_q_maps(learner: Any, states: list[tuple[str, Any]], note: int, notes: pd
 
 def fig_dp(dp: Any, trajectory: np.ndarray | None, start: np.ndarray, target: np.ndarray, tolerance: float,
             max_plays: int, plate_size_mm: tuple[float, float], out: Path) -> Path:
-    from ..plotting import plate_axes
+    from chladni_models.plates.plotting import plate_axes
 
     plt = _plt()
     value = np.asarray(dp.value, float)

@@ -13,12 +13,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..errors import InputError
-from ..fileio import read_parquet_table, sha256_file
-from ..plate_model import PlateModel
+from chladni_models.core.errors import InputError
+from chladni_models.core.fileio import read_parquet_table, sha256_file
+from chladni_models.plates.model import PlateModel
 
-__all__ = ["CONTROLLER_NAMES", "CONTROLLER_STYLE", "CONTROLLER_WHAT", "DIVERGENCE_FACTOR", "PAPER", "POLICY_COLOUR",
-           "Q_MAP_EPISODES", "TRAJECTORY_EPISODES", "Inputs", "divergence", "read_inputs"]
+__all__ = ["DIVERGENCE_FACTOR", "PAPER"]
 
 #: The lab's paper, after which the figures are numbered.
 PAPER = ("K. Latifi, A. Kopitca and Q. Zhou, \u201cModel-free control for dynamic-field acoustic manipulation "
@@ -72,7 +71,9 @@ def _read_model(value: PlateModel | str | os.PathLike[str]) -> tuple[PlateModel,
 
 
 def _read_log(run_dir: Path) -> pd.DataFrame:
-    path = run_dir / "learning_log.parquet"
+    from chladni_models.runs.folder import LEARNING_LOG_FILE
+
+    path = run_dir / LEARNING_LOG_FILE
     log, _ = read_parquet_table(path, required=["episode", "delta_q"], what="learning log")
     # Logs written before plays were called plays.
     log = log.rename(columns={"steps": "plays", "eval_median_steps": "eval_median_plays"})
@@ -87,7 +88,7 @@ def _read_log(run_dir: Path) -> pd.DataFrame:
 def _read_snapshots(run_dir: Path) -> dict[int, Any]:
     import torch
 
-    from ..policy import SNAPSHOTS_FILE
+    from chladni_models.runs.folder import SNAPSHOTS_FILE
 
     path = run_dir / SNAPSHOTS_FILE
     if not path.exists():
@@ -104,11 +105,13 @@ def _read_snapshots(run_dir: Path) -> dict[int, Any]:
 
 def _check_evaluation(evaluation: Mapping[str, Any], doc: Mapping[str, Any], source: Path | None) -> None:
     """Refuse an evaluation of another run (algorithm, episodes, training seed or task differ)."""
-    env = doc["env"]
+    from chladni_models.core.task import Task
+
+    task = Task.from_dict(doc["task"])
     mine = {"algo": doc["algo"], "episodes": int(doc["episodes"]), "train_seed": int(doc.get("seed", 0)),
-            "start_mm": np.asarray(env["start"], float).reshape(-1, 2).tolist(),
-            "target_mm": np.asarray(env["target"], float).reshape(-1, 2).tolist(),
-            "tolerance_mm": float(env["tolerance_mm"])}
+            "start_mm": np.asarray(task.start_mm, float).reshape(-1, 2).tolist(),
+            "target_mm": np.asarray(task.target_mm, float).reshape(-1, 2).tolist(),
+            "tolerance_mm": float(task.tolerance_mm)}
     for key, value in mine.items():
         theirs = evaluation.get(key)
         same = (np.allclose(np.asarray(theirs, float), value) if key.endswith("_mm") and theirs is not None
@@ -120,13 +123,14 @@ def _check_evaluation(evaluation: Mapping[str, Any], doc: Mapping[str, Any], sou
 
 def read_inputs(run_dir: str | os.PathLike[str], model: Any, truth: Any, evaluation: Any,
                  note: int | str | None) -> Inputs:
-    from ..evaluation import RunEvaluation, read_evaluation
-    from ..notes import parse_note
-    from ..policy import load_policy, run_model_path
+    from chladni_models.core.notes import parse_note
+    from chladni_models.runs.evaluation import RunEvaluation, read_evaluation
+    from chladni_models.runs.folder import RunFolder
 
     run_dir = Path(run_dir)
-    learner, doc = load_policy(run_dir)
-    plate, model_path = _read_model(model if model is not None else run_model_path(run_dir, doc))
+    folder = RunFolder(run_dir)
+    learner, doc = folder.load()
+    plate, model_path = _read_model(model if model is not None else folder.model_path())
     if plate.n_notes != learner.n_notes:
         raise InputError(model_path, f"has {plate.n_notes} notes but the policy plays {learner.n_notes}")
     inputs = Inputs(run_dir, learner, doc, plate, model_path, _read_log(run_dir), _read_snapshots(run_dir))

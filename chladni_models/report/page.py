@@ -1,10 +1,11 @@
-"""The report's page: numbers in words, the opening summary, tables, the provenance section and the HTML."""
+"""The report's page: numbers in words, the opening summary, tables, the provenance section and the HTML.
+
+Style, skeleton, images, number formats and the provenance records come from :mod:`.kit`, which the assembly
+and sweep pages share; what is here is what only the report says."""
 
 from __future__ import annotations
 
-import base64
 import html
-import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -13,36 +14,31 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .._version import __version__
-from ..fileio import json_safe
-from .inputs import CONTROLLER_NAMES, CONTROLLER_WHAT, DIVERGENCE_FACTOR, PAPER, TRAJECTORY_EPISODES, Inputs
+# Named as a module: `from chladni_models.report import kit` counts as an import of the report package, whose
+# __init__ imports the writer and this page: an import cycle for tests/test_layering.py.
+import chladni_models.report.kit as kit
+from chladni_models.report.inputs import (
+    CONTROLLER_NAMES,
+    CONTROLLER_WHAT,
+    DIVERGENCE_FACTOR,
+    PAPER,
+    TRAJECTORY_EPISODES,
+    Inputs,
+)
 
-__all__ = ["fit_table", "note_html", "page_html", "summary_html"]
-
-
-def _pct(value: float | None) -> str:
-    return "-" if value is None or not math.isfinite(value) else f"{100 * value:.0f} %"
-
-
-def _plays(value: float | None) -> str:
-    """Plays as a reader writes them: 93, 90.5."""
-    if value is None or not math.isfinite(value):
-        return "-"
-    return f"{value:.0f}" if float(value).is_integer() else f"{value:.1f}"
+__all__ = []
 
 
 def _quartiles(summary: Mapping[str, Any]) -> str:
-    low, high = summary["plays_q25"], summary["plays_q75"]
-    ok = low is not None and high is not None and math.isfinite(low) and math.isfinite(high)
-    return f"{_plays(low)}\u2013{_plays(high)}" if ok else "-"
+    return kit.plays_range(summary["plays_q25"], summary["plays_q75"])
 
 
 def _ci(summary: Mapping[str, Any]) -> str:
-    low, high = summary["success_rate_ci95"]
-    return f"{100 * low:.0f}\u2013{100 * high:.0f} %"
+    return kit.percent_range(*summary["success_rate_ci95"])
 
 
 def positions(xy: Any) -> str:
+    """Positions as the page writes them: ``(10, 10), (30, 30) mm``."""
     pts = np.asarray(xy, float).reshape(-1, 2)
     return ", ".join(f"({x:g}, {y:g})" for x, y in pts) + " mm"
 
@@ -56,29 +52,29 @@ def summary_html(ev: Mapping[str, Any], inputs: Inputs, diverged: dict[str, Any]
     n, limit = int(ev["rollouts"]), int(ev["max_plays"])
     ratio = ev.get("median_plays_over_dp")
     if ev["success_rate"] > 0:
-        headline = f"{_pct(ev['success_rate'])} success in a median of {_plays(ev['median_plays'])} plays"
+        headline = f"{kit.percent(ev['success_rate'])} success in a median of {kit.plays(ev['median_plays'])} plays"
         if ratio is not None and math.isfinite(ratio):
-            headline += f", {ratio:.2f}x the DP optimum"
+            headline += f", {kit.ratio(ratio)} the DP optimum"
         elif greedy is not None and greedy["success_rate"] > 0 and greedy["median_plays"] > 0:
-            headline += f", {ev['median_plays'] / greedy['median_plays']:.2f}x the greedy controller"
+            headline += f", {kit.ratio(ev['median_plays'] / greedy['median_plays'])} the greedy controller"
         detail = (f"After {inputs.doc['episodes']} training episodes, the learnt {html.escape(ev['algo'])} policy "
-                  f"brought {who} from {positions(ev['start_mm'])} to within {ev['tolerance_mm']:g} mm of "
+                  f"brought {who} from {positions(ev['start_mm'])} to within {kit.mm(ev['tolerance_mm'])} of "
                   f"{'its target' if p == 1 else 'their targets'} {positions(ev['target_mm'])} in "
-                  f"{_pct(ev['success_rate'])} of {n} simulated rollouts (95 % CI {_ci(ev)}), in a median of "
-                  f"{_plays(ev['median_plays'])} plays (quartiles {_quartiles(ev)}) of at most {limit}.")
+                  f"{kit.percent(ev['success_rate'])} of {n} simulated rollouts (95 % CI {_ci(ev)}), in a median of "
+                  f"{kit.plays(ev['median_plays'])} plays (quartiles {_quartiles(ev)}) of at most {limit}.")
     else:
         headline = f"no success in {n} rollouts"
         detail = (f"After {inputs.doc['episodes']} training episodes, the learnt {html.escape(ev['algo'])} policy "
-                  f"did not bring {who} from {positions(ev['start_mm'])} to within {ev['tolerance_mm']:g} mm of "
+                  f"did not bring {who} from {positions(ev['start_mm'])} to within {kit.mm(ev['tolerance_mm'])} of "
                   f"{positions(ev['target_mm'])} in any of {n} simulated rollouts of at most {limit} plays "
                   f"(95 % CI of the success rate {_ci(ev)}).")
     compare = []
     if dp is not None:
-        compare.append(f"the DP optimum for this plate model succeeds in {_pct(dp['success_rate'])} in a median of "
-                       f"{_plays(dp['median_plays'])} plays")
+        compare.append(f"the DP optimum for this plate model succeeds in {kit.percent(dp['success_rate'])} in a "
+                       f"median of {kit.plays(dp['median_plays'])} plays")
     if greedy is not None:
-        compare.append(f"the greedy controller in {_pct(greedy['success_rate'])}"
-                       + (f" in {_plays(greedy['median_plays'])} plays" if greedy["success_rate"] > 0 else ""))
+        compare.append(f"the greedy controller in {kit.percent(greedy['success_rate'])}"
+                       + (f" in {kit.plays(greedy['median_plays'])} plays" if greedy["success_rate"] > 0 else ""))
     if compare:
         detail += " For comparison, " + "; ".join(compare) + "."
     if dp is None and p > 1:
@@ -91,80 +87,57 @@ def summary_html(ev: Mapping[str, Any], inputs: Inputs, diverged: dict[str, Any]
     return f'<p class="lead"><strong>{html.escape(text)}</strong> {detail}</p>', text
 
 
-def _img(path: Path, alt: str) -> str:
-    data = base64.b64encode(path.read_bytes()).decode()
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{data}">'
-
-
 def figure_html(number: int, path: Path, caption: str) -> str:
     """A numbered figure: the image (embedded; a click opens the PNG of the report folder) and its caption."""
-    return (f'<figure id="fig{number}"><a href="{html.escape(path.name)}">{_img(path, caption.split(".")[0])}</a>'
-            f"<figcaption><b>Figure {number}.</b> {caption}</figcaption></figure>")
+    image = kit.embed_image(path, caption.split(".")[0])
+    return kit.figure(f'<a href="{html.escape(path.name)}">{image}</a>', f"<b>Figure {number}.</b> {caption}",
+                      f"fig{number}")
 
 
 def note_html(text: str) -> str:
+    """A note (HTML) in place of what the page leaves out, saying why."""
     return f'<p class="note">{text}</p>'
 
 
 # ---------------------------------------------------------------------------------------------- tables
 def results_table(ev: Mapping[str, Any]) -> str:
+    """The learnt policy and each reference controller: success, losses, plays and return, one row each."""
     rows = [("policy", f"learnt policy ({html.escape(ev['algo'])}, {ev['episodes']} episodes)", ev),
             *((k, CONTROLLER_NAMES[k] + " controller", v) for k, v in ev.get("baselines", {}).items())]
     dp = ev.get("baselines", {}).get("dp")
+    dp_plays = dp["median_plays"] if dp is not None else None
     body = []
     for key, label, s in rows:
-        ratio = ("-" if dp is None or not (dp["median_plays"] and math.isfinite(dp["median_plays"]))
-                 or not math.isfinite(s["median_plays"]) else f"{s['median_plays'] / dp['median_plays']:.2f}x")
+        # A ratio to DP's plays only where DP arrived (a finite, non-zero median).
+        ratio = (kit.ratio(s["median_plays"] / dp_plays) if dp_plays and math.isfinite(dp_plays) else kit.MISSING)
         what = "greedy rollouts of the learnt Q (sees only the environment)" if key == "policy" else \
             CONTROLLER_WHAT[key]
-        body.append(f"<tr><td><b>{label}</b><br><small>{html.escape(what)}</small></td>"
-                    f"<td>{_pct(s['success_rate'])}</td><td>{_ci(s)}</td><td>{_pct(s['lost_rate'])}</td>"
-                    f"<td>{_plays(s['median_plays'])}</td><td>{_quartiles(s)}</td><td>{ratio}</td>"
-                    f"<td>{s['return_60']:.1f} \u00b1 {s['return_60_std']:.1f}</td></tr>")
-    head = ("<tr><th>controller</th><th>success</th><th>95 % interval</th><th>lost off the plate</th>"
-            "<th>median plays to the target</th><th>quartiles</th><th>median plays, x DP's</th>"
-            "<th>return over 60 plays (mm, mean \u00b1 std)</th></tr>")
-    return f"<table>{head}{''.join(body)}</table>"
+        body.append([f"<b>{label}</b><br><small>{html.escape(what)}</small>", kit.percent(s["success_rate"]), _ci(s),
+                     kit.percent(s["lost_rate"]), kit.plays(s["median_plays"]), _quartiles(s), ratio,
+                     f"{kit.fixed(s['return_60'], 1)} \u00b1 {kit.fixed(s['return_60_std'], 1)}"])
+    head = ["controller", "success", "95 % interval", "lost off the plate", "median plays to the target", "quartiles",
+            "median plays, x DP's", "return over 60 plays (mm, mean \u00b1 std)"]
+    return kit.table_html(body, head)
 
 
 def fit_table(cmp: Mapping[str, Any], notes: pd.DataFrame) -> str:
-    rows = [("RMSE of the mean displacement, all notes", f"{cmp['rmse_mm']:.4f} mm"),
-            ("median over notes of the relative RMSE (RMSE / RMS of the truth)", f"{cmp['median_relative_rmse']:.3f}"),
-            ("90th percentile over notes of the relative RMSE", f"{cmp['p90_relative_rmse']:.3f}"),
-            ("median angle error of the displacement", f"{cmp['median_angle_error_deg']:.1f}\u00b0"
-             if cmp.get("median_angle_error_deg") is not None else "-"),
-            ("median ratio of the noise std, model / truth", f"{cmp['median_noise_std_ratio']:.2f}"
-             if cmp.get("median_noise_std_ratio") is not None else "-")]
+    """How well the plate model fits the ground truth (:func:`chladni_models.plates.compare.compare_models`)."""
+    rows = [("RMSE of the mean displacement, all notes", kit.mm(cmp["rmse_mm"], 4)),
+            ("median over notes of the relative RMSE (RMSE / RMS of the truth)", kit.fixed(cmp["median_relative_rmse"],
+                                                                                            3)),
+            ("90th percentile over notes of the relative RMSE", kit.fixed(cmp["p90_relative_rmse"], 3)),
+            ("median angle error of the displacement", kit.fixed(cmp.get("median_angle_error_deg"), 1, "\u00b0")),
+            ("median ratio of the noise std, model / truth", kit.fixed(cmp.get("median_noise_std_ratio"), 2))]
     worst = sorted((p for p in cmp["per_note"] if p["relative_rmse"] is not None),
                    key=lambda p: -p["relative_rmse"])[:3]
     if worst:
         rows.append(("worst notes (relative RMSE)", ", ".join(
-            f"{html.escape(p['name'])} {notes['frequency_hz'].iloc[p['note']] / 1000:.2f} kHz "
-            f"({p['relative_rmse']:.2f})" for p in worst)))
-    body = "".join(f"<tr><td>{k}</td><td>{v}</td></tr>" for k, v in rows)
-    return f"<table>{body}</table>"
+            f"{html.escape(p['name'])} {kit.fixed(notes['frequency_hz'].iloc[p['note']] / 1000, 2, ' kHz')} "
+            f"({kit.fixed(p['relative_rmse'], 2)})" for p in worst)))
+    return kit.table_html(rows)
 
 
 # ---------------------------------------------------------------------------------------------- provenance
-def _params_html(params: Mapping[str, Any]) -> str:
-    lines = [f"{html.escape(str(k))}: {html.escape(json.dumps(json_safe(v)))}" for k, v in params.items()]
-    return f"<details><summary>parameters</summary><pre>{chr(10).join(lines)}</pre></details>" if lines else ""
-
-
-def _record_html(record: Mapping[str, Any]) -> str:
-    if not record:
-        return "<li>no provenance record</li>"
-    head = f"<b>{html.escape(str(record.get('producer', '?')))}</b>"
-    if "package_version" in record or "created_utc" in record:
-        head += (f", chladni-models {html.escape(str(record.get('package_version', '?')))}, "
-                 f"{html.escape(str(record.get('created_utc', '?')))}")
-    sources = "".join(f"<li>source <code>{html.escape(str(s.get('path')))}</code>, sha256 "
-                      f"<code>{html.escape(str(s.get('sha256')))}</code></li>" for s in record.get("sources", []))
-    upstream = "".join(_record_html(u) for u in record.get("upstream", []))
-    inner = f"<ul>{sources}{upstream}</ul>" if sources or upstream else ""
-    return f"<li>{head}{_params_html(record.get('parameters', {}))}{inner}</li>"
-
-
 def _lineage(record: Mapping[str, Any]) -> str:
     """``chladni fit <- chladni samples <- chladni track <- recording raw_videos/default/video.mp4`` (first chain)."""
     steps, recordings = [], []
@@ -190,56 +163,38 @@ def _lineage(record: Mapping[str, Any]) -> str:
 
 
 def provenance_html(inputs: Inputs, command: str | None, evaluation_origin: str, created: str) -> str:
+    """The provenance section: this report, the run, the plate models with their lineage, the evaluation."""
     doc = inputs.doc
-    items = [f"<li><b>This report</b>: chladni-models {__version__}, {created}"
-             + (f", command <code>{html.escape(command)}</code>" if command else "") + "</li>"]
+    items = [f"<b>This report</b>: {kit.package_line(created)}"
+             + (f", command <code>{html.escape(command)}</code>" if command else "")]
     weights = doc.get("weights", {})
     train = dict(doc.get("provenance", {}))
     trained_on = [s.get("sha256") for s in train.get("sources", [])]
     if inputs.model_path is not None and inputs.hashes.get("model") in trained_on and train.get("upstream"):
         # Trained on the plate model simulated here: its lineage is shown once, below.
         train["upstream"] = [{"producer": "the plate model simulated, below (same sha256)"}]
-    items.append(f"<li><b>Run</b> <code>{html.escape(str(inputs.run_dir))}</code>: {html.escape(doc['algo'])}, "
+    items.append(f"<b>Run</b> <code>{html.escape(str(inputs.run_dir))}</code>: {html.escape(doc['algo'])}, "
                  f"{doc['episodes']} episodes, training seed {doc.get('seed')}; policy.json sha256 "
                  f"<code>{inputs.hashes.get('policy', '-')}</code>, weights {html.escape(str(weights.get('file')))} "
                  f"sha256 <code>{html.escape(str(weights.get('sha256')))}</code>"
-                 f"<ul>{_record_html(train)}</ul></li>")
+                 f"<ul>{kit.record_html(train)}</ul>")
     for label, model, path, key in (("Plate model simulated", inputs.model, inputs.model_path, "model"),
                                     ("Ground truth", inputs.truth, inputs.truth_path, "truth")):
         if model is None:
             continue
-        where = f"<code>{html.escape(str(path))}</code>, sha256 <code>{inputs.hashes[key]}</code>" if path else \
-            "given in memory"
-        items.append(f"<li><b>{label}</b> {where}: {model.n_notes} notes, grid {model.grid_shape[0]} x "
+        where = kit.source_html(path, inputs.hashes[key]) if path else "given in memory"
+        items.append(f"<b>{label}</b> {where}: {model.n_notes} notes, grid {model.grid_shape[0]} x "
                      f"{model.grid_shape[1]}, plate {model.plate_size_mm[0]:g} x {model.plate_size_mm[1]:g} mm. "
-                     f"Lineage: {_lineage(model.provenance)}<ul>{_record_html(model.provenance)}</ul></li>")
-    items.append(f"<li><b>Evaluation</b>: {evaluation_origin}</li>")
-    return "<ul class=\"prov\">" + "".join(items) + "</ul>"
+                     f"Lineage: {_lineage(model.provenance)}<ul>{kit.record_html(model.provenance)}</ul>")
+    items.append(f"<b>Evaluation</b>: {evaluation_origin}")
+    return kit.provenance_section(items)
 
 
 # ---------------------------------------------------------------------------------------------- the page
-
-
-_STYLE = """
-body{font-family:system-ui,-apple-system,"Segoe UI",sans-serif;max-width:1150px;margin:auto;padding:1em 1.5em;
-color:#1a1a1a;line-height:1.45}
-h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ddd;padding-bottom:.15em;margin-top:1.6em}
-p.lead{font-size:1.1em} .sub{color:#555;margin-top:0}
-table{border-collapse:collapse;margin:.6em 0} td,th{border:1px solid #ccc;padding:4px 8px;vertical-align:top}
-th{background:#f3f3f3;text-align:left;font-weight:600} td small{color:#555}
-figure{margin:1em 0} figure img{max-width:100%;height:auto;display:block}
-.row{display:flex;gap:1.5em;flex-wrap:wrap} .row figure{flex:1 1 480px;margin:0} figcaption{color:#333;font-size:.93em;
-max-width:60em}
-.warning{border-left:5px solid #c62828;background:#fdecea;padding:.6em 1em;font-weight:500}
-.note{border-left:5px solid #888;background:#f4f4f4;padding:.5em 1em}
-code{font-size:.9em;overflow-wrap:anywhere} ul.prov li{margin:.3em 0} details pre{white-space:pre-wrap;font-size:.8em;
-background:#f8f8f8;padding:.5em}
-"""
-
-
 def page_html(inputs: Inputs, ev: Mapping[str, Any], figs: dict[str, Path], lead: str,
           diverged: dict[str, Any] | None, note_chosen: bool, q_left_out: str | None, fit_html: str, origin: str,
           command: str | None, created: str, seed: int, q_label: str) -> str:
+    """The whole page (:func:`.kit.page`): summary, warnings, the sections in the paper's order, provenance."""
     doc, plate = inputs.doc, inputs.model
     one = inputs.n_particles == 1
     n = 0
@@ -253,10 +208,10 @@ def page_html(inputs: Inputs, ev: Mapping[str, Any], figs: dict[str, Path], lead
     if diverged is not None:
         worst = diverged["max_delta_q"]
         warnings.append(
-            f'<p class="warning">Training diverged: delta_Q reached {diverged["delta_q"]:.3g} at episode '
-            f'{diverged["episode"]}' + (f" (at most {worst:.3g})" if math.isfinite(worst) else "")
+            f'<p class="warning">Training diverged: delta_Q reached {kit.sig(diverged["delta_q"])} at episode '
+            f'{diverged["episode"]}' + (f" (at most {kit.sig(worst)})" if math.isfinite(worst) else "")
             + (", and became not a number" if diverged["non_finite"] else "")
-            + f", beyond the limit of {diverged['limit']:.3g} ({DIVERGENCE_FACTOR:g} plate diagonals, mm). The "
+            + f", beyond the limit of {kit.sig(diverged['limit'])} ({DIVERGENCE_FACTOR:g} plate diagonals, mm). The "
             "Q values of this run are not meaningful; its maps and curves show a learner that failed, whatever "
             "the success rate says.</p>")
     if ev["success_rate"] == 0:
@@ -274,12 +229,13 @@ def page_html(inputs: Inputs, ev: Mapping[str, Any], figs: dict[str, Path], lead
     if missing:
         why = " (DP moves one particle)" if "DP optimum" in missing and not one else ""
         table_note = note_html(f"Not evaluated: {', '.join(missing)}{why}.")
-    task_text = (f"start {positions(doc['env']['start'])}, target {positions(doc['env']['target'])}, tolerance "
-                 f"{float(doc['env']['tolerance_mm']):g} mm")
+    task = doc["task"]  # the task as policy.json stores it (start_mm, target_mm, tolerance_mm)
+    task_text = (f"start {positions(task['start_mm'])}, target {positions(task['target_mm'])}, tolerance "
+                 f"{kit.mm(float(task['tolerance_mm']))}")
     sections = []
     sections.append(f"<h2>Against the reference controllers</h2><p>{ev['rollouts']} simulated rollouts each from "
                     f"the start, at most {ev['max_plays']} plays, evaluation seed {ev['seed']}. Success: every "
-                    f"particle within {float(ev['tolerance_mm']):g} mm of its target; plays are counted over the "
+                    f"particle within {kit.mm(float(ev['tolerance_mm']))} of its target; plays are counted over the "
                     "successful rollouts. The 95 % interval of a success rate is the Wilson score interval.</p>"
                     + results_table(ev) + table_note)
     diverged_text = " <b>Training diverged</b> (red line: first episode beyond the limit)." if diverged else ""
@@ -322,13 +278,11 @@ def page_html(inputs: Inputs, ev: Mapping[str, Any], figs: dict[str, Path], lead
                     f"each of the {plate.n_notes} notes of the plate model simulated (after Fig. 7), notes by name "
                     "and frequency. Each panel scales its own arrows (length under its title); the colour gives "
                     "|d| in mm on one log scale for all panels. Click the figure for the full-size image.") + fit_html)
-    sections.append("<h2>Provenance</h2>" + provenance_html(inputs, command, origin, created))
+    sections.append(provenance_html(inputs, command, origin, created))
     sections.append(f'<h2>Reference</h2><p id="paper">Figures are numbered after {html.escape(PAPER)}.</p>')
-    title = f"Learnt control of particles on a Chladni plate: {html.escape(doc['algo'])}"
+    title = f"Learnt control of particles on a Chladni plate: {doc['algo']}"
     sub = (f"Run <code>{html.escape(str(inputs.run_dir))}</code>: {html.escape(doc['algo'])}, {doc['episodes']} "
            f"training episodes, seed {doc.get('seed')}; task: {task_text}; {inputs.n_particles} "
            f"particle{'s' if inputs.n_particles > 1 else ''}. Coordinates in mm from the plate's top-left corner "
            "as the camera sees it, y down.")
-    return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{title}</title>'
-            f"<style>{_STYLE}</style></head><body><h1>{title}</h1><p class=\"sub\">{sub}</p>{lead}"
-            + "".join(warnings) + "".join(sections) + "</body></html>\n")
+    return kit.page(title, f'<p class="sub">{sub}</p>{lead}' + "".join(warnings) + "".join(sections))

@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from ..fileio import atomic_folder, atomic_path, check_output_folder, json_safe
-from ..plate_model import PlateModel
-from ..task import EVAL_MAX_PLAYS
-from .figures import (
+from chladni_models.core.fileio import atomic_folder, atomic_path, check_output_folder, json_safe
+from chladni_models.core.task import EVAL_MAX_PLAYS
+from chladni_models.plates.model import PlateModel
+from chladni_models.report.figures import (
     controller_trajectory,
     fig_delta_q,
     fig_dp,
@@ -26,8 +26,8 @@ from .figures import (
     fig_trajectories,
     policy_trajectory,
 )
-from .inputs import Q_MAP_EPISODES, TRAJECTORY_EPISODES, divergence, read_inputs
-from .page import fit_table, note_html, page_html, summary_html
+from chladni_models.report.inputs import Q_MAP_EPISODES, TRAJECTORY_EPISODES, divergence, read_inputs
+from chladni_models.report.page import fit_table, note_html, page_html, summary_html
 
 __all__ = ["write_report"]
 
@@ -41,7 +41,7 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
     """Write the report of a training run into the folder ``out_dir``; returns the path of its ``index.html``.
 
     Every input is read and checked before anything is written; the folder is built aside and swapped in only
-    when complete (:func:`~chladni_models.fileio.atomic_folder`).
+    when complete (:func:`~chladni_models.core.fileio.atomic_folder`).
 
     Parameters
     ----------
@@ -56,14 +56,14 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
         Ground-truth plate: adds how well ``model`` fits it.
     evaluation : path, dict or RunEvaluation, optional
         The evaluation shown (the JSON of ``chladni evaluate --out``, checked to be of this run); default: one
-        made here by :func:`~chladni_models.evaluation.evaluate_run` with its defaults.
+        made here by :func:`~chladni_models.runs.evaluation.evaluate_run` with its defaults.
     evaluate_options : mapping, optional
         Keyword arguments of that evaluation (``rollouts``, ``max_plays``, ``seed``); only without ``evaluation``.
     seed : int, optional
         Seed of the trajectory rollouts drawn (default: the evaluation's seed).
     dp_grid : int, optional
         Nodes per axis of the DP lattice (the map, the DP trajectory and the report's own evaluation); default:
-        the given evaluation's, else :class:`~chladni_models.controllers.DPController`'s.
+        the given evaluation's, else :class:`~chladni_models.simulation.dp.DPController`'s.
     note : int or str, optional
         Note of the Q maps, by index or name (default: the note the final policy plays at the start).
     force : bool
@@ -82,10 +82,10 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
     import gymnasium
     import torch
 
-    from .. import envs  # noqa: F401  (registers the environment)
-    from ..controllers import make_controller
-    from ..evaluation import _Status, evaluate_run
-    from ..plotting import note_label
+    from chladni_models.plates.plotting import note_label
+    from chladni_models.runs.evaluation import _Status, evaluate_run
+    from chladni_models.simulation import env
+    from chladni_models.simulation.controllers import make_controller
 
     out = check_output_folder(out_dir, force=force)
     if evaluation is not None and evaluate_options:
@@ -93,10 +93,9 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
     inputs = read_inputs(run_dir, model, truth, evaluation, note)
     torch.set_num_threads(1)
     learner, doc, plate = inputs.learner, inputs.doc, inputs.model
-    env_doc = doc["env"]
-    start = np.asarray(env_doc["start"], float).reshape(-1, 2)
-    target = np.asarray(env_doc["target"], float).reshape(-1, 2)
-    tolerance = float(env_doc["tolerance_mm"])
+    start = np.asarray(learner.task.start_mm, float).reshape(-1, 2)
+    target = np.asarray(learner.task.target_mm, float).reshape(-1, 2)
+    tolerance = float(learner.task.tolerance_mm)
     final_state = learner.state_dict()
     one = inputs.n_particles == 1
     options = dict(evaluate_options or {})
@@ -117,7 +116,7 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
         if wants_dp:
             import inspect
 
-            from ..controllers import DPController
+            from chladni_models.simulation.dp import DPController
 
             nodes = int(dp_grid or inspect.signature(DPController).parameters["grid"].default)
             status(f"solving for the DP optimum on a {nodes}x{nodes} lattice (value iteration)")
@@ -202,7 +201,7 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
                                      tmp / "dp_value.png")
             status.done()
             status(f"drawing the plate's fields ({plate.n_notes} notes)")
-            from ..plotting import plot_fields
+            from chladni_models.plates.plotting import plot_fields
 
             figs["fields"] = plot_fields(plate, tmp / "fields.png", title=f"Mean displacement per play of each "
                                          f"of the {plate.n_notes} notes (after Fig. 7)")
@@ -215,7 +214,7 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
                                        "diverged": diverged, "sections_left_out": []}
             fit_html = ""
             if inputs.truth is not None:
-                from ..compare import compare_models
+                from chladni_models.plates.compare import compare_models
 
                 status("comparing the plate model with the truth")
                 cmp = compare_models(plate, inputs.truth, inner_fraction=0.8)

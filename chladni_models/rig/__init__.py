@@ -1,5 +1,5 @@
-"""The real loop: a camera, a signal output and a live tracker behind :class:`chladni_models.envs.Rig`, on a real
-plate or on the virtual rig (a simulated plate seen by the synthetic camera).
+"""The real loop: a camera, a signal output and a live tracker behind :class:`chladni_models.simulation.env.Rig`, on a
+real plate or on the virtual rig (a simulated plate seen by the synthetic camera).
 
 A rig is a camera over a Chladni plate and a signal output driving its piezo. Its configuration, ``rig.json``
 (``docs/rig.md``), names the camera, the plate's geometry and particles (the keys of ``recording.json``), the signal
@@ -29,14 +29,14 @@ session
 virtual
     :class:`VirtualPlate`, :class:`VirtualCamera`, :class:`VirtualOutput`: the parts of the virtual rig.
 rigs
-    :class:`CameraRig` and :class:`VirtualRig`, the :class:`chladni_models.envs.Rig` of a real or a virtual plate,
-    and :func:`open_rig`, which builds one from a :class:`RigConfig`.
+    :class:`CameraRig` and :class:`VirtualRig`, the :class:`chladni_models.simulation.env.Rig` of a real or a
+    virtual plate, and :func:`open_rig`, which builds one from a :class:`RigConfig`.
 
 Nothing here has run on hardware yet (see ``docs/rig.md``).
 """
 
-from .camera import Camera, OpenCVCamera, ReplayCamera, open_camera
-from .config import (
+from chladni_models.rig.camera import Camera, OpenCVCamera, ReplayCamera, open_camera
+from chladni_models.rig.config import (
     CAMERA_BACKENDS,
     DEFAULT_FRAME_PX,
     DEFAULT_MAX_LOST_FRAMES,
@@ -50,10 +50,17 @@ from .config import (
     SignalConfig,
     read_rig_config,
 )
-from .live import DEFAULT_GATE_MM, LiveTracker, TrackState
-from .rigs import CameraRig, VirtualRig, ask_operator, open_rig, rig_plate_model
-from .session import PLAYS_FILE, TRACKER_COLUMNS, TRACKER_FILE, SessionWriter, check_session_folder, repair_session
-from .signal import (
+from chladni_models.rig.live import DEFAULT_GATE_MM, LiveTracker, TrackState
+from chladni_models.rig.rigs import CameraRig, VirtualRig, ask_operator, open_rig, rig_plate_model
+from chladni_models.rig.session import (
+    PLAYS_FILE,
+    TRACKER_COLUMNS,
+    TRACKER_FILE,
+    SessionWriter,
+    check_session_folder,
+    repair_session,
+)
+from chladni_models.rig.signal import (
     MIN_SAMPLES_PER_CYCLE,
     SIGNAL_BACKENDS,
     NidaqmxOutput,
@@ -64,7 +71,7 @@ from .signal import (
     open_signal_output,
     tone,
 )
-from .virtual import VirtualCamera, VirtualOutput, VirtualPlate
+from chladni_models.rig.virtual import VirtualCamera, VirtualOutput, VirtualPlate
 
 __all__ = [
     "CAMERA_BACKENDS",

@@ -29,10 +29,10 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import InputError
+from chladni_models.core.errors import InputError
 
 if TYPE_CHECKING:
-    from .config import CameraConfig
+    from chladni_models.rig.config import CameraConfig
 
 __all__ = ["Camera", "OpenCVCamera", "ReplayCamera", "open_camera"]
 
@@ -201,7 +201,7 @@ class ReplayCamera(_CameraBase):
     """
 
     def __init__(self, recording: str | os.PathLike[str], fps: float | None = None, *, realtime: bool = False) -> None:
-        from ..recording import open_recording
+        from chladni_models.recordings.folder import open_recording
 
         self.recording = open_recording(recording, require_corners=False)
         self.corners_px = self.recording.corners_px
@@ -260,7 +260,7 @@ def open_camera(config: CameraConfig, *, source: str | os.PathLike[str] | None =
         assert config.recording is not None
         return ReplayCamera(Path(config.recording), config.fps)
     if config.backend == "virtual":
-        from .virtual import VirtualCamera
+        from chladni_models.rig.virtual import VirtualCamera
 
         return VirtualCamera(**virtual)
     raise ValueError(f"unknown camera backend {config.backend!r}")

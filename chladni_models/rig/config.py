@@ -6,8 +6,8 @@ nearest known one as a suggestion (a typo would otherwise silently fall back to 
 
 The plate and particle keys (``plate_size_mm``, ``corners_px``, ``particle_diameter_mm``, ``particle_polarity``)
 and the note table ``notes`` mean what they mean in ``recording.json`` and are read by the same code: the note
-table and the plate size through ``chladni_models.recording``'s own (private) readers, the corners through its
-public :func:`~chladni_models.recording.corner_list`.
+table and the plate size through ``chladni_models.recordings.folder``'s own (private) readers, the corners through its
+public :func:`~chladni_models.recordings.homography.corner_list`.
 """
 
 from __future__ import annotations
@@ -24,16 +24,16 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..errors import InputError
-from ..recording import (
+from chladni_models.core.errors import InputError
+from chladni_models.core.task import EVAL_MAX_PLAYS
+from chladni_models.recordings.folder import (
     DEFAULT_PARTICLE_DIAMETER_MM,
-    corner_list,
-    load_json,  # the recording.json readers: rig.json reads these keys exactly as recording.json does
+    load_json,
     notes_from_info,
     plate_size_from_info,
 )
-from ..task import EVAL_MAX_PLAYS
-from .signal import MIN_SAMPLES_PER_CYCLE, SIGNAL_BACKENDS
+from chladni_models.recordings.homography import corner_list
+from chladni_models.rig.signal import MIN_SAMPLES_PER_CYCLE, SIGNAL_BACKENDS
 
 __all__ = [
     "CAMERA_BACKENDS",
@@ -98,7 +98,7 @@ class CameraConfig:
         The plate model the ``virtual`` plate follows (resolved against the folder of ``rig.json``).
     reference_plate : int or None
         ``virtual``: instead of ``plate_model``, the reference plate of this seed
-        (:func:`chladni_models.reference_plate.reference_plate`, built in memory).
+        (:func:`chladni_models.plates.reference.reference_plate`, built in memory).
     recording : Path or None
         ``replay``: the recording folder played back (resolved against the folder of ``rig.json``).
     frame_px : int
@@ -199,7 +199,7 @@ class RigConfig:
     settle_ms : float
         Wait after each play, ms.
     notes : DataFrame
-        The note table (``chladni_models.notes.NOTE_COLUMNS``) with the amplitude and duration each note is played
+        The note table (``chladni_models.core.notes.NOTE_COLUMNS``) with the amplitude and duration each note is played
         with.
     safety : SafetyConfig
     description : str

@@ -13,9 +13,9 @@ Searching a window instead of the frame is what keeps the latency low: one parti
 of about 200 x 200 px. The detection threshold and minimum mass are calibrated on the first frame
 (:func:`chladni_models.tracking.calibrate`) and tuned on the particles in it (:meth:`LiveTracker.tune`). Balls are
 located by their intensity centroid (the detector's ``locate="centroid"``), not by fitting the learnt ring profile
-that ``chladni track`` uses: on 1024 px frames of the realistic synthetic camera the centroid is 1.5-2 ms per frame
-for 1-3 particles against 10-13 ms, and its error (0.016 mm, 0.3 px) is a hundredth of the arrival tolerance; the
-profile also needs several balls to be learnt.
+that ``chladni track`` uses: the centroid takes a fraction of the fit's time per frame, at an error far below the
+arrival tolerance (measured in ``docs/rig.md``, "The live tracker"); the profile also needs several balls to be
+learnt.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..recording import homography, mm_to_px, px_to_mm
-from ..tracking import DetectionParameters, calibrate, detect_frame
+from chladni_models.recordings.homography import homography, mm_to_px, px_to_mm
+from chladni_models.tracking import DetectionParameters, calibrate, detect_frame
 
 __all__ = ["DEFAULT_GATE_MM", "LiveTracker", "TrackState"]
 
@@ -157,15 +157,15 @@ class LiveTracker:
         """Scale the calibrated thresholds to the particles at ``expected_mm`` (half the highest level finding all).
 
         With one or two balls on the plate the calibration cannot tell balls from the texture's maxima and sets
-        the thresholds at the texture: every frame then has hundreds of candidates to refine (36 ms instead of
-        1 ms at 1024 px). The other way round, a ball dimmer than the others (its look, the light) can be found
-        with hardly any margin, and lost after its next move. So the calibrated thresholds and minimum mass are
-        scaled by powers of 2 (up to 32, down to 1/8) to the highest factor at which every particle is still
-        found within ``radius_mm`` of where it is expected. Where that factor is 1 or more, half of it is kept:
-        the dimmest controlled ball stays a factor 2 above the thresholds. Below 1 (a ball the calibration does
-        not find) the factor itself is kept: half of it would reach the texture (30 ms frames at 1024 px), and
-        :meth:`update` looks again at half the thresholds for a particle it does not find. Returns the factor
-        kept (relative to the calibration).
+        the thresholds at the texture: every frame then has hundreds of candidates to refine, and takes many times
+        as long (``docs/rig.md``, "The live tracker"). The other way round, a ball dimmer than the others (its look,
+        the light) can be found with hardly any margin, and lost after its next move. So the calibrated thresholds
+        and minimum mass are scaled by powers of 2 (up to 32, down to 1/8) to the highest factor at which every
+        particle is still found within ``radius_mm`` of where it is expected. Where that factor is 1 or more, half
+        of it is kept: the dimmest controlled ball stays a factor 2 above the thresholds. Below 1 (a ball the
+        calibration does not find) the factor itself is kept: half of it would reach the texture (the slow frames
+        again), and :meth:`update` looks again at half the thresholds for a particle it does not find. Returns the
+        factor kept (relative to the calibration).
         """
         expected = np.asarray(expected_mm, dtype=float).reshape(-1, 2)
         base = self.params

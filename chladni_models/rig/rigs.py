@@ -1,4 +1,4 @@
-"""The rig behind :class:`chladni_models.envs.Rig`: a camera, a signal output and the live tracker.
+"""The rig behind :class:`chladni_models.simulation.env.Rig`: a camera, a signal output and the live tracker.
 
 :class:`CameraRig` implements the environment's ``Rig`` seam (``n_notes``, ``plate_size_mm``, ``reset``,
 ``play``) on a real plate. A play sends the note, waits the settle time, grabs a frame and tracks the controlled
@@ -33,18 +33,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..task import TOLERANCE_MM, reached
-from .camera import Camera, open_camera
-from .live import DEFAULT_GATE_MM, LiveTracker, TrackState
-from .session import SessionWriter
-from .signal import SignalOutput, open_signal_output
+from chladni_models.core.errors import InputError
+from chladni_models.core.task import TOLERANCE_MM, reached
+from chladni_models.rig.camera import Camera, open_camera
+from chladni_models.rig.live import DEFAULT_GATE_MM, LiveTracker, TrackState
+from chladni_models.rig.session import SessionWriter
+from chladni_models.rig.signal import SignalOutput, open_signal_output
 
 if TYPE_CHECKING:
-    from ..plate_model import PlateModel
-    from .config import RigConfig
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.rig.config import RigConfig
 
-__all__ = ["CameraRig", "VirtualRig", "ask_operator", "open_rig", "rig_plate_model", "runqueue_wait_ms"]
+__all__ = ["CameraRig", "VirtualRig", "ask_operator", "open_rig", "rig_plate_model"]
 
 logger = logging.getLogger(__name__)
 
@@ -56,7 +56,8 @@ def runqueue_wait_ms() -> float:
 
     Linux's ``/proc/thread-self/schedstat`` (its second field, ns). The difference over the loop's window is the
     part of its wall time that belongs to other processes on a busy machine, not to the loop: the loop's own
-    time is the wall time less this wait. Reading it costs about 5 us.
+    time is the wall time less this wait. Reading it costs little beside the loop's latency (``docs/rig.md``,
+    "``CameraRig`` and ``VirtualRig``").
     """
     try:
         return int(_SCHEDSTAT.read_bytes().split()[1]) / 1e6
@@ -81,7 +82,7 @@ def ask_operator(message: str) -> None:
 
 
 class CameraRig:
-    """A plate seen by a camera and driven by a signal output: a :class:`chladni_models.envs.Rig`.
+    """A plate seen by a camera and driven by a signal output: a :class:`chladni_models.simulation.env.Rig`.
 
     Parameters
     ----------
@@ -222,7 +223,7 @@ class CameraRig:
             if not reached(self.state.xy_mm, xy_mm, self.home_tolerance_mm):
                 self._ask(xy_mm)
             return
-        from ..controllers import GreedyController
+        from chladni_models.simulation.controllers import GreedyController
 
         greedy = GreedyController(self.home_controller_model, xy_mm)
         limit = self.config.safety.max_plays_per_episode
@@ -346,8 +347,8 @@ class VirtualRig(CameraRig):
 
     def __init__(self, config: RigConfig, plate_model: PlateModel, *, session: str | os.PathLike[str] | None = None,
                  gate_mm: float = DEFAULT_GATE_MM) -> None:
-        from ..synth_camera import SyntheticCamera
-        from .virtual import VirtualCamera, VirtualOutput, VirtualPlate
+        from chladni_models.recordings.camera import SyntheticCamera
+        from chladni_models.rig.virtual import VirtualCamera, VirtualOutput, VirtualPlate
 
         cam = config.camera
         if config.signal.backend != "null":
@@ -394,10 +395,10 @@ def rig_plate_model(config: RigConfig) -> PlateModel:
     ``camera.reference_plate`` built in memory."""
     cam = config.camera
     if cam.plate_model is not None:
-        from ..plate_model import PlateModel
+        from chladni_models.plates.model import PlateModel
 
         return PlateModel.read(cam.plate_model)
-    from ..reference_plate import reference_plate
+    from chladni_models.plates.reference import reference_plate
 
     assert cam.reference_plate is not None
     return reference_plate(int(cam.reference_plate), plate_size_mm=float(config.plate_size_mm[0]))

@@ -34,13 +34,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .._version import __version__
-from ..errors import InputError
-from ..fileio import check_output_folder
-from ..recording import PAIR_PATTERN, RECORDING_FORMAT_VERSION, pair_filename
+from chladni_models._version import __version__
+from chladni_models.core.errors import InputError
+from chladni_models.core.fileio import check_output_folder
+from chladni_models.recordings.folder import PAIR_PATTERN, RECORDING_FORMAT_VERSION, pair_filename
 
-__all__ = ["PLAYS_FILE", "SESSION_IMAGE_SUFFIX", "TRACKER_COLUMNS", "TRACKER_FILE", "SessionWriter",
-           "check_session_folder", "repair_session"]
+__all__ = ["PLAYS_FILE", "TRACKER_COLUMNS", "TRACKER_FILE", "SessionWriter", "check_session_folder", "repair_session"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +50,8 @@ TRACKER_FILE = "tracker.csv"
 #: Columns of ``tracker.csv``.
 TRACKER_COLUMNS = ("play", "episode", "phase", "particle", "note", "name", "x_before_mm", "y_before_mm", "x_mm",
                    "y_mm", "seen", "lost", "latency_ms")
-#: Image format of the session's frames: JPEG as the lab's pairs (a tenth of a PNG's size; quality below).
+#: Image format of the session's frames: JPEG as the lab's pairs (much smaller than PNG, ``docs/rig.md``; quality
+#: below).
 SESSION_IMAGE_SUFFIX = ".jpg"
 _JPEG_QUALITY = 95
 _PLAYS_COLUMNS = ("play", "note", "frequency_hz", "amplitude", "duration_ms", "start_frame", "end_frame")

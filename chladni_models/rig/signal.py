@@ -14,7 +14,7 @@ when a backend is opened:
     ``pip install chladni-models[daq]``).
 
 Nothing here has run on hardware yet: the waveform and the calls into the driver libraries are tested against fake
-modules only (``tests/test_rig.py``, ``docs/rig.md``).
+modules only (``tests/rig/test_rig.py``, ``docs/rig.md``).
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 import pandas as pd
 
-from ..errors import InputError
+from chladni_models.core.errors import InputError
 
 if TYPE_CHECKING:
-    from .config import SignalConfig
+    from chladni_models.rig.config import SignalConfig
 
 __all__ = [
     "MIN_SAMPLES_PER_CYCLE",
@@ -158,7 +158,7 @@ class _ToneOutput:
     config : SignalConfig
         Sample rate, ramp, device and channel.
     notes : DataFrame
-        The note table (``chladni_models.notes.NOTE_COLUMNS``) with the amplitude and duration of every note
+        The note table (``chladni_models.core.notes.NOTE_COLUMNS``) with the amplitude and duration of every note
         filled in (as :func:`chladni_models.rig.read_rig_config` resolves them).
     """
 

@@ -2,9 +2,9 @@
 that plays the notes on it.
 
 :class:`VirtualPlate` holds the balls of the virtual plate and moves them with a
-:class:`~chladni_models.simulator.Simulator` of its plate model (mean field plus its own seeded noise) on every
-play; a ball whose move ends off the plate falls off and is gone. :class:`VirtualCamera` draws the plate's balls
-with :class:`chladni_models.synth_camera.SyntheticCamera` (texture, light, noise; the balls are still when a
+:class:`~chladni_models.simulation.simulator.Simulator` of its plate model (mean field plus its own seeded noise) on
+every play; a ball whose move ends off the plate falls off and is gone. :class:`VirtualCamera` draws the plate's balls
+with :class:`chladni_models.recordings.camera.SyntheticCamera` (texture, light, noise; the balls are still when a
 frame is taken after the settle time). :class:`VirtualOutput` is the signal output: a play moves the plate.
 
 The virtual plate's model may differ from the model a controller plans on: that is the sim-to-real gap the
@@ -21,13 +21,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from ..simulator import Simulator
-from .signal import NullOutput
+from chladni_models.rig.signal import NullOutput
+from chladni_models.simulation.simulator import Simulator
 
 if TYPE_CHECKING:
-    from ..plate_model import PlateModel
-    from ..synth_camera import SyntheticCamera
-    from .config import SignalConfig
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.recordings.camera import SyntheticCamera
+    from chladni_models.rig.config import SignalConfig
 
 __all__ = ["VirtualCamera", "VirtualOutput", "VirtualPlate"]
 
@@ -85,7 +85,7 @@ class VirtualPlate:
 
     def _collide(self) -> None:
         """Push the balls on the plate that overlap apart to contact."""
-        from ..synth_camera import separate_balls
+        from chladni_models.recordings.clusters import separate_balls
 
         on = np.flatnonzero(self.on_plate)
         if len(on) > 1:

@@ -8,10 +8,10 @@ The format and the folder layout are in docs/sweeps.md.
 
 from __future__ import annotations
 
-from .cell import run_cell
-from .cluster import dask_client, map_ordered, pin_threads, restore_allocator
-from .engine import RESULTS_COLUMNS, RESULTS_FILE, SweepOutcome, results_frame, run_sweep
-from .spec import Cell, Sweep, read_sweep
+from chladni_models.core.cluster import dask_client, map_ordered, pin_threads, restore_allocator
+from chladni_models.sweep.cell import run_cell
+from chladni_models.sweep.engine import RESULTS_COLUMNS, RESULTS_FILE, SweepOutcome, results_frame, run_sweep
+from chladni_models.sweep.spec import Cell, Sweep, read_sweep
 
 __all__ = ["RESULTS_COLUMNS", "RESULTS_FILE", "Cell", "Sweep", "SweepOutcome", "dask_client", "map_ordered",
            "pin_threads", "read_sweep", "restore_allocator", "results_frame", "run_cell", "run_sweep"]

@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
-from ..fileio import atomic_path, json_safe, sha256_file
+from chladni_models.core.errors import InputError
+from chladni_models.core.fileio import atomic_path, json_safe, sha256_file
 
-__all__ = ["CELL_FILE", "EVALUATION_FILE", "RUN_FOLDER", "read_cell_record", "run_cell", "write_cell_record"]
+__all__ = ["run_cell"]
 
 logger = logging.getLogger(__name__)
 
@@ -70,8 +70,8 @@ def _summary_columns(prefix: str, summary: dict[str, Any]) -> dict[str, Any]:
 def _train(spec: dict[str, Any], run_dir: Path) -> float:
     """Train the cell's run into ``run_dir`` (continuing an interrupted one); returns the seconds it took (0 when
     the run was already complete)."""
-    from ..policy import POLICY_FILE, partial_path
-    from ..runs import interrupted_run, new_run, train_run
+    from chladni_models.runs.folder import POLICY_FILE, partial_path
+    from chladni_models.runs.training import interrupted_run, new_run, train_run
 
     if (run_dir / POLICY_FILE).is_file():
         # Complete (the run folder is swapped in whole); a RUN.partial beside it is what a worker lost between
@@ -97,7 +97,9 @@ def _curve(run_dir: Path) -> tuple[list[int], list[float], int]:
     """The greedy evaluations during training (episodes, success rates) and the transitions learnt from."""
     import pandas as pd
 
-    log = pd.read_parquet(run_dir / "learning_log.parquet")
+    from chladni_models.runs.folder import RunFolder
+
+    log = pd.read_parquet(RunFolder(run_dir).log_file)
     evaluated = log[log["eval_success_rate"].notna()]
     return ([int(e) for e in evaluated["episode"]], [float(s) for s in evaluated["eval_success_rate"]],
             int(log["n_transitions"].iloc[-1]) if len(log) else 0)
@@ -119,8 +121,8 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
         The row: the parameters, ``status`` (``ok`` or ``failed``), ``error``, the metrics of the evaluation,
         the learning curve, timings and provenance (sha256 of the model, the weights and the evaluation).
     """
-    from ..evaluation import read_evaluation
-    from ..runs import evaluate_into
+    from chladni_models.runs.evaluation import read_evaluation
+    from chladni_models.runs.training import evaluate_into
 
     folder = Path(spec["folder"])
     done = read_cell_record(folder)

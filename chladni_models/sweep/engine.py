@@ -25,11 +25,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
-from ..fileio import atomic_path, check_output_folder, provenance, sha256_file, write_parquet_table
-from .cell import CELL_FILE, read_cell_record, run_cell, write_cell_record
-from .cluster import dask_client
-from .spec import Sweep
+from chladni_models.core.cluster import dask_client
+from chladni_models.core.errors import InputError
+from chladni_models.core.fileio import atomic_path, check_output_folder, provenance, sha256_file, write_parquet_table
+from chladni_models.sweep.cell import CELL_FILE, read_cell_record, run_cell, write_cell_record
+from chladni_models.sweep.spec import Sweep
 
 __all__ = ["RESULTS_COLUMNS", "RESULTS_FILE", "SweepOutcome", "results_frame", "run_sweep"]
 
@@ -117,7 +117,7 @@ def _write_marker(out: Path, sweep: Sweep) -> None:
 def _plate_files(sweep: Sweep, out: Path) -> dict[str, Path]:
     """Each plate as a plate-model file: given ones as they are, reference plates and MATLAB maps written once
     into ``OUT/plates`` (kept: a plate file rewritten would have another sha256, and its cells would run again)."""
-    from ..plate_model import PlateModel
+    from chladni_models.plates.model import PlateModel
 
     paths = {}
     for name, entry in sweep.plates.items():
@@ -127,12 +127,12 @@ def _plate_files(sweep: Sweep, out: Path) -> dict[str, Path]:
         path = out / "plates" / f"{name}.parquet"
         if not path.is_file():
             if "reference" in entry:
-                from ..reference_plate import reference_plate
+                from chladni_models.plates.reference import reference_plate
 
                 options = {k: entry[k] for k in ("grid", "n_notes", "plate_size_mm") if k in entry}
                 model = reference_plate(entry["reference"], **options)
             else:
-                from ..matlab import read_mat_maps
+                from chladni_models.plates.matlab import read_mat_maps
 
                 model = read_mat_maps(entry["mat"], plate_size_mm=entry.get("plate_size_mm", 50.0),
                                       mode_info=entry.get("mode_info"))
@@ -145,8 +145,8 @@ def _plate_files(sweep: Sweep, out: Path) -> dict[str, Path]:
 
 
 def _check_tasks(sweep: Sweep, plates: dict[str, Path]) -> None:
-    from ..plate_model import PlateModel
-    from ..runs import check_positions
+    from chladni_models.plates.model import PlateModel
+    from chladni_models.runs.training import check_positions
 
     checked = set()
     for cell in sweep.cells:
@@ -310,7 +310,7 @@ def _run_sweep(sweep: Sweep, out: Path, scheduler: str | None, workers: int | No
                         on_row(row)
             wall = time.perf_counter() - t0
     page = out / PAGE_FILE
-    from .page import write_page
+    from chladni_models.sweep.page import write_page
 
     write_page(page, sweep, [rows[c] for c in order if c in rows])
     failed = sum(1 for r in rows.values() if r.get("status") != "ok")

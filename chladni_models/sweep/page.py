@@ -3,12 +3,12 @@
 Sections: the success of each group of cells that differ only by seed (plate, task, algorithm, setting,
 episodes), pooled over the seeds' rollouts with its 95 % Wilson interval, beside each seed's, the median plays
 and their ratio to the DP controller's; the learning curves (greedy success during training, per group: each
-seed faint, their mean bold); failed cells with their error; every cell. The figure is a PNG embedded as base64.
+seed faint, their mean bold); failed cells with their error; every cell. The figure is a PNG embedded as base64;
+style, skeleton, tables and numbers are those of every page (:mod:`chladni_models.report.kit`).
 """
 
 from __future__ import annotations
 
-import base64
 import html
 import io
 import math
@@ -16,23 +16,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..fileio import atomic_path
-from .spec import Sweep
+# Named as a module, so that tests/test_layering.py sees this page depend on the kit alone (imports of the
+# core only), not on the report package and its writer.
+import chladni_models.report.kit as kit
+from chladni_models.core.fileio import atomic_path
+from chladni_models.sweep.spec import Sweep
 
-__all__ = ["group_summary", "write_page"]
+__all__ = []
 
 #: What a group of cells (the seeds of one combination) is keyed by.
 GROUP_KEYS = ("plate", "task", "algo", "setting", "episodes")
-
-
-def _pct(value: Any) -> str:
-    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{100 * value:.0f} %"
-
-
-def _num(value: Any, digits: int = 0) -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "-"
-    return f"{value:.{digits}f}"
 
 
 def group_summary(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -41,7 +34,7 @@ def group_summary(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     median plays, the median over seeds of the median plays and of their ratio to DP's."""
     import numpy as np
 
-    from ..evaluation import wilson_interval
+    from chladni_models.runs.evaluation import wilson_interval
 
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for row in rows:
@@ -105,45 +98,35 @@ def _curves_png(rows: Sequence[dict[str, Any]]) -> bytes | None:
     return buffer.getvalue()
 
 
-def _table(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
-    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
-    lines = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>" for row in body)
-    return f"<table><tr>{head}</tr>{lines}</table>"
-
-
 def page_html(sweep: Sweep, rows: Sequence[dict[str, Any]]) -> str:
     """The page's HTML (see the module's description)."""
     groups = group_summary(rows)
     failed = [r for r in rows if r.get("status") != "ok"]
     e = html.escape
-    summary = _table(
-        ["plate", "task", "algorithm", "setting", "episodes", "success (all seeds, 95 % CI)", "per seed (success, "
-         "median plays)", "min success", "median plays", "plays / DP", "greedy", "DP", "train s (mean)"],
+    pct, num = kit.percent, kit.fixed
+    summary = kit.table_html(
         [[e(g["plate"]), e(g["task"]), e(g["algo"]), e(g["setting"]), str(g["episodes"]),
-          f"{_pct(g['success_rate'])} ({_pct(g['success_low'])}-{_pct(g['success_high'])})",
-          "; ".join(f"s{s}: {_pct(a)}, {_num(b)}" for s, (a, b) in zip(g["seeds"], g["per_seed"], strict=True)),
-          _pct(g["min_success"]), _num(g["median_plays"]), _num(g["plays_over_dp"], 2),
-          f"{_pct(g['greedy'][0])}, {_num(g['greedy'][1])}", f"{_pct(g['dp'][0])}, {_num(g['dp'][1])}",
-          _num(g["train_s"], 1)] for g in groups])
+          f"{pct(g['success_rate'])} ({pct(g['success_low'])}-{pct(g['success_high'])})",
+          "; ".join(f"s{s}: {pct(a)}, {num(b)}" for s, (a, b) in zip(g["seeds"], g["per_seed"], strict=True)),
+          pct(g["min_success"]), num(g["median_plays"]), num(g["plays_over_dp"], 2),
+          f"{pct(g['greedy'][0])}, {num(g['greedy'][1])}", f"{pct(g['dp'][0])}, {num(g['dp'][1])}",
+          num(g["train_s"], 1)] for g in groups],
+        ["plate", "task", "algorithm", "setting", "episodes", "success (all seeds, 95 % CI)", "per seed (success, "
+         "median plays)", "min success", "median plays", "plays / DP", "greedy", "DP", "train s (mean)"])
     png = _curves_png(rows)
-    curves = (f'<img alt="learning curves" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
-              if png else "<p>No learning curves (no finished cell evaluated during training).</p>")
-    failures = (_table(["cell", "error"], [[e(r["cell"]), e(str(r.get("error")))] for r in failed])
+    curves = (kit.embed_image(png, "learning curves") if png
+              else "<p>No learning curves (no finished cell evaluated during training).</p>")
+    failures = (kit.table_html([[e(r["cell"]), e(str(r.get("error")))] for r in failed], ["cell", "error"])
                 if failed else "<p>None.</p>")
-    cells = _table(["cell", "status", "success (95 % CI)", "median plays", "plays / DP", "train s", "evaluate s",
-                    "worker", "attempts"],
-                   [[e(r["cell"]), e(r.get("status", "")),
-                     f"{_pct(r.get('success_rate'))} ({_pct(r.get('success_low'))}-{_pct(r.get('success_high'))})",
-                     _num(r.get("median_plays")), _num(r.get("median_plays_over_dp"), 2), _num(r.get("train_s"), 1),
-                     _num(r.get("evaluate_s"), 1), e(str(r.get("worker", ""))), str(r.get("attempts", ""))]
-                    for r in rows])
+    cells = kit.table_html(
+        [[e(r["cell"]), e(r.get("status", "")),
+          f"{pct(r.get('success_rate'))} ({pct(r.get('success_low'))}-{pct(r.get('success_high'))})",
+          num(r.get("median_plays")), num(r.get("median_plays_over_dp"), 2), num(r.get("train_s"), 1),
+          num(r.get("evaluate_s"), 1), e(str(r.get("worker", ""))), str(r.get("attempts", ""))] for r in rows],
+        ["cell", "status", "success (95 % CI)", "median plays", "plays / DP", "train s", "evaluate s", "worker",
+         "attempts"])
     ok = len(rows) - len(failed)
-    return f"""<!DOCTYPE html>
-<html><head><meta charset="utf-8"><title>chladni sweep: {e(sweep.name)}</title>
-<style>body{{font-family:sans-serif;max-width:80em;margin:2em auto}}table{{border-collapse:collapse;margin:1em 0}}
-td,th{{border:1px solid #ccc;padding:.2em .5em;font-size:90%}}th{{background:#eee}}img{{max-width:100%}}</style>
-</head><body>
-<h1>Sweep {e(sweep.name)}</h1>
+    body = f"""
 <p>{len(sweep.cells)} cells from <code>{e(str(sweep.path))}</code> (sha256 {sweep.sha256[:16]}...): {ok} finished,
 {len(failed)} failed, {len(sweep.cells) - len(rows)} not run. Success is pooled over the seeds' evaluation rollouts
 with its 95 % Wilson interval; plays are medians over the successful rollouts.</p>
@@ -154,9 +137,8 @@ with its 95 % Wilson interval; plays are medians over the successful rollouts.</
 <h2>Failed cells</h2>
 {failures}
 <h2>Every cell</h2>
-{cells}
-</body></html>
-"""
+{cells}"""
+    return kit.page(f"chladni sweep: {sweep.name}", body, heading=f"Sweep {sweep.name}")
 
 
 def write_page(path: str | Path, sweep: Sweep, rows: Sequence[dict[str, Any]]) -> Path:

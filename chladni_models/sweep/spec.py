@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
+from chladni_models.core.errors import InputError
 
 __all__ = ["Cell", "Sweep", "read_sweep"]
 
@@ -53,7 +53,7 @@ _TOP = ("name", "plates", "tasks", "algorithms", "settings", "episodes", "seeds"
 _PLATE_KEYS = {"model": (), "reference": ("grid", "n_notes", "plate_size_mm"), "mat": ("mode_info", "plate_size_mm")}
 _TASK_KEYS = ("start", "target", "tolerance_mm", "particles")
 #: The training options of every cell (``chladni train``'s), with their defaults.
-_TRAINING = {"max_plays": None, "start_mode": "box", "eval_every": None, "eval_rollouts": None,
+_TRAINING = {"max_plays": None, "start_mode": None, "eval_every": None, "eval_rollouts": None,
              "eval_max_plays": None, "checkpoint_every": None}
 #: The evaluation options of every cell (``chladni evaluate``'s), with their defaults.
 _EVALUATION = {"rollouts": None, "max_plays": None, "seed": None, "baselines": None, "dp_grid": None}
@@ -269,9 +269,9 @@ def _tasks(path: Path, raw: Any, tolerance_default: float) -> dict[str, dict[str
 
 def _options(path: Path, key: str, raw: Any, defaults: dict[str, Any]) -> dict[str, Any]:
     """A ``[training]`` or ``[evaluation]`` table: the given options checked, the others their defaults."""
-    from ..controllers import CONTROLLERS
-    from ..runs import MAX_EVAL_ROLLOUTS, MAX_SEED
-    from ..task import START_MODES
+    from chladni_models.core.task import START_MODES
+    from chladni_models.runs.spec import MAX_EVAL_ROLLOUTS, MAX_SEED
+    from chladni_models.simulation.controllers import CONTROLLERS
 
     table = _table(path, key, raw)
     _unknown(path, key, table, tuple(defaults))
@@ -300,17 +300,15 @@ def _defaults() -> tuple[dict[str, Any], dict[str, Any]]:
     """The training and evaluation defaults of ``chladni train`` and ``chladni evaluate`` (from the library)."""
     import inspect
 
-    from ..controllers import DPController
-    from ..evaluation import evaluate_run
-    from ..learning import train
-    from ..policy import CHECKPOINT_EVERY
-    from ..task import TRAIN_MAX_PLAYS
+    from chladni_models.runs.evaluation import evaluate_run
+    from chladni_models.runs.folder import CHECKPOINT_EVERY
+    from chladni_models.runs.spec import RunSpec
+    from chladni_models.simulation.dp import DPController
 
     def default(function: Any, name: str) -> Any:
         return inspect.signature(function).parameters[name].default
 
-    training = {**_TRAINING, "max_plays": TRAIN_MAX_PLAYS, "eval_every": default(train, "eval_every"),
-                "eval_rollouts": default(train, "eval_rollouts"), "eval_max_plays": default(train, "eval_max_plays"),
+    training = {**{key: getattr(RunSpec, key) for key in _TRAINING if key != "checkpoint_every"},
                 "checkpoint_every": CHECKPOINT_EVERY}
     evaluation = {**_EVALUATION, "rollouts": default(evaluate_run, "rollouts"),
                   "max_plays": default(evaluate_run, "max_plays"), "seed": default(evaluate_run, "seed"),
@@ -329,9 +327,9 @@ def read_sweep(path: str | os.PathLike[str]) -> Sweep:
         that does not exist. The positions are checked against the plates when the plates are read
         (:func:`chladni_models.sweep.run_sweep`).
     """
-    from ..learning import ALGORITHMS, config_from_dict
-    from ..runs import MAX_SEED
-    from ..task import TOLERANCE_MM
+    from chladni_models.core.task import TOLERANCE_MM
+    from chladni_models.learning import ALGORITHMS, config_from_dict
+    from chladni_models.runs.spec import MAX_SEED
 
     path = Path(path)
     if not path.exists():

@@ -6,8 +6,8 @@ calibrated threshold are the candidates; each is refined to sub-pixel precision 
 intensity-weighted centroid in a circular mask. Unlike trackpy the mask is anti-aliased and re-centred on
 the sub-pixel estimate, which removes most of the pixel-locking bias; balls of 7 px and more are first found
 on a 2x-downsampled band-pass and the full-resolution band-pass is evaluated only in patches around them;
-everything is vectorised over the balls of a frame. It is about 30 times faster than trackpy's numba
-``locate`` at a lower RMS error (``benchmarks/track.py``).
+everything is vectorised over the balls of a frame, which makes it much faster than trackpy's ``locate``, at a
+lower RMS error (measured in ``docs/recording-format.md``, "Tracks table", and ``docs/benchmarks.md``, "Tracking").
 
 Balls that image as rings (the lab's camera: a bright ring with a darker centre whose uneven brightness turns
 as the ball rolls) are located by their geometry instead: the calibration learns their radial profile from the
@@ -16,7 +16,7 @@ clusters too), and each is located by fitting the profile along rays, which an u
 (:mod:`.geometry`, :mod:`.rings`); dust specks fail the shape tests. Filled discs keep the centroid.
 
 Videos are linked by a nearest-neighbour linker with memory whose ambiguous subnetworks are solved by a
-minimum-cost assignment (the tracks of trackpy's ``link``, about 8 times faster); the lab's before/after
+minimum-cost assignment (the tracks of trackpy's ``link``, at a fraction of its cost); the lab's before/after
 image pairs by a predictive Hungarian assignment, as balls move up to a few mm between the two images.
 
 The tracks table (see ``docs/recording-format.md``) has columns ``frame, particle, x_px, y_px, x_mm, y_mm,
@@ -27,8 +27,11 @@ plate coordinates through the recording's homography.
 Modules
 -------
 detection
-    :class:`DetectionParameters`, the band-pass, the sub-pixel refinement, the frame detector,
-    :func:`detection_parameters`, :func:`detect_frame` and :func:`detect_frames` (with its worker processes).
+    :class:`DetectionParameters`, the band-pass, the sub-pixel refinement, the centroid detector and
+    :func:`detection_parameters`.
+detect
+    :func:`make_detector` (geometry or centroid), :func:`detect_frame` and :func:`detect_frames` (with its worker
+    processes).
 calibration
     :func:`calibrate`: the balls' profile (rings), the detection thresholds and minimum mass from a few frames.
 geometry
@@ -46,11 +49,12 @@ core
     whole recording into the tracks table.
 """
 
-from .calibration import calibrate as calibrate
-from .core import TRACK_COLUMNS, track, track_recording
-from .detection import DetectionParameters, detect_frame, detect_frames, detection_parameters, make_detector
-from .footage import ball_counts, read_footage
-from .linking import link_pairs, link_video, predictive_match
+from chladni_models.tracking.calibration import calibrate as calibrate
+from chladni_models.tracking.core import TRACK_COLUMNS, track, track_recording
+from chladni_models.tracking.detect import detect_frame, detect_frames, make_detector
+from chladni_models.tracking.detection import DetectionParameters, detection_parameters
+from chladni_models.tracking.footage import ball_counts, overlay_free_frames, read_footage
+from chladni_models.tracking.linking import link_pairs, link_video, predictive_match
 
 __all__ = [
     "TRACK_COLUMNS",
@@ -62,6 +66,7 @@ __all__ = [
     "link_pairs",
     "link_video",
     "make_detector",
+    "overlay_free_frames",
     "predictive_match",
     "read_footage",
     "track",

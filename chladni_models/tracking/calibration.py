@@ -12,7 +12,7 @@ import logging
 
 import numpy as np
 
-from .detection import DetectionParameters, _Detector
+from chladni_models.tracking.detection import DetectionParameters, _Detector
 
 __all__ = ["calibrate"]
 
@@ -60,7 +60,7 @@ def calibrate(images: list[np.ndarray], params: DetectionParameters, mask: np.nd
     if p.locate != "centroid":
         if p.geometry and p.threshold and p.min_mass:
             return p
-        from .geometry import learn_geometry
+        from chladni_models.tracking.geometry import learn_geometry
 
         learnt = learn_geometry(images, dataclasses.replace(p, profile=(), fine_profile=()), mask, roi,
                                 _split_populations)

@@ -3,7 +3,7 @@
 Functions
 ---------
 track
-    Detect and link the balls of an opened :class:`~chladni_models.recording.Recording`.
+    Detect and link the balls of an opened :class:`~chladni_models.recordings.folder.Recording`.
 track_recording
     The same for a recording folder, with the provenance of the result.
 """
@@ -19,19 +19,21 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..errors import InputError
-from ..fileio import provenance
-from ..recording import Recording, open_recording, px_to_mm
-from ..tables import TRACKS, table_metadata
-from .calibration import calibrate
-from .detection import DetectionParameters, _plate_mask, detect_frames, detection_parameters
-from .linking import link_pairs, link_video
+from chladni_models.core.errors import InputError
+from chladni_models.core.fileio import provenance
+from chladni_models.core.tables import TRACKS, table_metadata
+from chladni_models.recordings.folder import Recording, open_recording
+from chladni_models.recordings.homography import px_to_mm
+from chladni_models.tracking.calibration import calibrate
+from chladni_models.tracking.detect import detect_frames
+from chladni_models.tracking.detection import DetectionParameters, _plate_mask, detection_parameters
+from chladni_models.tracking.linking import link_pairs, link_video
 
 __all__ = ["TRACK_COLUMNS", "track", "track_recording"]
 
 logger = logging.getLogger(__name__)
 
-#: Columns of the tracks table, in order (an alias of ``chladni_models.tables.TRACKS.columns``, kept for old
+#: Columns of the tracks table, in order (an alias of ``chladni_models.core.tables.TRACKS.columns``, kept for old
 #: imports).
 TRACK_COLUMNS = list(TRACKS.columns)
 
@@ -44,7 +46,7 @@ def track(recording: Recording, *, jobs: int = 1, progress: bool = True,
     Parameters
     ----------
     recording : Recording
-        From :func:`chladni_models.recording.open_recording`.
+        From :func:`chladni_models.recordings.folder.open_recording`.
     jobs : int
         Worker processes for detection (frame chunks are spread over them).
     progress : bool
@@ -149,7 +151,7 @@ def track_recording(recording_dir: str | os.PathLike[str], *, jobs: int = 1,
     Returns
     -------
     tracks : DataFrame
-        The tracks table (:data:`chladni_models.tables.TRACKS`): ``frame, particle, x_px, y_px, x_mm, y_mm, mass,
+        The tracks table (:data:`chladni_models.core.tables.TRACKS`): ``frame, particle, x_px, y_px, x_mm, y_mm, mass,
         size, recording``.
     metadata : dict
         ``{"table": "tracks", "columns", "plate": {"width_mm", "height_mm"}, "counts", "recording": {...},

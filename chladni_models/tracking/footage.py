@@ -21,7 +21,7 @@ import os
 import numpy as np
 import pandas as pd
 
-from ..errors import InputError
+from chladni_models.core.errors import InputError
 
 __all__ = ["ball_counts", "overlay_free_frames", "read_footage"]
 
@@ -63,8 +63,8 @@ def read_footage(path: str | os.PathLike[str], *,
         grey = colour.mean(axis=2).astype(np.uint8)
         overlay = (colour.max(axis=2) - colour.min(axis=2)) > saturation
         # Not grown to take the overlays' paler anti-aliased edges as well: on the shared footage that painted over
-        # the ring of every ball next to a line (frame 132 against the same balls without overlay in 133: 21 balls
-        # lost instead of 14, and no false detection either way).
+        # the ring of every ball next to a line, and more balls were lost (docs/recording-format.md, "Ring-imaged
+        # balls").
         frames.append(cv2.inpaint(grey, overlay.astype(np.uint8), 3, cv2.INPAINT_TELEA))
         overlays.append(overlay)
     return frames, overlays
@@ -106,7 +106,7 @@ def _covered_share(share: np.ndarray, xy: np.ndarray) -> np.ndarray:
 def _hidden_pass(detections: list[np.ndarray], shares: list[np.ndarray], order: range, max_step_px: float,
                  covered: float) -> dict[int, np.ndarray]:
     """One pass through the frames in ``order``: the expected positions (px) of the balls hidden in each frame."""
-    from .linking import predictive_match
+    from chladni_models.tracking.linking import predictive_match
 
     hidden: dict[int, np.ndarray] = {}
     known = np.empty((0, 2))

@@ -30,10 +30,10 @@ import math
 
 import numpy as np
 
-from .detection import DetectionParameters, _Detector
-from .rings import RingRefiner, blob_sigma, learn_profile, profile_shape
+from chladni_models.tracking.detection import DetectionParameters, _Detector
+from chladni_models.tracking.rings import RingRefiner, blob_sigma, learn_profile, profile_shape
 
-__all__ = ["GeometryDetector", "learn_geometry"]
+__all__ = []
 
 logger = logging.getLogger(__name__)
 
@@ -104,17 +104,17 @@ class GeometryDetector:
         if learning:
             return
         # One fit from the matched filter's peak: a first fit of the smoothed profile (which converges from a pixel
-        # away) before it changed the RMS error at rest by less than 0.1 um on the realistic look at 10 and
-        # 16 px/mm, and cost as much again. A ball leaves the iterations once its centre moves less than 0.01 px
-        # (0.005 px: the same RMS error to 0.01 um, a third more iterations).
+        # away) before it would double the cost and hardly change the error. A ball leaves the iterations once its
+        # centre moves less than 0.01 px; a finer tolerance only adds iterations (both measured in
+        # docs/recording-format.md, "Ring-imaged balls").
         self.refiner = RingRefiner(np.asarray(p.fine_profile), d, iterations=4, tolerance_px=0.01)
         self.edge_px = float(self.refiner.shape["edge_px"])
         self.tolerance_px = p.radius_tolerance_px or max(0.6, 0.3 * self.edge_px)
         # The matched filter: the fine profile (a ring's dark centre and its bright crest), zero-mean over the
         # ball's disc and half a pixel beyond, at full resolution. Its response peaks sharply at a ball's centre,
         # so touching balls give two peaks and a ring one, and it reads a ring's own contrast, which a shadowed
-        # ball keeps inside a cluster (measured on 50 balls packed in a 6 mm disc at 16 px/mm: recall 100 %
-        # against 96 % on the 2x-downsampled image).
+        # ball keeps inside a cluster. At full resolution: on the 2x-downsampled image a dense cluster loses balls
+        # (docs/recording-format.md, "Ring-imaged balls").
         reach = self.refiner.shape["edge_px"] + 0.5
         m = math.ceil(reach)
         k = np.arange(-m, m + 1, dtype=float)
@@ -133,7 +133,7 @@ class GeometryDetector:
         sub = image[roi] if roi is not None else image
         f = self.bg_factor
         if sub.dtype == np.uint8 and f == 1:
-            # 8-bit frames: the grey opening of the integers is exact in 8 bits and three times faster there; the
+            # 8-bit frames: the grey opening of the integers is exact in 8 bits and faster there than in float; the
             # mean over the box is taken in float.
             sub8 = cv2.bitwise_not(sub) if self.p.dark else sub
             sub = sub8.astype(np.float32)
@@ -238,8 +238,9 @@ class GeometryDetector:
         if not len(iy):
             return empty, empty, empty, empty, empty
         o = self.locate(frame, iy, ix, self.start)
-        # Rays: a ball's fit uses 87-100 % of its rays on the realistic look, a shadowed one in a cluster fewer; a
-        # candidate beside a touching pair, fitted to parts of both rings, 42 %.
+        # Rays: a ball's fit uses nearly all of its rays, a shadowed one in a cluster fewer, and a candidate beside a
+        # touching pair, fitted to parts of both rings, under half of them: hence the bound of 0.45 (the shares
+        # measured: docs/recording-format.md, "Ring-imaged balls").
         keep = ((o["score"] >= p.min_score) & (np.abs(o["radius"] - self.edge_px) <= self.tolerance_px)
                 & (o["rays"] >= 0.45) & (o["amplitude"] >= p.min_amplitude)
                 & (o["mass"] >= (p.min_mass if min_mass is None else min_mass)))
@@ -250,7 +251,7 @@ class GeometryDetector:
             # a candidate beside a touching pair or inside a cluster fitted to parts of its neighbours: from the
             # best fit down, each is kept unless a kept one lies within 0.6 diameters (greedy, so a dropped
             # candidate drops nothing). Not closer to a diameter: a recording's stated diameter may be too large
-            # (the shared footage's touching rings are 0.67 of the 6 px it is tracked with).
+            # (as the shared footage's is: docs/recording-format.md, "Ring-imaged balls").
             ok = _suppress(x, y, score, 0.6 * p.diameter_px)
             x, y, mass, size, peak = x[ok], y[ok], mass[ok], size[ok], peak[ok]
         return x, y, mass, size, peak
@@ -273,7 +274,8 @@ def _suppress(x: np.ndarray, y: np.ndarray, value: np.ndarray, radius: float) ->
     rank[np.argsort(-value, kind="stable")] = np.arange(len(x))
     # The greedy pass in rounds over all pairs at once: a point all of whose larger neighbours are settled is
     # kept unless one of them was kept. Each round settles at least the largest unsettled point; chains of
-    # side lobes are a few points long, so it takes a few rounds (a loop over the pairs took 0.2-0.4 ms per frame).
+    # side lobes are a few points long, so it takes a few rounds (faster than a loop over the pairs:
+    # docs/recording-format.md, "Ring-imaged balls").
     a, b = pairs[:, 0], pairs[:, 1]
     hi = np.where(rank[a] < rank[b], a, b)
     lo = np.where(rank[a] < rank[b], b, a)
@@ -411,8 +413,9 @@ def learn_geometry(images: list[np.ndarray], p: DetectionParameters, mask: np.nd
     fine = learn_profile(p2, o["dx"], o["dy"], d)
     profile = learn_profile(p1, o["dx"], o["dy"], d)
     if not profile_shape(fine, d)["ring"]:
-        # Filled discs: their intensity centroid is the more precise (0.047 px RMS against 0.15 px for the
-        # edge fit on the clean synthetic look, whose compressed edges ring); the caller falls back to it.
+        # Filled discs: their intensity centroid is the more precise (the edge fit follows the ringing of the clean
+        # synthetic look's compressed edges; measured in docs/recording-format.md, "Ring-imaged balls"); the
+        # caller falls back to it.
         logger.info("the balls image as filled discs: located by their intensity centroid")
         return p
     learnt = dataclasses.replace(p, profile=tuple(float(v) for v in profile),
@@ -427,8 +430,8 @@ def learn_geometry(images: list[np.ndarray], p: DetectionParameters, mask: np.nd
     # Every candidate located with the learnt profiles. The balls among them are the ones the profile fits on
     # (nearly) every ray; the thresholds are fractions of the balls' own medians. Not of all the candidates
     # above a split of their values: on a sparse plate the texture's candidates outnumber the balls many times
-    # (40 balls on 582 px: 8000 candidates), the split then falls inside the texture, and thresholds a
-    # hundredth of the balls' let the matched filter's side lobes around every ball through as balls.
+    # over (docs/recording-format.md, "Ring-imaged balls"), the split then falls inside the texture, and thresholds
+    # far below the balls' let the matched filter's side lobes around every ball through as balls.
     values, scores, masses, amplitudes, rays = [], [], [], [], []
     for frame, iy, ix, value, (sx, sy) in found:
         if len(iy):
@@ -450,13 +453,15 @@ def learn_geometry(images: list[np.ndarray], p: DetectionParameters, mask: np.nd
         return p
     ref = float(np.median(value[good]))
     med_score = float(np.median(score[good]))
-    # Balls correlate with their profile at 0.95-1; a dust speck or a scratch far less.
+    # Balls correlate with their profile almost perfectly, a dust speck or a scratch far less: the bound lies 0.3
+    # below the balls' median, and at most at 0.6.
     min_score = p.min_score or min(0.6, med_score - 0.3)
     shape = profile_shape(fine, d)
     logger.debug("geometry: profile %s, noise %.2f, %d balls of %d candidates, ball peak %.1f, score %.3f, "
                  "mass %.0f, amplitude %.1f", shape, noise, int(good.sum()), len(value), ref, med_score,
                  float(np.median(mass[good])), float(np.median(amplitude[good])))
-    # Low fractions of the balls' medians: a ball shadowed inside a cluster keeps about a third of its light.
+    # Low fractions of the balls' medians: a ball shadowed inside a cluster keeps only part of its light
+    # (docs/recording-format.md, "Ring-imaged balls").
     return dataclasses.replace(
         learnt, min_score=min_score,
         threshold=p.threshold or max(6 * noise, 0.12 * ref),

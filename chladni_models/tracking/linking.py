@@ -4,7 +4,8 @@ Functions
 ---------
 link_video
     Nearest-neighbour linker with memory whose ambiguous subnetworks are solved by a minimum-cost
-    assignment (the tracks of trackpy's ``link``, about 8 times faster).
+    assignment (the tracks of trackpy's ``link``, at a fraction of its cost; measured in
+    ``docs/recording-format.md``, "Tracks table").
 link_pairs
     Predictive Hungarian assignment for the lab's before/after image pairs, where balls move up to a few mm
     between the two images.

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-__all__ = ["PROFILE_STEP_PX", "RingRefiner", "blob_sigma", "learn_profile", "profile_shape"]
+__all__ = []
 
 #: Radial step of a learnt profile, px.
 PROFILE_STEP_PX = 0.25
@@ -173,8 +173,8 @@ class RingRefiner:
         x = np.clip((half + cx.astype(np.float32))[:, None, None] + ux[None], 0, side - 1.001)
         y = np.clip((half + cy.astype(np.float32))[:, None, None] + uy[None], 0, side - 1.001)
         # The patches stacked into one image, each ball's rows offset by its index: OpenCV's remap (exact,
-        # float bilinear weights) samples them all at once, about five times faster than a numpy gather. The
-        # clip above keeps every sample inside its own patch.
+        # float bilinear weights) samples them all at once, faster than a numpy gather (docs/recording-format.md,
+        # "Ring-imaged balls"). The clip above keeps every sample inside its own patch.
         m, k, j = x.shape
         ids = np.arange(n) if rows is None else np.asarray(rows)
         # remap takes images of fewer than 32,767 rows (SHRT_MAX), the source and the map alike: a frame with more
