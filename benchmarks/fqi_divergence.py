@@ -73,7 +73,7 @@ def _run(plate: Path, gamma: float, episodes: int, every: int, seed: int) -> Non
         onehot = np.eye(q_next.shape[1], dtype=np.int64)[d.action]          # (n, A)
         counts = near.astype(np.int64) @ onehot                            # (m, A) plays of each note near s'
         known = q_next[rows, counts.argmax(1)]
-        ev = learning.evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, 10, 300, seed=seed * 1000 + 7)
+        ev = episodes.evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, 10, 300, seed=seed * 1000 + 7)
         print(f"  episode {episode:4d}: transitions {len(d):6d}  max Q {best.mean():8.3f} mm  bound {bound:6.2f} mm  "
               f"above {np.mean(best > bound):6.1%}  Q of the best-known note {known.mean():8.3f} mm  "
               f"greedy success {ev.success.mean():4.0%}  ({time.perf_counter() - t0:.0f} s)", flush=True)

@@ -150,6 +150,7 @@ def _run(job: tuple) -> dict:
 
     import chladni_models.simulation.env  # noqa: F401
     from chladni_models import learning
+    from chladni_models.core import episodes
     from chladni_models.core.task import EVAL_MAX_PLAYS, Task
 
     torch.set_num_threads(1)
@@ -186,7 +187,7 @@ def _run(job: tuple) -> dict:
             return result.learner.act(xy, explore=False)
         on_reset = getattr(result.learner, "begin_rollout", None)
     train_s = time.perf_counter() - t0
-    final = learning.evaluate(ev, policy, task, rollouts, EVAL_MAX_PLAYS, seed=10_000 + seed,
+    final = episodes.evaluate(ev, policy, task, rollouts, EVAL_MAX_PLAYS, seed=10_000 + seed,
                               on_reset=on_reset).summary().as_dict()
     return {"plate": name, "agent": agent, "seed": seed, "budget": budget, "plays": env.plays,
             "train_s": train_s, "final": final, **extra}

@@ -84,9 +84,9 @@ def uniform_learner(task, n_notes: int, config, simulator, n_plays: int, seed: i
 
 
 def _greedy(learner, eval_env, task, rollouts: int) -> tuple[float, float]:
-    from chladni_models import learning
+    from chladni_models.core import episodes
 
-    ev = learning.evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, rollouts, 300, seed=0,
+    ev = episodes.evaluate(eval_env, lambda xy: learner.act(xy, explore=False), task, rollouts, 300, seed=0,
                            on_reset=learner.begin_rollout, batch_policy=learner.act_rollouts)
     s = ev.summary()
     return float(s.success_rate), float(s.median_plays)

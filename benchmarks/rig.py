@@ -77,23 +77,15 @@ def rig_config(folder: Path, model: Path, frame_px: int):
 
 
 def closed_loop(env, choose, runs: int, max_plays: int) -> dict:
-    """``runs`` episodes of ``choose(xy) -> note`` in ``env`` (seeds 0..runs-1): success and plays per episode."""
-    success, plays = [], []
-    for seed in range(runs):
-        _, info = env.reset(seed=seed)
-        xy = info["positions_mm"]
-        made = 0
-        while made < max_plays:
-            _, _, terminated, _, info = env.step(int(choose(xy)))
-            xy, made = info["positions_mm"], made + 1
-            if terminated:
-                break
-        success.append(bool(info["success"]))
-        plays.append(made)
-    ok = np.asarray(plays)[np.asarray(success)]
-    return {"runs": runs, "success_rate": float(np.mean(success)),
+    """``runs`` episodes of ``choose(xy) -> note`` in ``env`` (seeds 0..runs-1, the toolkit's episode loop,
+    ``core.episodes.evaluate``): success and plays per episode."""
+    from chladni_models.core.episodes import evaluate
+
+    result = evaluate(env, choose, env.unwrapped.task, runs, max_plays, seed=0)
+    ok = result.plays[result.success]
+    return {"runs": runs, "success_rate": float(np.mean(result.success)),
             "median_plays": float(np.median(ok)) if ok.size else None,
-            "mean_plays": float(np.mean(ok)) if ok.size else None, "plays": plays}
+            "mean_plays": float(np.mean(ok)) if ok.size else None, "plays": result.plays.tolist()}
 
 
 def latency_summary(rig) -> dict:
@@ -263,7 +255,7 @@ def gap(args: argparse.Namespace, work: Path) -> dict:
 def greedy_policy_results(learner, task, config, model, session: Path) -> dict:
     """A learner's greedy policy on the paper's task: 100 rollouts in simulation (``learning.loop.evaluate``, seeds
     from 1000) and 5 closed-loop runs on the rig of ``config``."""
-    from chladni_models.learning.loop import evaluate
+    from chladni_models.core.episodes import evaluate
     from chladni_models.rig import open_rig
     from chladni_models.simulation.env import PlateEnv
 

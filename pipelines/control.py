@@ -22,9 +22,7 @@ logger = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from chladni_models.core.task import TOLERANCE_MM
-    from chladni_models.simulation.dp import DPController
-
-    from ._common import default_of
+    from chladni_models.simulation.dp import DP_GRID
 
     parser.add_argument("--rig", required=True, metavar="RIG.json", help="the rig's configuration (docs/rig.md)")
     chooser = parser.add_mutually_exclusive_group(required=True)
@@ -43,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-plays", type=int, default=None,
                         help="plays per episode at most (default and upper bound: the rig's "
                              "safety.max_plays_per_episode)")
-    dp_grid = default_of(DPController, "grid")
+    dp_grid = DP_GRID
     parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
     parser.add_argument("--session", default=None, metavar="SESSION_DIR",
                         help="record the session into this new folder (default: rig-sessions/control-<UTC time>)")
@@ -111,8 +109,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from chladni_models.core.episodes import evaluate
     from chladni_models.core.errors import InputError
-    from chladni_models.core.task import RETURN_PLAYS, Task, distance_to_target, summarise
+    from chladni_models.core.task import Task, distance_to_target
     from chladni_models.rig import open_rig, read_rig_config
     from chladni_models.simulation.env import PlateEnv
 
@@ -132,48 +131,39 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, "--start is needed: the policy records no start")
     target = np.asarray(args.target, float)
     start = np.asarray(start, float)
+    task = Task(target, tolerance, config.plate_size_mm, start)
     try:
-        Task(target, tolerance, config.plate_size_mm, start).check()
+        task.check()
     except ValueError as exc:
         raise InputError(None, f"--start/--target: {exc}") from None
     cv2.setNumThreads(1)  # the loop's latency on one core
-    success, lost, plays, returns = [], [], [], []
     t0 = time.perf_counter()
     with open_rig(config, session=session, home_model=model) as rig:
         env = PlateEnv(rig=rig, start=start.tolist(), target=target.tolist(), tolerance_mm=tolerance,
                        start_mode="fixed")
-        bar = tqdm(total=args.episodes, desc="control", unit="episode", leave=False, disable=None)
-        for episode in range(args.episodes):
-            _, info = env.reset(seed=args.seed + episode)
-            if begin_episode is not None:
-                begin_episode()
-            xy = info["positions_mm"]
-            rewards: list[float] = []
-            arrived = gone = False
-            for t in range(max_plays):
-                _, reward, terminated, _, info = env.step(int(choose(xy)))
-                xy = info["positions_mm"]
-                rewards.append(float(reward))
-                bar.set_postfix_str(f"episode {episode + 1}/{args.episodes}, play {t + 1}, distance "
+        with tqdm(total=args.episodes, desc="control", unit="episode", leave=False, disable=None) as bar:
+            episode_now = [0]
+
+            def show(plays_made: int, xy: np.ndarray) -> None:
+                bar.set_postfix_str(f"episode {episode_now[0] + 1}/{args.episodes}, play {plays_made}, distance "
                                     f"{float(distance_to_target(xy, target).max()):.2f} mm", refresh=True)
-                if terminated:
-                    arrived, gone = bool(info["success"]), bool(info["failure"])
-                    break
-            success.append(arrived)
-            lost.append(gone)
-            plays.append(len(rewards))
-            returns.append(sum(rewards[:RETURN_PLAYS]))
-            bar.update(1)
-            logger.info("episode %d: %s after %d plays", episode, "arrived" if arrived else
-                        "lost a particle" if gone else "play limit", len(rewards))
-        bar.close()
+
+            def done(i: int, episode) -> None:
+                episode_now[0] = i + 1
+                bar.update(1)
+                logger.info("episode %d: %s after %d plays", i, "arrived" if episode.success else
+                            "lost a particle" if episode.lost else "play limit", episode.plays)
+
+            result = evaluate(env, choose, task, args.episodes, max_plays, args.seed, on_reset=begin_episode,
+                              on_play=show, on_episode=done)
         latencies = np.asarray(rig.latencies_ms)
     recorded = rig.session.plays if rig.session is not None else 0  # after close: the last play is written then
     elapsed = time.perf_counter() - t0
-    summary = summarise(success, lost, plays, returns, max_plays).as_dict()
+    summary = result.summary().as_dict()
     summary.update({"rig": str(args.rig), "chooser": f"policy {args.policy}" if args.policy else
                     f"{args.controller} on {args.model}", "start_mm": start.tolist(), "target_mm": target.tolist(),
-                    "tolerance_mm": tolerance, "plays_per_episode": plays, "success_per_episode": success,
+                    "tolerance_mm": tolerance, "plays_per_episode": result.plays.tolist(),
+                    "success_per_episode": result.success.tolist(),
                     "latency_ms_median": float(np.median(latencies)) if latencies.size else None,
                     "latency_ms_p99": float(np.percentile(latencies, 99)) if latencies.size else None,
                     "latency_ms_max": float(latencies.max()) if latencies.size else None,

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import check_minimums, default_of, random_seed
+from ._common import check_minimums, random_seed
 
 logger = logging.getLogger(__name__)
 
@@ -33,14 +33,12 @@ def _baselines(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.runs.evaluation import evaluate_run
-    from chladni_models.simulation.dp import DPController
+    from chladni_models.core.task import EVAL_MAX_PLAYS
+    from chladni_models.runs.evaluation import BASELINES, EVALUATION_ROLLOUTS, EVALUATION_SEED
+    from chladni_models.simulation.dp import DP_GRID
 
-    rollouts = default_of(evaluate_run, "rollouts")
-    max_plays = default_of(evaluate_run, "max_plays")
-    seed = default_of(evaluate_run, "seed")
-    baselines = ",".join(default_of(evaluate_run, "baselines"))
-    dp_grid = default_of(DPController, "grid")
+    rollouts, max_plays, seed, dp_grid = EVALUATION_ROLLOUTS, EVAL_MAX_PLAYS, EVALUATION_SEED, DP_GRID
+    baselines = ",".join(BASELINES)
     parser.add_argument("run_dir", metavar="RUN_DIR", help="output folder of chladni train")
     parser.add_argument("--model", required=True, metavar="PLATE.parquet", help="plate model to simulate")
     parser.add_argument("--rollouts", type=int, default=rollouts,

@@ -21,15 +21,15 @@ from __future__ import annotations
 import argparse
 import shlex
 
-from ._common import check_minimums, default_of, random_seed
+from ._common import check_minimums, random_seed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from chladni_models.runs.evaluation import evaluate_run
-    from chladni_models.simulation.dp import DPController
+    from chladni_models.core.task import EVAL_MAX_PLAYS
+    from chladni_models.runs.evaluation import EVALUATION_ROLLOUTS, EVALUATION_SEED
+    from chladni_models.simulation.dp import DP_GRID
 
-    rollouts, max_plays, seed = (default_of(evaluate_run, k) for k in ("rollouts", "max_plays", "seed"))
-    dp_grid = default_of(DPController, "grid")
+    rollouts, max_plays, seed, dp_grid = EVALUATION_ROLLOUTS, EVAL_MAX_PLAYS, EVALUATION_SEED, DP_GRID
     parser.add_argument("run_dir", metavar="RUN_DIR", help="output folder of chladni train")
     parser.add_argument("--model", metavar="PLATE.parquet",
                         help="plate model to show and simulate (default: the one the run was trained on)")

@@ -13,20 +13,20 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import add_task_arguments, check_minimums, default_of, random_seed
+from ._common import add_task_arguments, check_minimums, random_seed
 
 logger = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from chladni_models.core.task import EVAL_MAX_PLAYS, START_MODES
-    from chladni_models.runs.evaluation import evaluate_run
+    from chladni_models.runs.evaluation import EVALUATION_ROLLOUTS
     from chladni_models.simulation.controllers import CONTROLLERS
-    from chladni_models.simulation.dp import DPController
+    from chladni_models.simulation.dp import DP_GRID
 
     add_task_arguments(parser)
     parser.add_argument("--controller", choices=CONTROLLERS, default="greedy",
                         help="reference controller (default: greedy); dp moves one particle")
-    rollouts = default_of(evaluate_run, "rollouts")  # one default for "rollouts", that of chladni evaluate
+    rollouts = EVALUATION_ROLLOUTS  # one default for "rollouts", that of chladni evaluate
     parser.add_argument("--rollouts", type=int, default=rollouts, help=f"independent episodes (default: {rollouts})")
     parser.add_argument("--max-plays", type=int, default=EVAL_MAX_PLAYS,
                         help=f"plays per episode at most (default: {EVAL_MAX_PLAYS})")
@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "uniform: anywhere on the plate (default: fixed)")
     parser.add_argument("--noise", choices=("gaussian", "none"), default="gaussian",
                         help="simulated noise (default: gaussian, the model's per-axis std)")
-    dp_grid = default_of(DPController, "grid")
+    dp_grid = DP_GRID
     parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
     parser.add_argument("--seed", type=random_seed, default=0, help="random seed (default: 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")

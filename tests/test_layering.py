@@ -24,6 +24,7 @@ STAGE_PACKAGES = ("core", "plates", "recordings", "tracking", "fitting", "simula
 LOW_FLOORS: dict[str, set[str]] = {
     "core.errors": set(),
     "core.task": set(),
+    "core.episodes": {"core.task"},
     "core.value_iteration": set(),
     "core.fileio": {"core.errors", "_version"},
     "core.notes": {"core.errors"},
@@ -31,9 +32,9 @@ LOW_FLOORS: dict[str, set[str]] = {
     "core.workers": {"core.fileio"},
     "core.cluster": {"core.errors"},
 }
-#: What the learners may import of the package besides each other: the episode rules, the value iteration, file IO
-#: and errors.
-LEARNER_IMPORTS = {"core.task", "core.value_iteration", "core.fileio", "core.errors"}
+#: What the learners may import of the package besides each other: the episode rules and the episode loop, the
+#: value iteration, file IO and errors.
+LEARNER_IMPORTS = {"core.task", "core.episodes", "core.value_iteration", "core.fileio", "core.errors"}
 #: The longest a module may be, lines.
 MAX_MODULE_LINES = 600
 
@@ -189,7 +190,7 @@ def test_the_foundations_import_no_stage():
         assert not imported, f"core/{path.name} imports {sorted(imported)}"
 
 
-def test_learners_import_only_the_rules_the_value_iteration_file_io_and_errors():
+def test_learners_import_only_the_rules_the_episode_loop_the_value_iteration_file_io_and_errors():
     files = sorted((PACKAGE / "learning").glob("*.py"))
     assert files, "chladni_models/learning/ has no modules"
     for path in files:

@@ -354,7 +354,7 @@ def test_the_balls_that_fit_grow_with_the_plate_and_bound_the_library_too(tmp_pa
 
 def test_rollouts_whose_trajectories_memory_cannot_hold_are_refused_before_any_is_played(capsys, tmp_path,
                                                                                         monkeypatch):
-    from chladni_models import learning
+    from chladni_models.core import episodes
 
     model = small_model()
     path = model.write(tmp_path / "plate.parquet")
@@ -369,7 +369,7 @@ def test_rollouts_whose_trajectories_memory_cannot_hold_are_refused_before_any_i
     assert main(["train", *task, "--episodes", "1", "--max-plays", "5", "--eval-every", "0",
                  "--out", str(tmp_path / "run")]) == 0
     capsys.readouterr()
-    monkeypatch.setattr(learning, "evaluate", lambda *a, **k: pytest.fail("the policy's rollouts were played"))
+    monkeypatch.setattr(episodes, "evaluate", lambda *a, **k: pytest.fail("the policy's rollouts were played"))
     assert main(["evaluate", str(tmp_path / "run"), "--model", str(path), "--rollouts", "100000000",
                  "--baselines", "random"]) == 2
     assert "100000000 rollouts of up to 300 plays would keep" in capsys.readouterr().err

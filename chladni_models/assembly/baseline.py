@@ -256,15 +256,16 @@ def _controller_placement(controller: Any) -> Placement | None:
     return placement
 
 
-def rollout_assembly(simulator: Simulator, controller: Any, start_xy: Any, max_plays: int,
-                     rng: np.random.Generator, progress: Any = None) -> AssemblyResult:
-    """Run ``controller`` for ``max_plays`` plays on one simulated plate.
+def rollout_assembly(plate: Any, controller: Any, start_xy: Any, max_plays: int, rng: np.random.Generator,
+                     progress: Any = None, *, gone_after: int = 1) -> AssemblyResult:
+    """Run ``controller`` for ``max_plays`` plays on one plate, simulated or real.
 
     Parameters
     ----------
-    simulator : Simulator
-        The transition model (its own random stream draws the noise); anything with its ``step(xy (1, P, 2),
-        notes (1,)) -> (xy (1, P, 2), off (1, P))`` does, e.g. a rig's plays (:func:`.run.run_assembly`).
+    plate : chladni_models.simulation.env.Rig
+        The plate seam, already reset to ``start_xy``: ``play(note) -> (xy (P, 2), off (P,))``. A simulated plate
+        is a :class:`~chladni_models.simulation.env.SimulatedRig` (its simulator's stream draws the noise), a
+        real or virtual one a camera rig (:mod:`chladni_models.rig`).
     controller : AcoShapeController or AssemblyPlanner
         Picks the notes (``act``, ``place``, ``exclude``, ``targets_mm``, ``dropped``); it keeps its state, so
         use a fresh one per rollout.
@@ -276,6 +277,10 @@ def rollout_assembly(simulator: Simulator, controller: Any, start_xy: Any, max_p
         Randomness of the controller (its random notes).
     progress : callable, optional
         Called with no argument after each play (e.g. a progress bar's ``update``).
+    gone_after : int
+        A particle the plate reports off (off the plate, or not seen by a rig's tracker) after this many plays
+        in a row leaves the shape for good and keeps its last position (1 for a simulated plate, whose
+        off-plate flag is for good; :data:`~chladni_models.core.task.RIG_LOST_PLAYS` on a rig).
     """
     import time
 
@@ -293,6 +298,7 @@ def rollout_assembly(simulator: Simulator, controller: Any, start_xy: Any, max_p
     plan_ms = np.empty(t_max)
     plan_cpu_ms = np.empty(t_max)
     off_plate = np.zeros(xy.shape[0], dtype=bool)
+    missing = np.zeros(xy.shape[0], dtype=np.int64)  # plays in a row each particle has been reported off
     measured: tuple[np.ndarray, np.ndarray, int] | None = None  # (kept mask, assignment, number of targets)
 
     def measure(t: int, final: bool = False) -> None:
@@ -316,10 +322,11 @@ def rollout_assembly(simulator: Simulator, controller: Any, start_xy: Any, max_p
         notes[t] = controller.act(xy, rng)
         plan_ms[t], plan_cpu_ms[t] = 1e3 * (time.perf_counter() - t0), 1e3 * (time.thread_time() - c0)
         measure(t)
-        new, off = simulator.step(xy[None], np.array([notes[t]]))
-        off_plate |= off[0]
-        # A particle off the plate is gone: it keeps its last position on the plate and leaves the shape.
-        xy = np.where(off_plate[:, None], xy, np.asarray(new[0], dtype=float))
+        new, off = plate.play(int(notes[t]))
+        missing = np.where(np.asarray(off, bool).reshape(-1), missing + 1, 0)
+        off_plate |= missing >= gone_after
+        # A particle gone is gone for good: it keeps its last position on the plate and leaves the shape.
+        xy = np.where(off_plate[:, None], xy, np.asarray(new, dtype=float).reshape(-1, 2))
         controller.exclude(off_plate)
         positions[t + 1] = xy
         if progress is not None:

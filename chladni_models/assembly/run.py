@@ -26,6 +26,7 @@ from chladni_models.assembly.shapes import target_points
 from chladni_models.core.errors import InputError
 from chladni_models.core.task import RIG_LOST_PLAYS
 from chladni_models.plates.model import PlateModel
+from chladni_models.simulation.env import SimulatedRig
 from chladni_models.simulation.rollout import ROLLOUT_MAX_BYTES
 from chladni_models.simulation.simulator import Simulator, load_model
 
@@ -97,28 +98,6 @@ class AssemblyRun:
 
 
 
-class _RigPlays:
-    """A rig in the place of the simulator of :func:`rollout_assembly`: ``step`` plays the note on the rig and
-    returns the tracked positions. A particle seen off the plate leaves the shape, and so does one the tracker
-    has lost (``TrackState.lost``) after each of ``lost_plays`` plays in a row: in a crowd a ball is missed for a
-    play's frames where it touches another and found again after the next play (as measured on the virtual rig:
-    docs/assembly.md, "On a rig"), while the simulation's off-plate flag is for good."""
-
-    def __init__(self, rig: Any, lost_plays: int = RIG_LOST_PLAYS) -> None:
-        self.rig = rig
-        self.lost_plays = int(lost_plays)
-        self._lost_in_a_row: np.ndarray | None = None
-
-    def step(self, xy: np.ndarray, notes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        new, _ = self.rig.play(int(notes[0]))
-        state = self.rig.state
-        lost = np.asarray(state.lost, bool)
-        before = self._lost_in_a_row if self._lost_in_a_row is not None else np.zeros(len(lost), np.int64)
-        self._lost_in_a_row = np.where(lost, before + 1, 0)
-        off = np.asarray(state.off_plate, bool) | (self._lost_in_a_row >= self.lost_plays)
-        return np.asarray(new, float)[None], off[None]
-
-
 def check_assembly(plate_size_mm: tuple[float, float], targets_mm: np.ndarray, max_plays: int) -> None:
     """Refuse a run that cannot be made before anything is played: a shape (its target points ``targets_mm``,
     (N, 2) mm, centred anywhere) larger than the plate, or more plays than memory can keep the trajectories of
@@ -178,9 +157,9 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
     rig : chladni_models.simulation.env.Rig, optional
         Play on this rig (its ``reset`` places or homes the particles at the start, its ``play`` returns the
         tracked positions) instead of simulating ``model``; ``noise`` is then not used. The rig's
-        ``max_plays_per_episode`` safety limit applies to the whole run. A particle leaves the shape when the
-        tracker sees it off the plate or has lost it after
-        :data:`~chladni_models.core.task.RIG_LOST_PLAYS` plays in a row.
+
+
+
 
     Raises
     ------
@@ -201,13 +180,12 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
     ctrl = make_assembly_controller(controller, predictor, targets, shape, size_mm,
                                     seed=int(np.random.default_rng(ctrl_seed).integers(2**31)),
                                     **(options or {}))
-    if rig is None:
-        plays: Any = Simulator(plate, seed=np.random.default_rng(sim_seed), noise=noise)
-    else:
-        # Where the rig could put the particles (a real rig homes them, or the operator places them) is the start.
-        start = np.asarray(rig.reset(start, np.random.default_rng(sim_seed)), float).reshape(-1, 2)
-        plays = _RigPlays(rig)
-    result = rollout_assembly(plays, ctrl, start, max_plays, np.random.default_rng(ctrl_seed), progress)
+    seam = SimulatedRig(Simulator(plate, noise=noise)) if rig is None else rig
+    # Where the plate could put the particles (a real rig homes them, or the operator places them) is the start;
+    # a simulated plate draws its noise from the stream given here.
+    start = np.asarray(seam.reset(start, np.random.default_rng(sim_seed)), float).reshape(-1, 2)
+    result = rollout_assembly(seam, ctrl, start, max_plays, np.random.default_rng(ctrl_seed), progress,
+                              gone_after=1 if rig is None else RIG_LOST_PLAYS)
     parameters = {"controller": controller, "shape": shape_name or str(shape), "particles": int(n_particles),
                   "size_mm": size_mm, "max_plays": int(max_plays), "seed": int(seed),
                   "noise": noise if rig is None else "the rig's",

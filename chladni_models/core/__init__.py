@@ -1,17 +1,20 @@
 """The foundations every stage stands on: errors, file IO and provenance, notes, table contracts, the
-episode rules, worker pools and the Dask client.
+episode rules and the episode loop, worker pools and the Dask client.
 
 Nothing here imports a stage (``tests/test_layering.py`` checks). Read in this order: :mod:`.errors`
 (``InputError``: one line, exit code 2), :mod:`.fileio` (atomic writes, Parquet with provenance, sha256),
 :mod:`.notes` (the chromatic scale), :mod:`.tables` (the columns of every table at a stage boundary),
-:mod:`.task` (the episode rules: the task, the reward, arrival and loss), :mod:`.value_iteration` (the
-Bellman solve that the DP controller and the ``plan`` learner share), :mod:`.workers` (process pools
-whose workers die with their parent) and :mod:`.cluster` (the Dask client of sweeps and batches).
+:mod:`.task` (the episode rules: the task, the reward, arrival and loss), :mod:`.episodes` (the one
+episode loop: notes chosen from the observed positions and played in an environment until the episode
+ends), :mod:`.value_iteration` (the Bellman solve that the DP controller and the ``plan`` learner share),
+:mod:`.workers` (process pools whose workers die with their parent) and :mod:`.cluster` (the Dask client
+of sweeps and batches).
 """
 
 from __future__ import annotations
 
 from .cluster import THREAD_ENVIRONMENT, dask_client, map_ordered, pin_threads, restore_allocator
+from .episodes import BatchPolicy, Episode, EvaluationResult, evaluate, play_episode
 from .errors import InputError, InvalidParameterError
 from .fileio import (
     METADATA_KEY,
@@ -77,6 +80,7 @@ from .task import (
     ended_lost,
     episode_end,
     keep_last_known,
+    play_outcome,
     progress_reward,
     reached,
     summarise,
@@ -110,7 +114,10 @@ __all__ = [
     "TRAJECTORIES",
     "TRAJECTORY_COLUMNS",
     "TRUTH_TRACKS",
+    "BatchPolicy",
+    "Episode",
     "EpisodeSummary",
+    "EvaluationResult",
     "InputError",
     "InvalidParameterError",
     "TableKind",
@@ -130,6 +137,7 @@ __all__ = [
     "draw_starts",
     "ended_lost",
     "episode_end",
+    "evaluate",
     "frequency_to_name",
     "interrupts_deferred",
     "json_safe",
@@ -141,6 +149,8 @@ __all__ = [
     "notes_table",
     "parse_note",
     "pin_threads",
+    "play_episode",
+    "play_outcome",
     "process_pool",
     "progress_reward",
     "provenance",

@@ -10,6 +10,7 @@ interaction loop, the command line) takes its rules from here, so they cannot dr
   the plate), the two ways an episode ends before its play limit; :func:`ended_lost`, the loss read back from
   a recorded episode's ends; :data:`RIG_LOST_PLAYS`, when a particle the camera no longer sees counts as lost;
 - :func:`keep_last_known`: a particle the plate reports no position for keeps its last known one;
+- :func:`play_outcome`: one play by these rules (where the particles are, the reward, arrival and loss);
 - :func:`draw_starts`: the start positions of an episode for every start mode;
 - :func:`summarise`: the summary of a set of episodes (:class:`EpisodeSummary`, one key set everywhere);
 - the protocol's defaults: plays per training episode and per evaluation, the training start mode, and how
@@ -46,6 +47,7 @@ __all__ = [
     "ended_lost",
     "episode_end",
     "keep_last_known",
+    "play_outcome",
     "progress_reward",
     "reached",
     "summarise",
@@ -249,6 +251,20 @@ def episode_end(xy_mm: Any, off_plate: Any, target_mm: Any, tolerance_mm: float)
     """
     lost = np.asarray(off_plate, dtype=bool).any(axis=-1)
     return reached(xy_mm, target_mm, tolerance_mm) & ~lost, lost
+
+
+def play_outcome(before_mm: Any, after_mm: Any, off_plate: Any, target_mm: Any,
+                 tolerance_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One play by the episode rules: ``(xy_mm, reward, arrived, lost)``.
+
+    ``xy_mm`` (..., P, 2): the positions after the play, a particle reported without one kept where it was
+    (:func:`keep_last_known`); ``reward`` (...): :func:`progress_reward` of the move; ``arrived`` and ``lost``
+    (...): :func:`episode_end`. The environment, the vector environment and the batched rollouts all step by
+    this rule.
+    """
+    xy = keep_last_known(before_mm, after_mm)
+    arrived, lost = episode_end(xy, off_plate, target_mm, tolerance_mm)
+    return xy, progress_reward(before_mm, xy, target_mm), arrived, lost
 
 
 def ended_lost(terminal: Any, next_xy_mm: Any, goal_mm: Any, tolerance_mm: float) -> np.ndarray:

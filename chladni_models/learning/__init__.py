@@ -20,8 +20,9 @@ Four algorithms, by name (``chladni train --algo``, :data:`ALGORITHMS`):
 
 The other files: :mod:`.base` (what the learners share: :class:`Transitions`, :class:`EpisodeRecord`, input
 scaling, probe states, the :class:`Learner` protocol, the linear epsilon decay) and :mod:`.loop`
-(:func:`run_episode`, :func:`evaluate`, :func:`train`, and :class:`TrainingState`: the checkpoints that a
-run resumes from), and :mod:`.algorithms` (the registry by name and the configuration helpers).
+(:func:`train`, :func:`run_episode`, and :class:`TrainingState`: the checkpoints that a run resumes from;
+its episodes are played by :mod:`chladni_models.core.episodes`), and :mod:`.algorithms` (the registry by
+name and the configuration helpers).
 
 The learners see only the environment: observations (particle positions in mm), Discrete actions (notes),
 the paper's progress reward and the episode ends, through ``env.reset`` and ``env.step``. They import nothing
@@ -54,7 +55,7 @@ from chladni_models.learning.base import (
     scale_inputs,
 )
 from chladni_models.learning.lattice import Lattice
-from chladni_models.learning.loop import EvaluationResult, TrainingResult, TrainingState, evaluate, run_episode, train
+from chladni_models.learning.loop import TrainingResult, TrainingState, run_episode, train
 from chladni_models.learning.nfq import RBFConfig, RBFLearner, RBFNetwork
 from chladni_models.learning.nfq_mlp import EnsembleMLP, MLPConfig, MLPLearner
 from chladni_models.learning.nfq_paper import (
@@ -73,7 +74,6 @@ __all__ = [
     "CheckedConfig",
     "EnsembleMLP",
     "EpisodeRecord",
-    "EvaluationResult",
     "Interval",
     "Lattice",
     "Learner",
@@ -96,7 +96,6 @@ __all__ = [
     "algorithm_of",
     "config_from_dict",
     "config_to_dict",
-    "evaluate",
     "levenberg_marquardt",
     "make_learner",
     "probe_states",

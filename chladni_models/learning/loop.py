@@ -1,8 +1,9 @@
-"""The interaction loop: episodes played in a Gymnasium environment, greedy evaluations, and :func:`train`.
+"""The training loop, :func:`train`: episodes played and learnt from, the greedy policy evaluated as it goes.
 
-Only ``env.reset``, ``env.step``, ``env.observation_space`` and ``env.action_space`` are used: the learners
-see observations (particle positions, mm), rewards and episode ends, never the plate. The episode rules
-(arrival, the play limits, the 60-play return, the summary of a set of episodes) are those of
+Episodes are played by the toolkit's one episode loop (:mod:`chladni_models.core.episodes`: every play through
+``env.reset`` and ``env.step``), so the learners see observations (particle positions, mm), rewards and episode
+ends, never the plate; :func:`run_episode` hands an episode to a learner as its :class:`Transitions`. The episode
+rules (arrival, the play limits, the 60-play return, the summary of a set of episodes) are those of
 :mod:`chladni_models.core.task`.
 
 Checkpoints (:class:`TrainingState`, ``train(..., checkpoint_every=N, on_checkpoint=...)``) and resuming
@@ -19,23 +20,19 @@ import copy
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
-import gymnasium
 import numpy as np
 import torch
 
+from chladni_models.core.episodes import evaluate, play_episode
 from chladni_models.core.task import (
     EVAL_EVERY,
     EVAL_MAX_PLAYS,
     EVAL_ROLLOUTS,
-    RETURN_PLAYS,
     TRAIN_MAX_PLAYS,
     EpisodeSummary,
     Task,
-    keep_last_known,
-    reached,
-    summarise,
 )
 from chladni_models.learning.algorithms import make_learner
 from chladni_models.learning.base import (
@@ -48,31 +45,15 @@ from chladni_models.learning.base import (
     to_tensor,
 )
 
-__all__ = ["EvaluationResult", "TrainingResult", "TrainingState", "evaluate", "run_episode", "train"]
+__all__ = ["TrainingResult", "TrainingState", "run_episode", "train"]
 
 logger = logging.getLogger(__name__)
 
 
 def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_plays: int,
-            seed: int | None = None, on_reset: Callable[[], None] | None = None) -> tuple[Transitions, bool]:
-    """Play one episode of at most ``max_plays`` notes chosen by ``policy(xy_mm)`` (positions (P, 2) mm).
-
-    The environment's own play limit (Gymnasium's ``TimeLimit``) is respected; ``max_plays`` adds one of ours.
-    A particle the environment reports no position for keeps its last known one.
-
-    Parameters
-    ----------
-    env : gymnasium.Env
-    policy : callable
-        Positions (P, 2) mm -> note index.
-    task : Task
-    max_plays : int
-        Plays at most.
-    seed : int, optional
-        Seed of ``env.reset``.
-    on_reset : callable, optional
-        Called after ``env.reset``, before the first play: a policy that remembers its episode's plays (the
-        ``plan`` learner's greedy policy, ``begin_rollout``) starts a new one.
+                seed: int | None = None, on_reset: Callable[[], None] | None = None) -> tuple[Transitions, bool]:
+    """Play one episode (:func:`chladni_models.core.episodes.play_episode`) and return it as the transitions a
+    learner keeps.
 
     Returns
     -------
@@ -82,148 +63,17 @@ def run_episode(env: Any, policy: Callable[[np.ndarray], int], task: Task, max_p
     success : bool
         Whether the episode ended with every particle within tolerance of its target.
     """
-    obs, _ = env.reset(seed=seed)
-    if on_reset is not None:
-        on_reset()
-    p = task.n_particles
+    episode = play_episode(env, policy, task, max_plays, seed=seed, on_reset=on_reset)
+    n, p = episode.plays, task.n_particles
     goal = np.asarray(task.target_mm, float).reshape(p, 2)
-    xy = np.asarray(obs, dtype=float).reshape(p, 2)
-    rows: list[tuple] = []
-    success = False
-    for t in range(max_plays):
-        action = int(policy(xy))
-        obs, reward, terminated, truncated, _info = env.step(action)
-        nxt = keep_last_known(xy, np.asarray(obs, dtype=float).reshape(p, 2))
-        terminated = bool(terminated)
-        success = terminated and bool(reached(nxt, goal, task.tolerance_mm))
-        ended_by_limit = (bool(truncated) or t + 1 == max_plays) and not terminated
-        rows.append((xy, action, float(reward), nxt, terminated, ended_by_limit))
-        xy = nxt
-        if terminated or truncated:
-            break
-    n = len(rows)
-    batch = Transitions(np.array([r[0] for r in rows]).reshape(n, p, 2), np.array([r[1] for r in rows], np.int64),
-                        np.array([r[2] for r in rows], float), np.array([r[3] for r in rows]).reshape(n, p, 2),
-                        np.array([r[4] for r in rows], bool), np.array([r[5] for r in rows], bool),
+    terminal = np.zeros(n, bool)
+    ended_by_limit = np.zeros(n, bool)
+    if n:
+        terminal[-1], ended_by_limit[-1] = episode.terminated, not episode.terminated
+    batch = Transitions(episode.positions_mm[:-1].copy(), episode.notes, episode.rewards,
+                        episode.positions_mm[1:].copy(), terminal, ended_by_limit,
                         np.broadcast_to(goal, (n, p, 2)).copy())
-    return batch, success
-
-
-class EvaluationResult(NamedTuple):
-    """Rollouts of one policy, per rollout (arrays (n_rollouts,)).
-
-    Attributes
-    ----------
-    success : bool array
-        Whether the rollout arrived.
-    plays : int array
-        Plays until the end of the rollout.
-    return_60 : array
-        Summed reward of the first 60 plays (:data:`~chladni_models.core.task.RETURN_PLAYS`), mm.
-    off_plate : bool array
-        Whether the rollout ended with a particle lost.
-    max_plays : int
-        The play limit of the rollouts.
-    """
-
-    success: np.ndarray
-    plays: np.ndarray
-    return_60: np.ndarray
-    off_plate: np.ndarray
-    max_plays: int
-
-    def summary(self) -> EpisodeSummary:
-        """The summary of the rollouts (:func:`chladni_models.core.task.summarise`)."""
-        return summarise(self.success, self.off_plate, self.plays, self.return_60, self.max_plays)
-
-
-#: A policy of several rollouts at once: positions (m, P, 2) mm, the rollouts' numbers (m,) and whether this is
-#: a rollout's first play (m,) -> notes (m,) (see :func:`evaluate`).
-BatchPolicy = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-
-
-def evaluate(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_plays: int,
-             seed: int, on_reset: Callable[[], None] | None = None,
-             batch_policy: BatchPolicy | None = None) -> EvaluationResult:
-    """``rollouts`` episodes of ``policy`` from reset seeds ``seed, seed + 1, ...``, at most ``max_plays`` plays
-    each: the per-rollout results. ``on_reset`` is called at the start of each (see :func:`run_episode`).
-
-    On a vector environment without autoreset (:class:`~chladni_models.simulation.env.PlateVectorEnv`, as
-    ``gymnasium.make_vec`` builds it) the rollouts are played ``env.num_envs`` at a time, rollout ``i`` still the
-    episode of reset seed ``seed + i``: the same results as one at a time on the single environment, in a
-    fraction of the time. ``batch_policy`` then chooses the notes of all the rollouts that go on at once (a
-    policy that remembers its rollout's plays, such as the ``plan`` learner's greedy policy, keeps one memory per
-    rollout: ``PlanLearner.act_rollouts``); without it, ``policy`` is asked for each rollout in turn, which gives
-    the numbers of one rollout at a time only for a policy that is a function of the positions (no memory, so
-    ``on_reset`` None, and no random draws: the greedy policies of ``nfq``, ``nfq-mlp`` and ``nfq-paper``).
-
-    Raises
-    ------
-    ValueError
-        A vector environment that resets its episodes itself, or one with ``on_reset`` and no ``batch_policy``.
-    """
-    if isinstance(env, gymnasium.vector.VectorEnv):
-        return _evaluate_vector(env, policy, task, rollouts, max_plays, seed, on_reset, batch_policy)
-    success = np.zeros(rollouts, bool)
-    plays = np.zeros(rollouts, np.int64)
-    ret60 = np.zeros(rollouts)
-    off = np.zeros(rollouts, bool)
-    for i in range(rollouts):
-        batch, ok = run_episode(env, policy, task, max_plays, seed=seed + i, on_reset=on_reset)
-        success[i], plays[i] = ok, len(batch)
-        ret60[i] = batch.reward[:RETURN_PLAYS].sum()
-        off[i] = bool(batch.terminal[-1]) and not ok if len(batch) else False
-    return EvaluationResult(success, plays, ret60, off, int(max_plays))
-
-
-def _evaluate_vector(env: Any, policy: Callable[[np.ndarray], int], task: Task, rollouts: int, max_plays: int,
-                     seed: int, on_reset: Callable[[], None] | None,
-                     batch_policy: BatchPolicy | None) -> EvaluationResult:
-    """:func:`evaluate` on a vector environment: ``env.num_envs`` rollouts at a time, the numbers of
-    :func:`run_episode` per rollout (each rollout's rewards are summed as its own array is)."""
-    if env.metadata.get("autoreset_mode") != gymnasium.vector.AutoresetMode.DISABLED:
-        raise ValueError("evaluate needs a vector environment without autoreset "
-                         f"(autoreset_mode DISABLED), got {env.metadata.get('autoreset_mode')!r}")
-    if batch_policy is None and on_reset is not None:
-        raise ValueError("a policy that keeps a state per rollout (on_reset) needs batch_policy on a vector "
-                         "environment")
-    n, p = int(env.num_envs), task.n_particles
-    goal = np.asarray(task.target_mm, float).reshape(p, 2)
-    success = np.zeros(rollouts, bool)
-    plays = np.zeros(rollouts, np.int64)
-    ret60 = np.zeros(rollouts)
-    off = np.zeros(rollouts, bool)
-    for first_rollout in range(0, rollouts, n):
-        ids = np.arange(first_rollout, min(first_rollout + n, rollouts))
-        m = len(ids)
-        mask = np.arange(n) < m
-        seeds = [seed + int(i) for i in ids] + [None] * (n - m)
-        obs, _ = env.reset(seed=seeds, options={"reset_mask": mask})
-        xy = np.asarray(obs, dtype=float).reshape(n, p, 2)
-        live = mask.copy()
-        first = mask.copy()
-        rewards: list[list[float]] = [[] for _ in range(m)]
-        actions = np.zeros(n, np.int64)
-        while live.any():
-            idx = np.flatnonzero(live)
-            if batch_policy is not None:
-                actions[idx] = np.asarray(batch_policy(xy[idx], ids[idx], first[idx]), np.int64)
-            else:
-                actions[idx] = [int(policy(xy[i])) for i in idx]
-            first[:] = False
-            obs, reward, terminated, truncated, _ = env.step(actions)
-            nxt = keep_last_known(xy[idx], np.asarray(obs, dtype=float).reshape(n, p, 2)[idx])
-            for j, i in enumerate(idx):
-                rewards[i].append(float(reward[i]))
-                term = bool(terminated[i])
-                if term or bool(truncated[i]) or len(rewards[i]) == max_plays:
-                    live[i] = False
-                    ok = term and bool(reached(nxt[j], goal, task.tolerance_mm))
-                    r = ids[i]
-                    success[r], plays[r], off[r] = ok, len(rewards[i]), term and not ok
-                    ret60[r] = np.array(rewards[i], float)[:RETURN_PLAYS].sum()
-            xy[idx] = nxt
-    return EvaluationResult(success, plays, ret60, off, int(max_plays))
+    return batch, episode.success
 
 
 @dataclass

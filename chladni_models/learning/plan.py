@@ -487,7 +487,7 @@ class PlanLearner:
 
     def act_rollouts(self, xy_mm: np.ndarray, rollouts: np.ndarray, first: np.ndarray) -> np.ndarray:
         """The greedy notes of several rollouts at once (the batch policy of
-        :func:`~chladni_models.learning.evaluate` on a vector environment): positions (m, P, 2) mm, the rollouts'
+        :func:`~chladni_models.core.episodes.evaluate` on a vector environment): positions (m, P, 2) mm, the rollouts'
         numbers (m,), whether it is a rollout's first play (m,) -> notes (m,). Each rollout has its own memory
         (begun at its first play), and each note is the one :meth:`act` would choose in that rollout played
         alone after :meth:`begin_rollout`, bit for bit (:meth:`_greedy_notes`)."""

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from .evaluation import (
     BASELINES,
+    EVALUATION_ROLLOUTS,
+    EVALUATION_SEED,
     RunEvaluation,
     evaluate_run,
     evaluation_frame,
@@ -61,6 +63,8 @@ __all__ = [
     "BASELINES",
     "CHECKPOINT_EVERY",
     "CHECKPOINT_FILE",
+    "EVALUATION_ROLLOUTS",
+    "EVALUATION_SEED",
     "LEARNING_LOG_FILE",
     "MAX_EVAL_ROLLOUTS",
     "MAX_SEED",

@@ -36,13 +36,16 @@ from chladni_models.simulation.simulator import Simulator, load_model
 #: Rollouts of the policy played together by :func:`evaluate_run` (a batch of its progress bar).
 EVAL_COPIES = 10
 
-__all__ = ["BASELINES", "RunEvaluation", "evaluate_run", "evaluation_frame", "export_csv", "read_evaluation",
+__all__ = ["BASELINES", "EVALUATION_ROLLOUTS", "EVALUATION_SEED", "RunEvaluation", "evaluate_run", "evaluation_frame", "export_csv", "read_evaluation",
            "wilson_interval"]
 
 logger = logging.getLogger(__name__)
 
 #: Reference controllers evaluated by default.
 BASELINES = CONTROLLERS
+#: Rollouts of each controller and the evaluation seed by default (``chladni evaluate``, ``report``, ``simulate``).
+EVALUATION_ROLLOUTS = 100
+EVALUATION_SEED = 0
 #: Keys of every summary in an evaluation document (those of :class:`~chladni_models.core.task.EpisodeSummary`).
 _SUMMARY_KEYS = tuple(f.name for f in dataclasses.fields(EpisodeSummary))
 #: Keys of evaluation documents written before plays were called plays, and their names today.
@@ -165,7 +168,7 @@ class _Status:
 
 
 def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.PathLike[str], *,
-                 rollouts: int = 100, max_plays: int = EVAL_MAX_PLAYS, seed: int = 0,
+                 rollouts: int = EVALUATION_ROLLOUTS, max_plays: int = EVAL_MAX_PLAYS, seed: int = EVALUATION_SEED,
                  baselines: Sequence[str] = BASELINES, dp_grid: int | None = None,
                  progress: bool = False, controllers: Mapping[str, Any] | None = None) -> RunEvaluation:
     """Evaluate the policy in ``run_dir`` and the reference ``baselines`` on a simulation of ``model``.
@@ -204,7 +207,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
     import torch
     from tqdm import tqdm
 
-    from chladni_models.learning import EvaluationResult, evaluate
+    from chladni_models.core.episodes import EvaluationResult, evaluate
     from chladni_models.runs.folder import RunFolder
     from chladni_models.simulation import env as _plate_env  # noqa: F401  (registers the environment)
 
@@ -224,7 +227,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
     if baselines:  # all of a controller's rollouts are played together: checked before the policy's are played
         check_rollout_memory(rollouts, max_plays, len(target))
     # The policy's rollouts are played EVAL_COPIES at a time on a vector env (one simulator call per play, the
-    # numbers of one rollout at a time: learning.evaluate), a batch at a time to show progress.
+    # numbers of one rollout at a time: core.episodes.evaluate), a batch at a time to show progress.
     env = gymnasium.make_vec("chladni/PlateManipulation-v0", num_envs=min(EVAL_COPIES, rollouts),
                              vectorization_mode="vector_entry_point", model=plate, start=start.tolist(),
                              target=target.tolist(), tolerance_mm=tolerance, start_mode="fixed",
@@ -252,8 +255,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
                                       batch_policy=batch_policy))
                 bar.update(n)
         env.close()
-        policy = EvaluationResult(*(np.concatenate([getattr(p, f) for p in parts])
-                                    for f in ("success", "plays", "return_60", "off_plate")), int(max_plays))
+        policy = EvaluationResult.concatenate(parts)
         status.done()
         summaries: dict[str, EpisodeSummary] = {}
         used_grid = None

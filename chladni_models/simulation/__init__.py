@@ -8,7 +8,7 @@ that a model-free learner sees, and the :class:`Rig` seam), :mod:`.controllers` 
 from __future__ import annotations
 
 from .controllers import CONTROLLERS, Controller, GreedyController, RandomController, make_controller
-from .dp import DP_BYTES_PER_TRANSITION, DP_MAX_BYTES, DPController
+from .dp import DP_BYTES_PER_TRANSITION, DP_GRID, DP_MAX_BYTES, DPController
 from .env import ENV_ID, PlateEnv, PlateVectorEnv, Rig, SimulatedRig
 from .rollout import ROLLOUT_MAX_BYTES, RolloutResult, check_rollout_memory, rollout
 from .simulator import MAX_TABLE_BYTES, NOISE_MODES, Simulator, load_model
@@ -16,6 +16,7 @@ from .simulator import MAX_TABLE_BYTES, NOISE_MODES, Simulator, load_model
 __all__ = [
     "CONTROLLERS",
     "DP_BYTES_PER_TRANSITION",
+    "DP_GRID",
     "DP_MAX_BYTES",
     "ENV_ID",
     "MAX_TABLE_BYTES",

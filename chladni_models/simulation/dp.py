@@ -23,7 +23,7 @@ from chladni_models.core.value_iteration import solve_values
 from chladni_models.plates.model import PlateModel
 from chladni_models.simulation.simulator import Simulator, load_model
 
-__all__ = ["DP_BYTES_PER_TRANSITION", "DP_MAX_BYTES", "DPController"]
+__all__ = ["DP_BYTES_PER_TRANSITION", "DP_GRID", "DP_MAX_BYTES", "DPController"]
 
 logger = logging.getLogger(__name__)
 
@@ -33,6 +33,8 @@ DP_BYTES_PER_TRANSITION = 16 * 12
 #: The most memory the DP controller's transitions may take, bytes (52 notes: grids up to 447 nodes per axis; the
 #: default 201 takes 0.4 GB).
 DP_MAX_BYTES = 2e9
+#: Lattice nodes per axis of the DP controller by default (``--dp-grid``).
+DP_GRID = 201
 
 
 def _lattice_misses_target(grid: int, target_mm: np.ndarray, tolerance_mm: float,
@@ -161,7 +163,7 @@ class DPController:
     """
 
     def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any,
-                 tolerance_mm: float = TOLERANCE_MM, grid: int = 201, loss_cost: float = 1000.0, tol: float = 1e-3,
+                 tolerance_mm: float = TOLERANCE_MM, grid: int = DP_GRID, loss_cost: float = 1000.0, tol: float = 1e-3,
                  max_iterations: int = 500, sweeps: int = 30, progress: bool = False) -> None:
         from tqdm import tqdm
 

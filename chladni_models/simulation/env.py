@@ -47,8 +47,7 @@ from chladni_models.core.task import (
     distance_to_target,
     draw_starts,
     episode_end,
-    keep_last_known,
-    progress_reward,
+    play_outcome,
 )
 from chladni_models.plates.model import PlateModel
 from chladni_models.simulation.simulator import Simulator
@@ -227,9 +226,9 @@ class PlateEnv(gymnasium.Env):
         # np.clip's numbers (NaN stays NaN) in two calls instead of its Python wrapper's dozen: once a play.
         return np.minimum(np.maximum(self._xy, 0.0), self._size).astype(np.float32)
 
-    def _info(self, off: np.ndarray) -> dict[str, Any]:
+    def _info(self, off: np.ndarray, ended: tuple[Any, Any] | None = None) -> dict[str, Any]:
         assert self._xy is not None
-        arrived, lost = episode_end(self._xy, off, self.target_mm, self.tolerance_mm)
+        arrived, lost = episode_end(self._xy, off, self.target_mm, self.tolerance_mm) if ended is None else ended
         return {"success": bool(arrived), "failure": bool(lost), "off_plate": off.copy(),
                 "distance_mm": distance_to_target(self._xy, self.target_mm),
                 "positions_mm": self._xy.copy(), "plays": self._plays}
@@ -271,14 +270,14 @@ class PlateEnv(gymnasium.Env):
             raise ValueError(f"action must be a note index 0-{self.action_space.n - 1}, got {action!r}")
         before = self._xy
         after, off = self.rig.play(int(action))
-        after = np.asarray(after, dtype=float).reshape(-1, 2)
-        self._xy = keep_last_known(before, after)          # observations stay in the space, the reward finite
         off = np.asarray(off, dtype=bool).reshape(-1)
+        # A particle without a position keeps its last one: observations stay in the space, the reward finite.
+        self._xy, reward, arrived, lost = play_outcome(before, np.asarray(after, dtype=float).reshape(-1, 2), off,
+                                                       self.target_mm, self.tolerance_mm)
         self._plays += 1
-        reward = float(progress_reward(before, self._xy, self.target_mm))
-        info = self._info(off)
+        info = self._info(off, (arrived, lost))
         terminated = info["success"] or info["failure"]
-        return self._observation(), reward, terminated, False, info
+        return self._observation(), float(reward), terminated, False, info
 
 
 class PlateVectorEnv(VectorEnv):
@@ -398,12 +397,11 @@ class PlateVectorEnv(VectorEnv):
                 raise ValueError(f"actions must be note indices 0-{self.single_action_space.n - 1}, got {notes}")
             before = self._xy[idx]
             after, off = self.simulator.step(before, notes[idx], rngs=[self._rngs[i] for i in idx])
-            after = keep_last_known(before, after.astype(float))
+            after, rewards[idx], arrived, lost = play_outcome(before, after.astype(float), off, self.task.target_mm,
+                                                              self.task.tolerance_mm)
             self._xy[idx] = after
             self._off[idx] = off
             self._plays[idx] += 1
-            rewards[idx] = progress_reward(before, after, self.task.target_mm)
-            arrived, lost = episode_end(after, off, self.task.target_mm, self.task.tolerance_mm)
             self._terminated[idx] = arrived | lost
             if self.max_episode_steps is not None:
                 self._truncated[idx] = self._plays[idx] >= self.max_episode_steps

@@ -17,9 +17,7 @@ from chladni_models.core.task import (
     RETURN_PLAYS,
     TOLERANCE_MM,
     EpisodeSummary,
-    episode_end,
-    keep_last_known,
-    progress_reward,
+    play_outcome,
     reached,
     summarise,
 )
@@ -168,12 +166,10 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
         cur = xy[ids]
         chosen = np.asarray(controller.act(cur, rng), dtype=np.int64)
         new, off = simulator.step(cur, chosen)
-        new = keep_last_known(cur, new)
-        rewards[t, ids] = progress_reward(cur, new, target)
+        new, rewards[t, ids], arrived, gone = play_outcome(cur, new, off, target, tolerance_mm)
         notes[t, ids] = chosen
         xy[ids] = new
         plays[ids] += 1
-        arrived, gone = episode_end(new, off, target, tolerance_mm)
         lost[ids[gone]] = True
         success[ids[arrived]] = True
         active[ids[gone | arrived]] = False

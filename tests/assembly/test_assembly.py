@@ -25,6 +25,7 @@ from chladni_models.assembly import (
 from chladni_models.assembly.shapes import _relaxed_pixels
 from chladni_models.core.errors import InputError
 from chladni_models.plates.model import PlateModel
+from chladni_models.simulation.env import SimulatedRig
 from chladni_models.simulation.simulator import Simulator
 
 ANGLES = 2.0 * np.pi * np.arange(16) / 16
@@ -300,7 +301,9 @@ def test_a_short_rollout_on_a_hand_made_field_lowers_the_cost():
     start[start[:, 0] == 26.0, 0] = 16.0
     model = left_push_model()
     controller = AcoShapeController(model=model, targets_mm=targets, drop_factor=np.inf)
-    result = rollout_assembly(Simulator(model, seed=0, noise="none"), controller, start, 6, np.random.default_rng(0))
+    plate = SimulatedRig(Simulator(model, noise="none"))
+    plate.reset(start, np.random.default_rng(0))
+    result = rollout_assembly(plate, controller, start, 6, np.random.default_rng(0))
     assert result.positions_mm.shape == (7, 25, 2) and result.notes.shape == (6,) and result.cost_mm2.shape == (7,)
     assert result.notes[:4].tolist() == [0, 0, 0, 0]  # the lagging column is left of x = 20 for four plays
     assert np.all(np.diff(result.cost_mm2[:5]) < 0)
@@ -308,35 +311,30 @@ def test_a_short_rollout_on_a_hand_made_field_lowers_the_cost():
     assert not result.dropped.any() and not result.off_plate.any()
 
 
-def test_on_a_rig_a_particle_leaves_the_shape_when_lost_for_plays_in_a_row_or_seen_off_the_plate():
-    from types import SimpleNamespace
-
-    from chladni_models.assembly.run import _RigPlays
+def test_on_a_rig_a_particle_leaves_the_shape_when_reported_off_for_plays_in_a_row():
     from chladni_models.core.task import RIG_LOST_PLAYS
 
-    # Per play: which of 3 particles the tracker reports lost, and which off the plate.
-    script = [([0, 1, 0], [0, 0, 0]), ([0, 0, 0], [0, 0, 0]), ([0, 1, 0], [0, 0, 0]), ([0, 1, 0], [0, 0, 0]),
-              ([0, 1, 0], [0, 0, 1])]
+    # Per play: which of 3 particles the rig reports off (lost by its tracker, or seen off the plate).
+    script = [[0, 1, 0], [0, 0, 0], [0, 1, 1], [0, 1, 1], [0, 1, 1]]
 
     class FakeRig:
+        """The plate seam of a camera rig: each play's positions and off flags from the script."""
+
         def __init__(self):
             self.plays = 0
-            self.state = None
 
         def play(self, note):
-            lost, off = script[self.plays]
+            off = np.array(script[self.plays], bool)
             self.plays += 1
-            xy = np.full((3, 2), float(self.plays))
-            self.state = SimpleNamespace(lost=np.array(lost, bool), off_plate=np.array(off, bool), xy_mm=xy)
-            return xy, np.array(lost, bool) | np.array(off, bool)
+            return start + 0.25 * self.plays, off
 
-    plays = _RigPlays(FakeRig())
-    offs = []
-    for _ in script:
-        xy, off = plays.step(np.zeros((1, 3, 2)), np.array([0]))
-        assert xy.shape == (1, 3, 2)
-        offs.append(off[0].tolist())
+    targets = np.array([[20.0, 20.0], [21.0, 20.0], [22.0, 20.0]])
+    start = targets + 1.0
+    controller = AcoShapeController(model=left_push_model(), targets_mm=targets, drop_factor=1e6)
+    result = rollout_assembly(FakeRig(), controller, start, len(script), np.random.default_rng(0),
+                              gone_after=RIG_LOST_PLAYS)
     assert RIG_LOST_PLAYS == 3
-    # Lost for one play and found again: stays; lost for 3 plays in a row: leaves; seen off the plate: leaves at once.
-    assert offs == [[False, False, False], [False, False, False], [False, False, False], [False, False, False],
-                    [False, True, True]]
+    # Off for one play and found again: stays; off for 3 plays in a row: leaves, at its last position before.
+    assert result.lost_mask[1:].tolist() == [[False, False, False]] * 4 + [[False, True, True]]
+    assert result.off_plate.tolist() == [False, True, True]
+    assert np.allclose(result.positions_mm[-1], start + np.array([[1.25], [1.0], [1.0]]))

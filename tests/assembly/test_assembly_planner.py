@@ -24,6 +24,7 @@ from chladni_models.assembly import (
 )
 from chladni_models.plates.model import PlateModel
 from chladni_models.plates.reference import reference_plate
+from chladni_models.simulation.env import SimulatedRig
 from chladni_models.simulation.simulator import Simulator
 
 
@@ -203,7 +204,9 @@ def test_the_planner_keeps_a_stray_in_the_shape_where_the_baseline_drops_it(smal
     planner = AssemblyPlanner(model=small_plate, targets_mm=targets)
     baseline = AcoShapeController(model=small_plate, targets_mm=targets, shape="ring", size_mm=10.0)
     for controller in (planner, baseline):
-        rollout_assembly(Simulator(small_plate, seed=0), controller, start, 3, np.random.default_rng(0))
+        plate = SimulatedRig(Simulator(small_plate))
+        plate.reset(start, np.random.default_rng(0))
+        rollout_assembly(plate, controller, start, 3, np.random.default_rng(0))
     assert not planner.dropped.any()
     assert baseline.dropped[0]
 

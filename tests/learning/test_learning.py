@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from chladni_models import learning
+from chladni_models.core.episodes import evaluate
 from chladni_models.core.task import EpisodeSummary, Task, progress_reward, reached
 from chladni_models.learning import MLPConfig, MLPLearner, RBFConfig, RBFLearner, RBFNetwork
 
@@ -88,7 +89,7 @@ def _train_toy(config, episodes=6, seed=0, env=None):
 
 def _random_return_60(env, task, rollouts, seed):
     rng = np.random.default_rng(seed)
-    return learning.evaluate(env, lambda xy: int(rng.integers(env.action_space.n)), task, rollouts, 60, seed)
+    return evaluate(env, lambda xy: int(rng.integers(env.action_space.n)), task, rollouts, 60, seed)
 
 
 # ---------------------------------------------------------------- paper mode
@@ -260,7 +261,7 @@ def test_rollout_marks_a_last_play_that_also_arrived_terminal_not_truncated(limi
 
 def test_evaluate_summarises_with_the_task_rules():
     task = Task(np.array([[13.0, 25.0]]), 0.5, (50.0, 50.0), np.array([[10.0, 25.0]]))
-    result = learning.evaluate(LineEnv(), lambda xy: 1, task, rollouts=3, max_plays=5, seed=0)
+    result = evaluate(LineEnv(), lambda xy: 1, task, rollouts=3, max_plays=5, seed=0)
     summary = result.summary()
     assert isinstance(summary, EpisodeSummary) and summary.max_plays == 5 and summary.rollouts == 3
     assert summary.success_rate == 1.0 and summary.median_plays == 3 and summary.return_60 == 3.0
@@ -273,7 +274,7 @@ def test_evaluate_summarises_with_the_task_rules():
 def test_learner_beats_random_controller_on_toy_task(algo, overrides, episodes):
     result, task = _train_toy(learning.config_from_dict(algo, overrides), episodes=episodes)
     env = DriftEnv(box=False)
-    learnt = learning.evaluate(env, lambda xy: result.learner.act(xy, explore=False), task, 10, 60, seed=100)
+    learnt = evaluate(env, lambda xy: result.learner.act(xy, explore=False), task, 10, 60, seed=100)
     rand = _random_return_60(env, task, 10, seed=100)
     assert learnt.return_60.mean() > rand.return_60.mean() + 5.0
     if algo != "nfq-paper":
@@ -288,7 +289,7 @@ def test_nfq_beats_random_controller_on_a_reference_plate(reference0):
     task = Task.from_env(env, [(25, 10)], 1.5, start_mm=[(10, 10)])
     result = learning.train(env, task, RBFConfig(), 8, seed=0, max_plays=60)
     ev_env = gymnasium.make("chladni/PlateManipulation-v0", max_episode_steps=60, start_mode="fixed", **kw)
-    learnt = learning.evaluate(ev_env, lambda xy: result.learner.act(xy, explore=False), task, 8, 60, seed=5)
+    learnt = evaluate(ev_env, lambda xy: result.learner.act(xy, explore=False), task, 8, 60, seed=5)
     rand = _random_return_60(ev_env, task, 8, seed=5)
     assert learnt.return_60.mean() > rand.return_60.mean() + 2.0
 
@@ -304,7 +305,7 @@ def test_same_seed_same_numbers_different_seed_different(algo):
     assert np.array_equal(a.learner.q_values(probe), b.learner.q_values(probe))
     assert not np.array_equal(a.learner.q_values(probe), c.learner.q_values(probe))
     env = DriftEnv(box=False)
-    ev = [learning.evaluate(env, lambda xy, r=r: r.learner.act(xy, explore=False), task, 4, 60, seed=9).summary()
+    ev = [evaluate(env, lambda xy, r=r: r.learner.act(xy, explore=False), task, 4, 60, seed=9).summary()
           for r in (a, b)]
     np.testing.assert_equal(ev[0].as_dict(), ev[1].as_dict())                # NaN (no arrival) equals NaN
     assert [r.return_ for r in a.log] == [r.return_ for r in b.log]

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from chladni_models import learning
+from chladni_models.core.episodes import evaluate
 from chladni_models.core.task import Task
 from chladni_models.learning import Lattice, PlanConfig, PlanLearner, Transitions
 
@@ -164,7 +165,7 @@ def test_the_plan_learner_moves_two_particles_on_the_toy_plate():
     start, target = [(10.0, 15.0), (10.0, 35.0)], [(25.0, 15.0), (25.0, 35.0)]
     task = Task(np.array(target), 1.5, (50.0, 50.0), np.array(start))
     result = learning.train(DriftPlate(start, target), task, PlanConfig(**FAST), 6, seed=0, max_plays=80)
-    ev = learning.evaluate(DriftPlate(start, target, box=False), lambda xy: result.learner.act(xy, explore=False),
+    ev = evaluate(DriftPlate(start, target, box=False), lambda xy: result.learner.act(xy, explore=False),
                            task, 5, 80, seed=3)
     assert ev.success.all() and np.median(ev.plays) < 40                     # 27 plays at 0.5 mm per play
 
@@ -307,9 +308,9 @@ def test_a_greedy_rollout_starts_without_the_memory_of_the_one_before():
     # The evaluations call it after each reset: rollouts of one evaluation are those of separate evaluations.
     calls = []
     env = DriftPlate([(10.0, 25.0)], [(30.0, 25.0)], box=False)
-    together = learning.evaluate(env, lambda p: learner.act(p, explore=False), TASK, 3, 40, seed=5,
+    together = evaluate(env, lambda p: learner.act(p, explore=False), TASK, 3, 40, seed=5,
                                  on_reset=lambda: (calls.append(1), learner.begin_rollout()))
-    apart = [learning.evaluate(env, lambda p: learner.act(p, explore=False), TASK, 1, 40, seed=5 + i,
+    apart = [evaluate(env, lambda p: learner.act(p, explore=False), TASK, 1, 40, seed=5 + i,
                                on_reset=learner.begin_rollout) for i in range(3)]
     assert len(calls) == 3
     assert together.plays.tolist() == [int(a.plays[0]) for a in apart]

@@ -108,7 +108,11 @@ def test_report_shows_exactly_the_evaluation_file(run1, report1):
 
 def test_report_without_an_evaluation_uses_evaluate_run_s_defaults(plate, run1, tmp_path, monkeypatch):
     run, _ = run1
-    # The one place the defaults live: change them there, and the report follows (and so does chladni evaluate).
+    # chladni evaluate's defaults are evaluate_run's (one constant each) ...
+    args = build_parser("evaluate").parse_args(["evaluate", "RUN", "--model", "M"])
+    assert (args.rollouts, args.max_plays, args.seed) == tuple(evaluate_run.__kwdefaults__[k]
+                                                               for k in ("rollouts", "max_plays", "seed"))
+    # ... and the report passes none of its own: change evaluate_run's, and the report follows.
     monkeypatch.setitem(evaluate_run.__kwdefaults__, "rollouts", 3)
     monkeypatch.setitem(evaluate_run.__kwdefaults__, "max_plays", 40)
     monkeypatch.setitem(evaluate_run.__kwdefaults__, "seed", 5)
@@ -116,8 +120,6 @@ def test_report_without_an_evaluation_uses_evaluate_run_s_defaults(plate, run1, 
     assert _report(run, out, "--model", str(plate), "--dp-grid", "31") == 0
     shown = json.loads((out / "metrics.json").read_text())["evaluation"]
     assert (shown["rollouts"], shown["max_plays"], shown["seed"]) == (3, 40, 5)
-    args = build_parser("evaluate").parse_args(["evaluate", "RUN", "--model", "M"])
-    assert (args.rollouts, args.max_plays, args.seed) == (3, 40, 5)
     # And the numbers are those chladni evaluate gives with the same options.
     again = evaluate_run(run, plate, dp_grid=31).as_dict()
     assert json.loads(json.dumps(again).replace("NaN", "null")) == shown

@@ -9,8 +9,9 @@ import pytest
 
 import chladni_models.simulation.simulator as simulator_module
 from chladni_models import learning
+from chladni_models.core import episodes
+from chladni_models.core.episodes import evaluate
 from chladni_models.core.task import Task
-from chladni_models.learning import evaluate
 from chladni_models.learning.plan import PlanConfig
 from chladni_models.runs.training import simulated_envs
 from chladni_models.simulation import env as envs
@@ -221,7 +222,7 @@ def test_chladni_evaluate_plays_the_rollouts_of_one_at_a_time(tmp_path, referenc
     single = gymnasium.make(envs.ENV_ID, model=reference0, start=START, target=TARGET, max_episode_steps=60)
     alone = [evaluate(single, lambda xy: learner.act(xy, explore=False), learner.task, 1, 60, seed=5 + i,
                       on_reset=getattr(learner, "begin_rollout", None)) for i in range(rollouts)]
-    expected = learning.EvaluationResult(*(np.concatenate([getattr(p, f) for p in alone])
+    expected = episodes.EvaluationResult(*(np.concatenate([getattr(p, f) for p in alone])
                                            for f in ("success", "plays", "return_60", "off_plate")), 60)
     assert result.policy == expected.summary()
     assert len(set(np.concatenate([p.return_60 for p in alone]).tolist())) == rollouts
