@@ -36,8 +36,17 @@ from chladni_models.simulation.simulator import Simulator, load_model
 #: Rollouts of the policy played together by :func:`evaluate_run` (a batch of its progress bar).
 EVAL_COPIES = 10
 
-__all__ = ["BASELINES", "EVALUATION_ROLLOUTS", "EVALUATION_SEED", "RunEvaluation", "evaluate_run", "evaluation_frame", "export_csv", "read_evaluation",
-           "wilson_interval"]
+__all__ = [
+    "BASELINES",
+    "EVALUATION_ROLLOUTS",
+    "EVALUATION_SEED",
+    "RunEvaluation",
+    "evaluate_run",
+    "evaluation_frame",
+    "export_csv",
+    "read_evaluation",
+    "wilson_interval",
+]
 
 logger = logging.getLogger(__name__)
 
