@@ -10,6 +10,8 @@ DEMO := out/demo
 RECORDING := raw_videos/default
 SEED ?= 0
 JOBS ?= 2
+# Worker processes of the test suite (pytest-xdist); 0 runs it in this process.
+TEST_WORKERS ?= 2
 
 .PHONY: help setup test test-all lint demo bench clean
 
@@ -34,10 +36,10 @@ setup: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check chladni_models pipelines tests benchmarks
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -q -m ""
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) -m ""
 
 lint: $(STAMP)
 	$(BIN)/ruff check chladni_models pipelines tests benchmarks
