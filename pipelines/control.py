@@ -104,6 +104,7 @@ def _chooser(args: argparse.Namespace, n_notes: int):
 
 def run(args: argparse.Namespace) -> int:
     import time
+    from pathlib import Path
 
     import cv2
     import numpy as np
@@ -111,8 +112,10 @@ def run(args: argparse.Namespace) -> int:
 
     from chladni_models.core.episodes import evaluate
     from chladni_models.core.errors import InputError
+    from chladni_models.core.fileio import sha256_file
     from chladni_models.core.task import Task, distance_to_target
     from chladni_models.rig import open_rig, read_rig_config
+    from chladni_models.runs.folder import WEIGHTS_FILE
     from chladni_models.simulation.env import PlateEnv
 
     from ._common import print_json, rig_play_limit, rig_session
@@ -167,7 +170,11 @@ def run(args: argparse.Namespace) -> int:
                     "latency_ms_median": float(np.median(latencies)) if latencies.size else None,
                     "latency_ms_p99": float(np.percentile(latencies, 99)) if latencies.size else None,
                     "latency_ms_max": float(latencies.max()) if latencies.size else None,
-                    "session": str(session), "session_plays": recorded, "elapsed_s": round(elapsed, 2)})
+                    "session": str(session), "session_plays": recorded, "elapsed_s": round(elapsed, 2),
+                    # What the session was made of: the rig's configuration, the plate model, the policy.
+                    "rig_sha256": sha256_file(args.rig),
+                    "model_sha256": model.fingerprint() if model is not None else None,
+                    "policy_sha256": sha256_file(Path(args.policy) / WEIGHTS_FILE) if args.policy else None})
     if args.json:
         print_json(summary)
         return 0

@@ -273,6 +273,23 @@ class PlateModel:
         """Number of notes."""
         return self.fields["dx_mm"].shape[0]
 
+    def fingerprint(self) -> str:
+        """The sha256 (hex) of what the model says about the plate: its size, grid, fields and notes (frequency
+        and duration), not where or when it was written; two files of one model share it, and an evaluation or a
+        session records it to name the plate it was made on."""
+        import hashlib
+
+        digest = hashlib.sha256()
+        digest.update(np.asarray(self.plate_size_mm, "<f8").tobytes())
+        for axis in (self.x_mm, self.y_mm):
+            digest.update(np.ascontiguousarray(axis, "<f8").tobytes())
+        for name in sorted(self.fields):
+            digest.update(name.encode())
+            digest.update(np.ascontiguousarray(self.fields[name], "<f8").tobytes())
+        for column in ("frequency_hz", "duration_ms"):
+            digest.update(np.ascontiguousarray(self.notes[column].to_numpy(float), "<f8").tobytes())
+        return digest.hexdigest()
+
     @property
     def grid_shape(self) -> tuple[int, int]:
         """Grid shape ``(ny, nx)``."""

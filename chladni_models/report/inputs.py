@@ -103,9 +103,23 @@ def _read_snapshots(run_dir: Path) -> dict[int, Any]:
     return {int(k): v for k, v in snapshots.items()}
 
 
-def _check_evaluation(evaluation: Mapping[str, Any], doc: Mapping[str, Any], source: Path | None) -> None:
-    """Refuse an evaluation of another run (algorithm, episodes, training seed or task differ)."""
+def _check_evaluation(evaluation: Mapping[str, Any], doc: Mapping[str, Any], source: Path | None,
+                      plate: PlateModel, plate_name: str, policy_sha256: str) -> None:
+    """Refuse an evaluation of another run (algorithm, episodes, training seed or task differ), of another policy
+    (its ``policy_sha256``), on another plate model than the report's (its ``model_sha256``), or one that does
+    not say which plate and policy it was made on."""
     from chladni_models.core.task import Task
+
+    if not evaluation.get("model_sha256") or not evaluation.get("policy_sha256"):
+        raise InputError(source, "does not record the plate model and policy it was made on (an evaluation "
+                                 "written before 2026-12-25): evaluate the run again with chladni evaluate")
+    if evaluation["policy_sha256"] != policy_sha256:
+        raise InputError(source, "is the evaluation of another policy (its policy_sha256 is not that of the run "
+                                 "folder's policy.pt)")
+    if evaluation["model_sha256"] != plate.fingerprint():
+        raise InputError(source, f"was made on another plate model ({evaluation.get('model_name') or 'unnamed'}) "
+                                 f"than the report's {plate_name}: give that model with --model, or evaluate "
+                                 "again on this one")
 
     task = Task.from_dict(doc["task"])
     mine = {"algo": doc["algo"], "episodes": int(doc["episodes"]), "train_seed": int(doc.get("seed", 0)),
@@ -146,7 +160,9 @@ def read_inputs(run_dir: str | os.PathLike[str], model: Any, truth: Any, evaluat
         inputs.evaluation_path = Path(evaluation)
         inputs.evaluation = read_evaluation(evaluation)
     if inputs.evaluation is not None:
-        _check_evaluation(inputs.evaluation, doc, inputs.evaluation_path)
+        _check_evaluation(inputs.evaluation, doc, inputs.evaluation_path, plate,
+                          model_path.name if model_path is not None else "plate model",
+                          sha256_file(folder.weights_file))
     if note is not None:
         try:
             inputs.note = parse_note(note, plate.notes)

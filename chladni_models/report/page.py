@@ -81,6 +81,8 @@ def summary_html(ev: Mapping[str, Any], inputs: Inputs, diverged: dict[str, Any]
         detail += " (The DP optimum is computed for one particle only.)"
     model = html.escape(str(inputs.model_path or "the given plate model"))
     detail += f" Simulated on the plate model <code>{model}</code>."
+    # The headline names the plate: a figure is the policy on this plate model, not on any other.
+    headline += f" on {inputs.model_path.name if inputs.model_path is not None else 'the given plate model'}"
     if diverged is not None:
         headline = "training diverged; " + headline
     text = headline[0].upper() + headline[1:] + "."

@@ -3,6 +3,7 @@ folder built aside and swapped in complete."""
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import html
 import json
@@ -128,6 +129,8 @@ def write_report(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str
             baselines = ["random", "greedy"] + (["dp"] if one else [])
             made = evaluate_run(run_dir, plate, baselines=baselines, progress=progress, dp_grid=dp_grid,
                                 controllers={"dp": dp} if dp is not None else None, **options)
+            if inputs.model_path is not None:  # the model was read for the report: name its file, as evaluate does
+                made = dataclasses.replace(made, model_name=inputs.model_path.name)
             ev = made.as_dict()
             origin = (f"made by this report with evaluate_run's defaults unless given: {ev['rollouts']} rollouts "
                       f"of at most {ev['max_plays']} plays, seed {ev['seed']}"

@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from chladni_models.core.errors import InputError
-from chladni_models.core.fileio import atomic_path, check_output_file, read_parquet_table
+from chladni_models.core.fileio import atomic_path, check_output_file, read_parquet_table, sha256_file
 from chladni_models.core.task import EVAL_MAX_PLAYS, EpisodeSummary
 from chladni_models.plates.model import PlateModel
 from chladni_models.simulation.controllers import CONTROLLERS, make_controller
@@ -60,6 +60,8 @@ _SUMMARY_KEYS = tuple(f.name for f in dataclasses.fields(EpisodeSummary))
 #: Keys of evaluation documents written before plays were called plays, and their names today.
 _LEGACY_KEYS = {"median_steps": "median_plays", "steps_q25": "plays_q25", "steps_q75": "plays_q75",
                 "mean_steps": "mean_plays", "max_steps": "max_plays", "median_steps_over_dp": "median_plays_over_dp"}
+#: What an evaluation was made of: the plate model simulated and the policy evaluated (absent before 2026-12-25).
+_IDENTITY_KEYS = ("model_sha256", "model_name", "policy_sha256")
 #: Keys of the task and the run at the top of an evaluation document.
 _RUN_KEYS = ("algo", "episodes", "train_seed", "start_mm", "target_mm", "tolerance_mm", "max_plays", "seed")
 
@@ -116,6 +118,11 @@ class RunEvaluation:
         Each reference controller's rollouts (DP only for one particle).
     dp_grid : int, optional
         Nodes per axis of the DP lattice (when the DP controller was evaluated).
+    model_sha256 : str, optional
+        The plate model simulated (:meth:`~chladni_models.plates.model.PlateModel.fingerprint`); ``model_name``
+        its file name (None for a model given in memory).
+    policy_sha256 : str, optional
+        The sha256 of the run's ``policy.pt``: which policy was evaluated.
     """
 
     algo: str
@@ -129,6 +136,9 @@ class RunEvaluation:
     policy: EpisodeSummary
     baselines: dict[str, EpisodeSummary] = field(default_factory=dict)
     dp_grid: int | None = None
+    model_sha256: str | None = None
+    model_name: str | None = None
+    policy_sha256: str | None = None
 
     @property
     def median_plays_over_dp(self) -> float:
@@ -141,8 +151,11 @@ class RunEvaluation:
     def as_dict(self) -> dict[str, Any]:
         """The JSON document of ``chladni evaluate``: the task and the policy's summary at the top level, the
         controllers' summaries under ``baselines``, each summary with ``success_rate_ci95`` (the 95 % Wilson
-        interval), ``dp_grid`` when DP was evaluated, and ``median_plays_over_dp`` when it is defined."""
+        interval), ``dp_grid`` when DP was evaluated, ``median_plays_over_dp`` when it is defined, and what it
+        was made of: ``model_sha256``, ``model_name`` and ``policy_sha256``."""
         out: dict[str, Any] = {"algo": self.algo, "episodes": self.episodes, "train_seed": self.train_seed,
+                               "model_sha256": self.model_sha256, "model_name": self.model_name,
+                               "policy_sha256": self.policy_sha256,
                                "start_mm": np.asarray(self.start_mm).tolist(),
                                "target_mm": np.asarray(self.target_mm).tolist(), "tolerance_mm": self.tolerance_mm,
                                "max_plays": self.max_plays, "seed": self.seed, **_summary_dict(self.policy),
@@ -294,7 +307,10 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
         status.close()
     return RunEvaluation(algo=doc["algo"], episodes=doc["episodes"], train_seed=doc["seed"], start_mm=start,
                          target_mm=target, tolerance_mm=tolerance, max_plays=max_plays, seed=seed,
-                         policy=policy.summary(), baselines=summaries, dp_grid=used_grid)
+                         policy=policy.summary(), baselines=summaries, dp_grid=used_grid,
+                         model_sha256=plate.fingerprint(),
+                         model_name=None if isinstance(model, PlateModel) else Path(model).name,
+                         policy_sha256=sha256_file(folder.weights_file))
 
 
 # ---------------------------------------------------------------------------------------------- reading, tables
@@ -371,6 +387,11 @@ def read_evaluation(path: str | os.PathLike[str]) -> dict[str, Any]:
     doc["baselines"] = {k: _read_summary(v, f"baselines.{k}", path) for k, v in raw["baselines"].items()}
     if raw.get("dp_grid") is not None:
         doc["dp_grid"] = int(raw["dp_grid"])
+    for key in _IDENTITY_KEYS:
+        value = raw.get(key)
+        if value is not None and not isinstance(value, str):
+            raise InputError(path, f"'{key}' must be a string, got {value!r}")
+        doc[key] = value
     dp = doc["baselines"].get("dp")
     if dp is not None and math.isfinite(dp["median_plays"]) and dp["median_plays"] > 0:
         ratio = doc["median_plays"] / dp["median_plays"]

@@ -92,6 +92,7 @@ def test_report_shows_exactly_the_evaluation_file(run1, report1):
     assert f"{pct} success" in lead and f"of {doc['rollouts']} simulated rollouts" in lead
     ratio = doc["median_plays"] / doc["baselines"]["dp"]["median_plays"]
     assert f"{ratio:.2f}x the DP optimum" in lead and metrics["summary"].startswith(f"{pct} success")
+    assert metrics["summary"].endswith(" on ref.parquet.")  # the headline names the plate it was made on
     low, high = doc["success_rate_ci95"]
     assert f"{100 * low:.0f}\u2013{100 * high:.0f} %" in page
     # The figures named after the paper, every one embedded, and the provenance and citation.
@@ -138,6 +139,11 @@ def test_report_options_default_to_nothing_so_that_evaluate_run_decides():
     (["--evaluation", "{d}/absent.json"], "absent.json: no such file"),
     (["--evaluation", "{d}/broken.json"], "broken.json: not a readable JSON evaluation"),
     (["--evaluation", "{d}/other.json"], "other.json: is the evaluation of another run: train_seed 7"),
+    (["--evaluation", "{d}/unrecorded.json"], "unrecorded.json: does not record the plate model and policy it was "
+                                              "made on"),
+    (["--evaluation", "{d}/retrained.json"], "retrained.json: is the evaluation of another policy"),
+    (["--model", "{d}/plate_b.parquet", "--evaluation", "{e}"],
+     "evaluation.json: was made on another plate model (ref.parquet) than the report's plate_b.parquet"),
     (["--evaluation", "{e}", "--rollouts", "9"], "--rollouts is for the report's own evaluation"),
     (["--evaluation", "{e}", "--seed", "9"], "--seed 9 differs from the seed 2"),
     (["--note", "Z9"], "unknown note 'Z9'"),
@@ -149,6 +155,16 @@ def test_bad_inputs_are_refused_before_anything_is_written(run1, tmp_path, capsy
     other = json.loads(evaluation.read_text())
     other["train_seed"] = 7
     (tmp_path / "other.json").write_text(json.dumps(other))
+    # An evaluation of an older chladni evaluate (no record of what it was made of), one of another policy, and
+    # another plate with the same notes that the evaluation was not made on.
+    unrecorded = {k: v for k, v in json.loads(evaluation.read_text()).items() if not k.endswith("_sha256")}
+    (tmp_path / "unrecorded.json").write_text(json.dumps(unrecorded))
+    (tmp_path / "retrained.json").write_text(json.dumps({**json.loads(evaluation.read_text()),
+                                                         "policy_sha256": "0" * 64}))
+    if "plate_b" in " ".join(extra):
+        from chladni_models.plates.reference import reference_plate
+
+        reference_plate(1, grid=26, n_notes=12).write(tmp_path / "plate_b.parquet")
     out = tmp_path / "report"
     args = [a.format(d=tmp_path, e=evaluation) for a in extra]
     assert _report(run, out, *args) == 2

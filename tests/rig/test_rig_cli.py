@@ -111,6 +111,12 @@ def test_control_with_greedy_on_the_shipped_virtual_rig(tmp_path, capsys, plate)
     assert summary["session_plays"] == summary["plays_per_episode"][0] > 10
     assert 0 < summary["latency_ms_median"] <= summary["latency_ms_p99"]
     assert len(open_recording(session).plays) == summary["session_plays"]
+    # The summary names what the session was made of.
+    from chladni_models.core.fileio import sha256_file
+    from chladni_models.plates.model import PlateModel
+
+    assert summary["rig_sha256"] == sha256_file(EXAMPLE) and summary["policy_sha256"] is None
+    assert summary["model_sha256"] == PlateModel.read(plate).fingerprint()
 
 
 def test_control_text_summary_episodes_and_dp(tmp_path, capsys, plate):
@@ -137,6 +143,7 @@ def test_control_with_a_trained_policy(tmp_path, capsys, plate):
     summary = json.loads(text)
     assert summary["chooser"] == f"policy {run}" and summary["start_mm"] == [[10.0, 10.0]]
     assert summary["session_plays"] == sum(summary["plays_per_episode"])
+    assert summary["policy_sha256"] == json.loads((run / "policy.json").read_text())["weights"]["sha256"]
     code, _, err = run_cli(capsys, "control", "--rig", rig, "--policy", run, "--target", "40,10", "--session",
                            tmp_path / "s2")
     one_line_error(err, code, "--target: the policy in", "was trained for target [[13.0, 10.0]] mm")

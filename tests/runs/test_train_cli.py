@@ -83,7 +83,13 @@ def test_evaluate_json_is_deterministic_and_has_the_keys(plate, tmp_path, capsys
         keys |= set(d)
         stack += [v for v in d.values() if isinstance(v, dict)]
     timing = ("time", "elapsed", "duration", "seconds")
-    assert not [k for k in keys if k.endswith("_s") or "path" in k or "model" in k or k in timing]
+    # What it was made of is named by content (and the model's file name), never by path or time.
+    from chladni_models.plates.model import PlateModel
+
+    assert doc["model_sha256"] == PlateModel.read(plate).fingerprint() and doc["model_name"] == plate.name
+    assert doc["policy_sha256"] == json.loads((tmp_path / "run" / "policy.json").read_text())["weights"]["sha256"]
+    identity = {"model_sha256", "model_name", "policy_sha256"}
+    assert not [k for k in keys - identity if k.endswith("_s") or "path" in k or "model" in k or k in timing]
     assert json.loads((tmp_path / "evaluation.json").read_text()) == doc
     # The same training seed gives the same policy and so the same evaluation.
     assert _train(plate, tmp_path / "run2") == 0
