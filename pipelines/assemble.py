@@ -97,6 +97,8 @@ def _command(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     import numpy as np
 
     from chladni_models.assembly import (
@@ -110,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.assembly.report import write_assembly_outputs
     from chladni_models.core.errors import InputError
     from chladni_models.core.fileio import atomic_folder, check_output_folder
+    from chladni_models.core.notes import check_same_notes
     from chladni_models.plates.model import PlateModel
 
     from ._common import print_json
@@ -146,8 +149,8 @@ def run(args: argparse.Namespace) -> int:
     plate = PlateModel.read(args.model)
     check_assembly(plate.plate_size_mm, points, args.plays)  # before a rig is opened
     if config is not None:
-        if plate.n_notes != len(config.notes):
-            raise InputError(args.model, f"has {plate.n_notes} notes but the rig plays {len(config.notes)}")
+        check_same_notes(config.notes, plate.notes, source=args.rig, what="the rig plays",
+                         other=f"the plate model {Path(args.model).name} has")
         if not np.allclose(plate.plate_size_mm, config.plate_size_mm):
             raise InputError(args.model, f"is of a {plate.plate_size_mm[0]:g} x {plate.plate_size_mm[1]:g} mm plate, "
                                          f"the rig's is {config.plate_size_mm[0]:g} x {config.plate_size_mm[1]:g} mm")

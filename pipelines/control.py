@@ -49,26 +49,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-def _chooser(args: argparse.Namespace, n_notes: int):
+def _chooser(args: argparse.Namespace, notes):
     """The note chooser ``xy (P, 2) -> note``, the plate model it plans on (or None), its task's defaults (start,
     tolerance), and what to call at the start of each episode (a policy that remembers its episode; or None)."""
+    from pathlib import Path
+
     import numpy as np
 
     from chladni_models.core.errors import InputError
+    from chladni_models.core.notes import check_same_notes
     from chladni_models.plates.model import PlateModel
 
     model = PlateModel.read(args.model) if args.model else None
-    if model is not None and model.n_notes != n_notes:
-        raise InputError(args.model, f"has {model.n_notes} notes but the rig plays {n_notes}")
+    if model is not None:
+        check_same_notes(notes, model.notes, source=args.rig, what="the rig plays",
+                         other=f"the plate model {Path(args.model).name} has")
     if args.policy:
         import torch
 
         from chladni_models.runs.folder import RunFolder
 
         torch.set_num_threads(1)
-        learner = RunFolder(args.policy).learner
-        if learner.n_notes != n_notes:
-            raise InputError(args.policy, f"the policy plays {learner.n_notes} notes but the rig has {n_notes}")
+        folder = RunFolder(args.policy)
+        learner = folder.learner
+        if learner.n_notes != len(notes):
+            raise InputError(args.policy, f"the policy plays {learner.n_notes} notes but the rig has {len(notes)}")
+        if folder.doc.get("notes") is not None:  # runs trained before 2026-12-25 record only the count
+            check_same_notes(notes, folder.doc["notes"], source=args.rig, what="the rig plays",
+                             other=f"the policy in {args.policy} was trained on")
         task = learner.task
         target = np.asarray(args.target, float)
         if target.shape != np.shape(task.target_mm) or not np.allclose(target, task.target_mm):
@@ -126,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     session = rig_session(args.session, "control")
     config = read_rig_config(args.rig)
     max_plays = rig_play_limit(config, "--max-plays", args.max_plays)
-    choose, model, policy_start, tolerance, begin_episode = _chooser(args, len(config.notes))
+    choose, model, policy_start, tolerance, begin_episode = _chooser(args, config.notes)
     if args.tolerance_mm is not None:
         tolerance = args.tolerance_mm
     start = args.start if args.start is not None else policy_start

@@ -204,6 +204,7 @@ def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
     from pathlib import Path
 
     from chladni_models.core.errors import InputError
+    from chladni_models.core.notes import check_same_notes
     from chladni_models.rig import open_rig, read_rig_config
     from chladni_models.runs.training import rig_envs
 
@@ -214,6 +215,8 @@ def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
             raise InputError(None, "--session is for a run on a rig: give --rig RIG.json too")
         return None
     config = read_rig_config(args.rig)
+    check_same_notes(config.notes, job.model.notes, source=args.rig, what="the rig plays",
+                     other=f"the plate model {Path(args.model).name} has")
     session = rig_session(args.session, f"train-{Path(job.out).name}")
     factory = None
 

@@ -97,9 +97,8 @@ max_plays = 20
 baselines = ["random"]
 """
 
-#: A virtual rig small enough for the matrix: 256 x 256 px in the clean look, plays of 100 ms.
-SMALL_VIRTUAL_RIG = rig_doc(**{"camera.frame_px": 256, "camera.look": "clean", "signal.duration_ms": 100,
-                               "settle_ms": 1})
+#: A virtual rig small enough for the matrix: 256 x 256 px in the clean look (plays of the models' 500 ms).
+SMALL_VIRTUAL_RIG = rig_doc(**{"camera.frame_px": 256, "camera.look": "clean", "settle_ms": 1})
 
 
 def _write_maps(path: Path) -> None:

@@ -15,12 +15,15 @@ __all__ = [
     "DEFAULT_DURATION_MS",
     "DEFAULT_N_NOTES",
     "NOTE_COLUMNS",
+    "SAME_FREQUENCY_RTOL",
     "as_note_indices",
+    "check_same_notes",
     "chromatic_notes",
     "frequency_to_name",
     "note_name",
     "notes_table",
     "parse_note",
+    "played_notes",
     "resolve_notes",
 ]
 
@@ -183,3 +186,49 @@ def as_note_indices(notes: object, n_notes: int) -> np.ndarray:
     if k.size and (k.min() < 0 or k.max() >= n_notes):
         raise ValueError(f"note index out of range 0-{n_notes - 1}")
     return k
+
+
+#: Two note tables play the same note when their frequencies agree to this relative tolerance (about 1.7 cents:
+#: tables rounded to 0.01 Hz agree, neighbouring semitones, 6 % apart, never do).
+SAME_FREQUENCY_RTOL = 1e-3
+
+
+def played_notes(notes: pd.DataFrame) -> list[dict[str, object]]:
+    """What a note table says about the notes played: ``name``, ``frequency_hz`` and ``duration_ms`` of each, in
+    order (JSON-ready; NaN as None)."""
+    def number(value: object) -> float | None:
+        value = float(value)  # type: ignore[arg-type]
+        return value if math.isfinite(value) else None
+
+    return [{"name": str(row["name"]), "frequency_hz": number(row["frequency_hz"]),
+             "duration_ms": number(row["duration_ms"])} for _, row in notes.iterrows()]
+
+
+def check_same_notes(ours: pd.DataFrame | Sequence[dict], theirs: pd.DataFrame | Sequence[dict], *,
+                     source: str | os.PathLike[str] | None, what: str, other: str) -> None:
+    """Refuse two note tables that do not play the same notes, note by note: their number, and each note's
+    frequency (within :data:`SAME_FREQUENCY_RTOL`) and duration (when both know them).
+
+    ``what`` names ``ours`` in the message (e.g. "the policy plays"), ``other`` names ``theirs`` ("the rig's").
+
+    Raises
+    ------
+    InputError
+        Naming ``source`` and the first note that differs.
+    """
+    a, b = (t if isinstance(t, pd.DataFrame) else pd.DataFrame(list(t)) for t in (ours, theirs))
+    if len(a) != len(b):
+        raise InputError(source, f"{what} {len(a)} notes but {other} {len(b)}")
+
+    def column(table: pd.DataFrame, name: str) -> np.ndarray:
+        return pd.to_numeric(table[name], errors="coerce").to_numpy(float)  # None and NaN: not known
+
+    for key, unit, rtol in (("frequency_hz", "Hz", SAME_FREQUENCY_RTOL), ("duration_ms", "ms", 1e-6)):
+        va, vb = column(a, key), column(b, key)
+        known = np.isfinite(va) & np.isfinite(vb)
+        differ = np.flatnonzero(known & ~np.isclose(va, vb, rtol=rtol, atol=0.0))
+        if differ.size:
+            i = int(differ[0])
+            raise InputError(source, f"{what} note {i} ({a['name'].iloc[i]}) at {va[i]:g} {unit} but {other} note "
+                                     f"{i} ({b['name'].iloc[i]}) at {vb[i]:g} {unit}: notes are matched by "
+                                     f"{'frequency' if key == 'frequency_hz' else 'duration'}")

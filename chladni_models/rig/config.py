@@ -450,7 +450,9 @@ def _played_notes(r: _Reader, data: Mapping[str, Any], signal: SignalConfig) -> 
         notes["duration_ms"] = float(signal.duration_ms)
     for _, row in notes.iterrows():
         where = f"note {row['name']!r}"
-        amp, dur = float(row["amplitude"]), float(row["duration_ms"])
+        amp, dur, freq = float(row["amplitude"]), float(row["duration_ms"]), float(row["frequency_hz"])
+        if not (math.isfinite(freq) and freq > 0):
+            raise r.fail("notes", f"{where} needs a positive frequency_hz, got {row['frequency_hz']!r}")
         if math.isnan(amp):
             raise r.fail("signal.amplitude", f"is required: {where} has no amplitude in the note table")
         if not (math.isfinite(amp) and amp > 0):

@@ -45,6 +45,7 @@ import torch
 
 from chladni_models.core.errors import InputError
 from chladni_models.core.fileio import atomic_path, sha256_file
+from chladni_models.core.notes import played_notes
 from chladni_models.core.task import EVAL_EVERY, EVAL_MAX_PLAYS, EVAL_ROLLOUTS, TRAIN_MAX_PLAYS, TRAIN_START_MODE, Task
 from chladni_models.learning import ALGORITHMS, Learner, TrainingState, config_from_dict, config_to_dict, make_learner
 from chladni_models.runs.spec import RunSpec
@@ -231,7 +232,8 @@ def run_model_path(run_dir: str | os.PathLike[str], doc: dict[str, Any]) -> Path
 # ---------------------------------------------------------------------------------------------- policy files
 def save_policy(run_dir: str | os.PathLike[str], learner: Learner, *, spec: RunSpec,
                 model: str | os.PathLike[str] | dict[str, Any] | None, provenance: dict[str, Any],
-                extra: dict[str, Any] | None = None, home: str | os.PathLike[str] | None = None) -> Path:
+                extra: dict[str, Any] | None = None, home: str | os.PathLike[str] | None = None,
+                notes: Any = None) -> Path:
     """Write the learner's weights and description into ``run_dir`` (atomically); returns the JSON path.
 
     Parameters
@@ -247,6 +249,9 @@ def save_policy(run_dir: str | os.PathLike[str], learner: Learner, *, spec: RunS
     provenance : dict
     extra : dict, optional
         More top-level keys (``chladni train``: the evaluation ``checkpoints``).
+    notes : DataFrame, optional
+        The note table the policy plays (its ``name``, ``frequency_hz`` and ``duration_ms`` are stored as
+        ``notes``: a rig that plays other notes is refused, :func:`~chladni_models.core.notes.check_same_notes`).
     home : path-like, optional
         The folder the run will live in, that the model path is stored relative to (default ``run_dir``; the
         CLI writes into a temporary folder beside it).
@@ -262,7 +267,8 @@ def save_policy(run_dir: str | os.PathLike[str], learner: Learner, *, spec: RunS
     doc = {"format": "chladni-nfq-policy", "version": POLICY_VERSION, "algo": learner.algo,
            "config": config_to_dict(learner.config), "task": learner.task.to_dict(), "n_notes": learner.n_notes,
            "seed": int(spec.seed), "episodes": int(spec.episodes), "training": spec.training(), "model": record,
-           "weights": {"file": WEIGHTS_FILE, "sha256": sha256_file(weights)}, **(extra or {}),
+           "weights": {"file": WEIGHTS_FILE, "sha256": sha256_file(weights)},
+           **({} if notes is None else {"notes": played_notes(notes)}), **(extra or {}),
            "provenance": provenance}
     path = run_dir / POLICY_FILE
     with atomic_path(path) as tmp:

@@ -459,7 +459,7 @@ def train_run(run: TrainingRun, *, make_env: EnvFactory | None = None, progress:
                 checkpoints = {str(k): v.as_dict() for k, v in result.checkpoints.items()}
                 save_policy(tmp, result.learner, spec=run.spec,
                             model=model_record(model_path, out, options["model_sha256"]), provenance=prov,
-                            extra={"checkpoints": checkpoints})
+                            extra={"checkpoints": checkpoints}, notes=model.notes)
             shutil.rmtree(partial, ignore_errors=True)
     except InputError:
         # A fresh run that failed (a full disk, say) before its first checkpoint has nothing worth resuming.

@@ -311,7 +311,7 @@ def test_assemble_on_a_rig_refuses_a_model_of_other_notes_and_an_existing_sessio
     reference_plate(0, grid=11, n_notes=6).write(small)
     code, _, err = run_cli(capsys, "assemble", "--rig", rig, "--model", small, "--shape", "ring", "--particles", 8,
                            "--out", tmp_path / "run", "--session", tmp_path / "s")
-    one_line_error(err, code, "small.parquet", "6 notes", "the rig plays 52")
+    one_line_error(err, code, "the rig plays 52 notes but the plate model small.parquet has 6")
     taken = tmp_path / "taken"
     taken.mkdir()
     code, _, err = run_cli(capsys, "assemble", "--rig", rig, "--model", small, "--shape", "ring", "--particles", 8,
@@ -333,3 +333,50 @@ def test_assemble_on_a_rig_interrupted_keeps_the_old_run_and_the_session_to_the_
     assert len(open_recording(session).plays) == 3
     assert [p.name for p in out.iterdir()] == ["index.html"] and (out / "index.html").read_text() == "the old run"
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # nothing left aside
+
+
+# ---------------------------------------------------------------------------------------------- notes by frequency
+def _rig_of_other_notes(folder: Path) -> Path:
+    """The virtual rig with 52 notes four semitones above the chromatic scale from C6 (E6 ...): as many notes as
+    every plate model here, none of them the same."""
+    from chladni_models.core.notes import chromatic_notes
+
+    higher = chromatic_notes(56).iloc[4:]
+    doc = rig_doc()
+    doc["notes"] = [{"note": i, "name": row["name"], "frequency_hz": float(row["frequency_hz"])}
+                    for i, (_, row) in enumerate(higher.iterrows())]
+    return write_rig(folder, doc, "other-notes.json")
+
+
+@pytest.mark.parametrize("command", ["control-greedy", "control-policy", "assemble", "train"])
+def test_a_model_or_policy_of_other_notes_than_the_rig_s_is_refused_before_the_rig_opens(command, tmp_path, capsys,
+                                                                                         plate):
+    rig = _rig_of_other_notes(tmp_path)
+    session = tmp_path / "session"
+    if command == "control-policy":
+        run = tmp_path / "run"
+        assert main(["train", "--model", str(plate), "--start", "10,10", "--target", "13,10", "--episodes", "1",
+                     "--max-plays", "5", "--eval-every", "0", "--out", str(run)]) == 0
+        capsys.readouterr()
+        args = ["control", "--rig", rig, "--policy", run, "--target", "13,10"]
+        theirs = f"the policy in {run} was trained on note 0 (C6) at 1046.5 Hz"
+    else:
+        args = {"control-greedy": ["control", "--rig", rig, "--controller", "greedy", "--model", plate, "--start",
+                                   "10,10", "--target", "40,10"],
+                "assemble": ["assemble", "--rig", rig, "--model", plate, "--shape", "ring", "--particles", 8,
+                             "--out", tmp_path / "out"],
+                "train": ["train", "--rig", rig, "--model", plate, "--start", "10,10", "--target", "40,10",
+                          "--episodes", "1", "--out", tmp_path / "out"]}[command]
+        theirs = "the plate model plate.parquet has note 0 (C6) at 1046.5 Hz"
+    code, _, err = run_cli(capsys, *args, "--session", session)
+    one_line_error(err, code, "other-notes.json: the rig plays note 0 (E6) at 1318.51 Hz but", theirs,
+                   "notes are matched by frequency")
+    assert not session.exists() and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("frequency", [-1046.5, None, 0.0])
+def test_a_rig_note_without_a_positive_frequency_is_refused(frequency, tmp_path, capsys):
+    doc = rig_doc()
+    doc["notes"] = [{"note": 0, "name": "C6", "frequency_hz": frequency}]
+    code, _, err = run_cli(capsys, "rig", "check", write_rig(tmp_path, doc), "--frames", 2)
+    one_line_error(err, code, "rig.json", "note 'C6' needs a positive frequency_hz")

@@ -12,7 +12,7 @@ from test_rig_support import rig_doc
 from pipelines.cli import main
 
 #: The suite's virtual rig, small and in the clean look (fast to track).
-RIG = rig_doc(**{"camera.look": "clean", "camera.seed": 0, "signal.duration_ms": 100, "settle_ms": 1})
+RIG = rig_doc(**{"camera.look": "clean", "camera.seed": 0, "settle_ms": 1})
 
 
 @pytest.fixture(scope="module")
