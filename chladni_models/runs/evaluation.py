@@ -436,7 +436,8 @@ def export_csv(source: str | os.PathLike[str], out: str | os.PathLike[str]) -> t
     Raises
     ------
     InputError
-        An unreadable source, or an output that cannot be written (checked before reading).
+        An unreadable source, a table that lacks a column its metadata declares, or an output that cannot be
+        written (checked before reading).
     """
     source = Path(source)
     check_output_file(out)
@@ -445,6 +446,11 @@ def export_csv(source: str | os.PathLike[str], out: str | os.PathLike[str]) -> t
     else:
         frame, meta = read_parquet_table(source, what="table")
         what = str(meta.get("table") or ("plate_model" if "format_version" in meta else "table"))
+        declared = meta.get("columns")
+        missing = [c for c in declared if c not in frame.columns] if isinstance(declared, list) else []
+        if missing:  # a damaged or hand-edited table: a CSV of it would be read as complete
+            raise InputError(source, f"declares the column(s) {', '.join(map(str, missing))} of a {what} table but "
+                                     "lacks them")
     with atomic_path(out) as tmp:
         frame.to_csv(tmp, index=False)
     logger.info("wrote %d rows of %s to %s", len(frame), what, out)

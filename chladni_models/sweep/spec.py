@@ -385,4 +385,14 @@ def read_sweep(path: str | os.PathLike[str]) -> Sweep:
         cells.append(Cell(f"{plate}_{task}_{algo}_{setting}_e{n}_s{seed}", plate, task, algo, setting,
                           settings[setting], n, seed, t["start"], t["target"], t["tolerance_mm"], dict(training),
                           dict(evaluation)))
+    # Names joined by "_" can meet (plates "a" and "a_b" with tasks "b_c" and "c"): two cells in one folder.
+    seen: dict[str, Cell] = {}
+    for cell in cells:
+        if cell.id in seen:
+            first = seen[cell.id]
+            raise InputError(path, f"two cells would share the folder {cell.id}: plate {first.plate!r}, task "
+                                   f"{first.task!r}, setting {first.setting!r} and plate {cell.plate!r}, task "
+                                   f"{cell.task!r}, setting {cell.setting!r}: rename one so that the names do "
+                                   "not run together")
+        seen[cell.id] = cell
     return Sweep(path.resolve(), hashlib.sha256(data).hexdigest(), name, plates, cells)

@@ -106,10 +106,16 @@ def test_export_a_learning_log_as_csv(plate, tmp_path):
     (["{d}/absent.parquet", "--out", "{d}/x.csv"], "absent.parquet: no such file"),
     (["{d}/evaluation.json", "--out", "{d}/x.mat"], "evaluation.json: is JSON (an evaluation?)"),
     (["{d}/evaluation.json", "--out", "{d}/x.csv"], "evaluation.json: not an evaluation of chladni evaluate"),
+    (["{d}/damaged.parquet", "--out", "{d}/x.csv"], "damaged.parquet: declares the column(s) reward of a "
+                                                     "trajectories table but lacks them"),
 ])
 def test_bad_requests_are_refused_with_one_line_and_nothing_written(plate, trajectories, tmp_path, capsys, args,
                                                                      message):
     (tmp_path / "evaluation.json").write_text(json.dumps({"what": "not an evaluation"}))
+    # A trajectories table that lost a column and kept the metadata that declares it.
+    import pyarrow.parquet as pq
+
+    pq.write_table(pq.read_table(trajectories).drop(["reward"]), tmp_path / "damaged.parquet")
     before = sorted(p.name for p in tmp_path.iterdir())
     words = [a.format(plate=plate, traj=trajectories, d=tmp_path) for a in args]
     assert main(["export", *words]) == 2

@@ -186,6 +186,12 @@ def test_an_interrupted_sweep_keeps_its_finished_cells_and_continues(folder, cap
      "training.eval_rollouts: must be at most 100000, got 100001"),
     (lambda t: t.replace("target = [[20, 10]]", "target = [[90, 10]]"),
      "tasks.one.target positions must lie on the 50x50 mm plate of plates.ref"),
+    # Plates "ref" and "ref_one" with tasks "one" and "one_one" both make ref_one_one_...: refused, not merged.
+    (lambda t: t.replace('ref = { model = "plate.parquet" }', 'ref = { model = "plate.parquet" }\n'
+                         'ref_one = { model = "plate.parquet" }')
+     + "\n[tasks.one_one]\nstart = [[10, 10]]\ntarget = [[30, 10]]\n",
+     "two cells would share the folder ref_one_one_nfq_default_e2_s0: plate 'ref', task 'one_one', setting "
+     "'default' and plate 'ref_one', task 'one', setting 'default'"),
     (lambda t: t.replace("[tasks.one]", "[tasks.one"), "not valid TOML (Expected ']' at the end of a table "
                                                        "declaration (at line 10, column 11))"),
 ])
