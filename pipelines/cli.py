@@ -22,7 +22,7 @@ import sys
 from collections.abc import Sequence
 from typing import NamedTuple
 
-from chladni_models import __version__
+from chladni_models._version import code_line
 from chladni_models.core.errors import InputError
 
 __all__ = ["COMMANDS", "Command", "build_parser", "main"]
@@ -96,7 +96,7 @@ def _global_parser() -> argparse.ArgumentParser:
                "calls the library's stage package (chladni_models.plates, .recordings, .tracking, .fitting, "
                ".simulation, .learning, .runs, .report, .rig, .assembly, .sweep; chladni_models.api lists the "
                "public names).")
-    parser.add_argument("--version", action="version", version=f"chladni-models {__version__}")
+    parser.add_argument("--version", action="version", version=f"chladni-models {code_line()}")
     _add_output_options(parser, default=None)
     return parser
 

@@ -22,7 +22,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from chladni_models._version import __version__
+from chladni_models._version import __version__, code_identity
 from chladni_models.core.errors import InputError
 
 __all__ = [
@@ -433,6 +433,9 @@ def provenance(producer: str, parameters: Mapping[str, Any] | None = None,
         "producer": producer,
         "package": "chladni-models",
         "package_version": __version__,
+        # The version alone names many programs: the commit (and whether the checkout had changes) names one.
+        "package_commit": code_identity()["commit"],
+        "package_dirty": code_identity()["dirty"],
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "parameters": dict(parameters or {}),
         "sources": [source_record(p) for p in (sources or [])],

@@ -33,7 +33,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from chladni_models._version import __version__
+from chladni_models._version import code_line
 from chladni_models.core.fileio import json_safe
 
 # The kit serves the package's own page writers; it is no public API, and chladni_models.report re-exports each of
@@ -277,7 +277,7 @@ def utc_now() -> str:
 
 def package_line(created: str | None = None) -> str:
     """``chladni-models 0.1.0, 2025-01-31T12:00:00+00:00``: what wrote the page and when (default: now)."""
-    return f"chladni-models {html.escape(__version__)}, {html.escape(created or utc_now())}"
+    return f"chladni-models {html.escape(code_line())}, {html.escape(created or utc_now())}"
 
 
 def source_html(path: Any, sha256: str | None = None) -> str:
@@ -301,8 +301,10 @@ def record_html(record: Mapping[str, Any]) -> str:
         return "<li>no provenance record</li>"
     head = f"<b>{html.escape(str(record.get('producer', '?')))}</b>"
     if "package_version" in record or "created_utc" in record:
-        head += (f", chladni-models {html.escape(str(record.get('package_version', '?')))}, "
-                 f"{html.escape(str(record.get('created_utc', '?')))}")
+        commit = record.get("package_commit")
+        code = f" (commit {str(commit)[:12]}{', with uncommitted changes' if record.get('package_dirty') else ''})"
+        head += (f", chladni-models {html.escape(str(record.get('package_version', '?')))}"
+                 f"{html.escape(code) if commit else ''}, {html.escape(str(record.get('created_utc', '?')))}")
     sources = "".join(f"<li>source {source_html(s.get('path'), str(s.get('sha256')))}</li>"
                       for s in record.get("sources", []))
     upstream = "".join(record_html(u) for u in record.get("upstream", []))

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import chladni_models.report.kit as kit
-from chladni_models._version import __version__
+from chladni_models._version import __version__, code_line
 from pipelines.cli import main
 
 IMG = re.compile(r'<img alt="([^"]*)" src="data:([^;"]+);base64,([^"]+)">')
@@ -140,8 +140,12 @@ def test_the_provenance_block_names_version_sources_with_sha256_and_parameters()
     assert "<li><b>chladni samples</b>" in item and f"<code>{'cd' * 32}</code>" in item
     assert kit.record_html({}) == "<li>no provenance record</li>"
     assert kit.source_html("m.parquet") == "<code>m.parquet</code>"
-    assert kit.package_line("T") == f"chladni-models {__version__}, T"
-    assert re.fullmatch(rf"chladni-models {re.escape(__version__)}, \d{{4}}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00",
+    assert kit.package_line("T") == f"chladni-models {code_line()}, T"
+    # A record made from a checkout names its commit, and says when the checkout had changes.
+    made = kit.record_html({**record, "package_commit": "1234567890abcdef", "package_dirty": True})
+    assert made.startswith("<li><b>chladni fit</b>, chladni-models 0.1.0 (commit 1234567890ab, with uncommitted "
+                           "changes), 2025-01-31")
+    assert re.fullmatch(rf"chladni-models {re.escape(code_line())}, \d{{4}}-\d\d-\d\dT\d\d:\d\d:\d\d\+00:00",
                         kit.package_line())
     section = kit.provenance_section(["a", "b"])
     assert section == '<h2>Provenance</h2><ul class="prov"><li>a</li><li>b</li></ul>'
