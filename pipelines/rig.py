@@ -83,8 +83,10 @@ def run(args: argparse.Namespace) -> int:
                                f"{config.camera.backend!r}")
     note = None
     if not args.no_tone:
-        note = len(config.notes) // 2 if args.note is None else int(resolve_notes([args.note], config.notes,
-                                                                                  source=config.path)[0])
+        try:
+            note = len(config.notes) // 2 if args.note is None else int(resolve_notes([args.note], config.notes)[0])
+        except InputError as exc:  # the option is wrong, not rig.json
+            raise InputError(None, f"--note: {exc.problem} (the notes of {config.path})") from None
     cv2.setNumThreads(1)  # the latency of one core, as the loop's
     with open_rig(config) as rig:
         if isinstance(rig, VirtualRig):

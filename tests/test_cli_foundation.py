@@ -82,6 +82,10 @@ def bad_files(tmp_path):
     (["import-mat", "{d}/absent.mat", "--out", "{d}/out.parquet"], "absent.mat: no such file"),
     (["info", "{d}/cut.parquet"], "cut.parquet: not a readable Parquet plate model"),
     (["info", "{d}/foreign.parquet"], "foreign.parquet: not a readable Parquet"),
+    # The lab's maps where a plate model is read, a plate model where the maps are, and an existing output.
+    (["info", "{d}/nogrid.mat"], "nogrid.mat: is a MATLAB .mat file, not a Parquet plate model: chladni import-mat"),
+    (["import-mat", "{d}/ok.parquet", "--out", "{d}/out.parquet"], "ok.parquet: is a Parquet file (a plate model?), "
+                                                                   "not a MATLAB .mat file"),
     (["compare", "{d}/ok.parquet", "{d}/absent.parquet"], "absent.parquet: no such file"),
     (["info", "{d}/ok.parquet", "--plot", "{d}/fields.jpg"], "fields.jpg: unsupported figure format ('.jpg')"),
     (["info", "{d}/absent.parquet", "--plot", "{d}/fields"], "fields: unsupported figure format (no suffix)"),

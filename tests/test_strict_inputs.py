@@ -465,16 +465,25 @@ def test_parse_note_takes_a_name_or_an_index(value, index):
     assert resolve_notes([value], NOTES).tolist() == [index]
 
 
-@pytest.mark.parametrize("value", ["H7", "D11", "C5", "52", "-1", "2.5", "", "nan", "inf", "C#", True])
-def test_parse_note_refuses_anything_else_in_one_line_with_the_valid_names_and_range(value):
+@pytest.mark.parametrize("value, hint", [("H7", ""), ("D11", "D10"), ("C5", ""), ("52", ""), ("-1", ""),
+                                         ("2.5", ""), ("", ""), ("nan", ""), ("inf", ""), ("C#", "C#9"),
+                                         (True, ""), ("A77", "A7")])
+def test_parse_note_refuses_anything_else_in_one_line_with_the_valid_names_and_range(value, hint):
     with pytest.raises(InputError) as err:
         parse_note(value, NOTES, source="plays.csv")
     message = str(err.value)
-    assert message == (f"plays.csv: unknown note {str(value).strip()!r} (expected a name: C6, C#6, ..., D#10, "
-                       "case-insensitive; or a whole index 0-51)")
-    with pytest.raises(InputError, match=r"^unknown note 'E6' \(expected a name: C6, C#6, D6, case-insensitive; or a "
-                                         r"whole index 0-2\)$"):
-        parse_note("E6", chromatic_notes(3))
+    hint = f"did you mean {hint}? " if hint else ""
+    assert message == (f"plays.csv: unknown note {str(value).strip()!r} ({hint}expected a name: C6, C#6, ..., D#10, "
+                       "case-insensitive, flats as Db8; or a whole index 0-51)")
+    with pytest.raises(InputError, match=r"^unknown note 'G6' \(expected a name: C6, C#6, D6, case-insensitive, "
+                                         r"flats as Db8; or a whole index 0-2\)$"):
+        parse_note("G6", chromatic_notes(3))
+
+
+@pytest.mark.parametrize("flat, sharp", [("Db8", "C#8"), ("eb7", "D#7"), ("Bb6", "A#6"), ("Cb7", "B6"),
+                                         ("Fb7", "E7"), ("G\u266d9", "F#9")])
+def test_a_flat_is_the_sharp_of_the_note_below(flat, sharp):
+    assert parse_note(flat, NOTES) == parse_note(sharp, NOTES)
 
 
 def test_every_name_info_lists_is_accepted(good_path, capsys):

@@ -455,6 +455,15 @@ def write_parquet_table(frame: pd.DataFrame, path: str | os.PathLike[str], metad
         pq.write_table(table, tmp, compression="zstd")
 
 
+def _starts_with(path: Path, magic: bytes) -> bool:
+    """Whether the file at ``path`` begins with ``magic`` (False when it cannot be read)."""
+    try:
+        with open(path, "rb") as handle:
+            return handle.read(len(magic)) == magic
+    except OSError:
+        return False
+
+
 def read_parquet_table(path: str | os.PathLike[str], required: list[str] | None = None,
                        what: str = "table") -> tuple[pd.DataFrame, dict[str, Any]]:
     """Read a Parquet table and its metadata, failing with :class:`InputError` on anything unreadable.
@@ -482,6 +491,9 @@ def read_parquet_table(path: str | os.PathLike[str], required: list[str] | None 
     try:
         table = pq.read_table(path)
     except (pa.ArrowException, OSError, ValueError) as exc:
+        if _starts_with(path, b"MATLAB"):  # the lab's maps given where a plate model is read
+            raise InputError(path, f"is a MATLAB .mat file, not a Parquet {what}: chladni import-mat MAPS.mat "
+                                   "--out plate.parquet turns the lab's maps into a plate model") from None
         raise InputError(path, f"not a readable Parquet {what} ({exc})") from None
     raw = (table.schema.metadata or {}).get(METADATA_KEY)
     try:

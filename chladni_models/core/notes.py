@@ -96,6 +96,24 @@ def _names_text(names: Sequence[str]) -> str:
     return f"{names[0]}, {names[1]}, ..., {names[-1]}"
 
 
+#: The flat of each note letter as the sharp the note tables name it by (Cb and Fb are B and E).
+_FLATS = {"DB": "C#", "EB": "D#", "GB": "F#", "AB": "G#", "BB": "A#", "FB": "E"}
+
+
+def _sharp_of(text: str) -> str:
+    """``text`` with a flat note name spelled as the tables spell it: ``Db8`` -> ``C#8``, ``Cb7`` -> ``B6``;
+    anything else as it is."""
+    import re
+
+    match = re.fullmatch(r"([A-Ga-g])[b\u266d](-?\d+)", text)
+    if match is None:
+        return text
+    letter, octave = match.group(1).upper(), int(match.group(2))
+    if letter == "C":
+        return f"B{octave - 1}"
+    return f"{_FLATS[letter + 'B']}{octave}"
+
+
 class _NoteParser:
     """Parses note names or indices against one note table (the name lookup is built once)."""
 
@@ -107,6 +125,8 @@ class _NoteParser:
     def __call__(self, value: object) -> int:
         text = str(value).strip()
         index = self.by_name.get(text.upper())
+        if index is None:
+            index = self.by_name.get(_sharp_of(text).upper())  # a flat: Db8 is C#8
         if index is not None:
             return index
         n = len(self.names)
@@ -116,8 +136,12 @@ class _NoteParser:
             number = math.nan
         # Whole floats are accepted: a plays.csv column with a gap is read as floats ("3.0").
         if not (number.is_integer() and 0 <= number < n):
-            raise InputError(self.source, f"unknown note {text!r} (expected a name: {_names_text(self.names)}, "
-                                          f"case-insensitive; or a whole index 0-{n - 1})")
+            import difflib
+
+            close = difflib.get_close_matches(text.upper(), list(self.by_name), n=1, cutoff=0.6)
+            hint = f"did you mean {self.names[self.by_name[close[0]]]}? " if close else ""
+            raise InputError(self.source, f"unknown note {text!r} ({hint}expected a name: {_names_text(self.names)}, "
+                                          f"case-insensitive, flats as Db8; or a whole index 0-{n - 1})")
         return int(number)
 
 

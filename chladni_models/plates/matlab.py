@@ -27,6 +27,10 @@ def _loadmat(path: Path) -> dict[str, Any]:
         raise InputError(path, "no such file")
     if path.is_dir():
         raise InputError(path, "is a folder, expected a MATLAB .mat file")
+    with open(path, "rb") as handle:
+        if handle.read(4) == b"PAR1":
+            raise InputError(path, "is a Parquet file (a plate model?), not a MATLAB .mat file: chladni info reads "
+                                   "a plate model")
     try:
         return scipy.io.loadmat(path, squeeze_me=False, struct_as_record=True)
     except NotImplementedError:

@@ -167,7 +167,7 @@ def read_inputs(run_dir: str | os.PathLike[str], model: Any, truth: Any, evaluat
         try:
             inputs.note = parse_note(note, plate.notes)
         except InputError as exc:
-            raise InputError(exc.path, f"note of the Q maps: {exc.problem}") from None
+            raise InputError(None, f"--note: {exc.problem} (the note of the Q maps)") from None
     params = doc.get("provenance", {}).get("parameters", {})
     inputs.eval_rollouts = int(params.get("eval_rollouts", 10) or 10)
     for name, path in (("model", model_path), ("truth", inputs.truth_path), ("evaluation", inputs.evaluation_path),

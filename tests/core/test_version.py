@@ -18,6 +18,7 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.mark.skipif(not (REPO / ".git").exists() or shutil.which("git") is None,
                     reason="the package does not run from a git checkout here")
 def test_provenance_names_the_commit_and_whether_the_checkout_had_changes():
+    code_identity.cache_clear()  # asked of git once per process: ask it now, beside the test's own git calls
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True,
                           check=True).stdout.strip()
     dirty = bool(subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import chladni_models.report.kit as kit
-from chladni_models._version import __version__, code_line
+from chladni_models._version import code_line
 from pipelines.cli import main
 
 IMG = re.compile(r'<img alt="([^"]*)" src="data:([^;"]+);base64,([^"]+)">')

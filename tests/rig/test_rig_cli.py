@@ -58,7 +58,8 @@ def test_rig_check_text_report_and_placed_particles(tmp_path, capsys):
 @pytest.mark.parametrize(("args", "parts"), [
     (["--frames", "1"], ["--frames must be at least 2, got 1"]),
     (["--frames", "100000000"], ["--frames must be at most 1000 (the check keeps every frame), got 100000000"]),
-    (["--note", "H9"], ["rig.json", "H9"]),
+    # The option is wrong, not rig.json: the message starts with the option.
+    (["--note", "H9"], ["error: --note: unknown note 'H9'", "(the notes of", "rig.json)"]),
     (["--particles", "60,10"], ["--particles: (60, 10) is off the 50x50 mm plate"]),
     (["--out", "check.jpg"], ["check.jpg: the check image is a PNG"]),
 ])
