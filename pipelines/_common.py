@@ -13,6 +13,12 @@ from typing import Any
 from chladni_models.core.fileio import json_safe
 
 
+def show_progress(args: Any) -> bool:
+    """Whether a command shows its progress: unless ``-q`` (a bar on a terminal, a line every 15 s in a log:
+    :func:`chladni_models.core.progress.progress_bar`)."""
+    return not getattr(args, "quiet", False)
+
+
 def positive_float(text: str) -> float:
     """argparse type: a finite number > 0."""
     try:
@@ -154,7 +160,7 @@ def fitter_from_args(args: argparse.Namespace, plate_size_mm: tuple[float, float
     check_workers("--jobs", args.jobs)
     fitter = PlateFitter(span=args.span, degree=args.degree, grid=args.grid, iterations=args.iterations,
                          min_samples=args.min_samples, plate_size_mm=plate_size_mm, jobs=args.jobs,
-                         progress=sys.stderr.isatty())
+                         progress=show_progress(args))
     try:
         return fitter.check_params()
     except InvalidParameterError as exc:

@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(args.start, f"start position {i} ({start[i, 0]:g}, {start[i, 1]:g}) mm is off the "
                                          f"{w:g} x {h:g} mm plate")
 
-    from tqdm import tqdm
+    from chladni_models.core.progress import progress_bar
 
     with contextlib.ExitStack() as stack:
         rig = None
@@ -173,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
 
             cv2.setNumThreads(1)  # the loop's latency on one core
             rig = stack.enter_context(open_rig(config, session=session, home_model=plate))
-        bar = stack.enter_context(tqdm(total=args.plays, desc=f"assemble ({args.controller})", unit="play",
+        bar = stack.enter_context(progress_bar(total=args.plays, desc=f"assemble ({args.controller})", unit="play",
                                        disable=None, leave=False))
         result = run_assembly(plate, shape, n, controller=args.controller, max_plays=args.plays, seed=args.seed,
                               size_mm=args.size_mm, start_xy=start, noise=args.noise, progress=bar.update,

@@ -116,11 +116,11 @@ def run(args: argparse.Namespace) -> int:
 
     import cv2
     import numpy as np
-    from tqdm import tqdm
 
     from chladni_models.core.episodes import evaluate
     from chladni_models.core.errors import InputError
     from chladni_models.core.fileio import sha256_file
+    from chladni_models.core.progress import progress_bar
     from chladni_models.core.task import Task, distance_to_target
     from chladni_models.rig import open_rig, read_rig_config
     from chladni_models.runs.folder import WEIGHTS_FILE
@@ -152,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     with open_rig(config, session=session, home_model=model) as rig:
         env = PlateEnv(rig=rig, start=start.tolist(), target=target.tolist(), tolerance_mm=tolerance,
                        start_mode="fixed")
-        with tqdm(total=args.episodes, desc="control", unit="episode", leave=False, disable=None) as bar:
+        with progress_bar(total=args.episodes, desc="control", unit="episode", leave=False, disable=None) as bar:
             episode_now = [0]
 
             def show(plays_made: int, xy: np.ndarray) -> None:

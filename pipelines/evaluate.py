@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import check_minimums, random_seed
+from ._common import check_minimums, random_seed, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         check_output_file(args.out)  # before the rollouts: a folder or an unwritable place is refused at once
     evaluation = evaluate_into(args.run_dir, args.model, args.out, rollouts=args.rollouts, max_plays=args.max_plays,
-                               seed=args.seed, baselines=args.baselines, dp_grid=args.dp_grid, progress=True)
+                               seed=args.seed, baselines=args.baselines, dp_grid=args.dp_grid,
+                               progress=show_progress(args))
     doc = evaluation.as_dict()
     if args.json:
         print_json(doc)

@@ -20,7 +20,7 @@ import argparse
 import logging
 import time
 
-from ._common import add_fit_arguments, fit_summary_line, fitter_from_args
+from ._common import add_fit_arguments, fit_summary_line, fitter_from_args, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -38,7 +38,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
 
     from chladni_models.core.fileio import check_output_files
     from chladni_models.fitting.video import fit_video, summary_paragraph
@@ -48,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     outputs = [args.out, args.tracks_out, args.samples_out]
     check_output_files(outputs)
     fit = fit_video(args.recordings, fitter=fitter, keep_tracks=bool(args.tracks_out), jobs=args.jobs,
-                    scheduler=args.scheduler, progress=sys.stderr.isatty())
+                    scheduler=args.scheduler, progress=show_progress(args))
     _write(outputs, fit)
     elapsed = time.perf_counter() - start
     print(fit_summary_line(args.out, fit.fitter, elapsed))

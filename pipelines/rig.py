@@ -60,11 +60,11 @@ def run(args: argparse.Namespace) -> int:
 
     import cv2
     import numpy as np
-    from tqdm import tqdm
 
     from chladni_models.core.errors import InputError
     from chladni_models.core.fileio import atomic_path, check_output_file
     from chladni_models.core.notes import resolve_notes
+    from chladni_models.core.progress import progress_bar
     from chladni_models.recordings.homography import mm_to_px
     from chladni_models.rig import VirtualRig, open_rig, read_rig_config
 
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
                                        f"{rig.plate_size_mm[0]:g}x{rig.plate_size_mm[1]:g} mm plate")
             rig.plate.place(balls)
         frames, times = [], []
-        for _ in tqdm(range(args.frames), desc="rig check: frames", unit="frame", leave=False, disable=None):
+        for _ in progress_bar(range(args.frames), desc="rig check: frames", unit="frame", leave=False, disable=None):
             frame = rig.grab()
             frames.append(frame)
             times.append(rig.frame_time_s)

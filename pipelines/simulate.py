@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import add_task_arguments, check_minimums, random_seed
+from ._common import add_task_arguments, check_minimums, random_seed, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
                          model.plate_size_mm, n=b)
     t0 = time.perf_counter()
     result = rollout(simulator, controller, starts, target, args.tolerance_mm, args.max_plays,
-                     rng=np.random.default_rng(ctrl_seed), progress=True)
+                     rng=np.random.default_rng(ctrl_seed), progress=show_progress(args))
     rollout_s = time.perf_counter() - t0
     summary = result.summary().as_dict()
     parameters = {"model": str(args.model), "controller": args.controller, "start_mm": start.tolist(),

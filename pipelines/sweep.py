@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import MAX_JOBS, check_workers
+from ._common import MAX_JOBS, check_workers, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         if row.get("status") != "ok":
             print(f"{row['cell']}: failed: {row.get('error')}", file=sys.stderr)
 
-    outcome = run_sweep(sweep, args.out, scheduler=args.scheduler, workers=args.workers, progress=True,
+    outcome = run_sweep(sweep, args.out, scheduler=args.scheduler, workers=args.workers, progress=show_progress(args),
                         on_row=on_row)
     where = f"on {outcome.workers} worker(s) in {outcome.wall_s:.1f} s" if outcome.ran else "nothing to run"
     print(f"{outcome.out}: {outcome.cells} cells ({outcome.skipped} finished before, {outcome.ran} run now, "

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import check_minimums, default_of, random_seed
+from ._common import check_minimums, default_of, random_seed, show_progress
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,7 +74,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
 
     from chladni_models.core.errors import InputError
     from chladni_models.core.fileio import check_output_folder
@@ -128,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(args.truth, f"--particles {args.particles}: at most {most} balls of "
                                      f"{params.particle_diameter_mm:g} mm, {params.min_separation_diameters:g} "
                                      f"diameters apart, fit on its {width:g} x {height:g} mm plate")
-    s = synth_recording(truth, out, params, progress=sys.stderr.isatty(), truth_source=args.truth, force=args.force)
+    s = synth_recording(truth, out, params, progress=show_progress(args), truth_source=args.truth, force=args.force)
     print(f"{out}: {s['layout']} recording, {args.look} look, {s['n_plays']} plays, {s['n_frames']} frames "
           f"{size}x{size} px ({s['px_per_mm']:.2f} px/mm), {s['n_particles_total']} balls sprinkled, "
           f"{s['n_fallen']} fell off, {s['n_collisions']} pushed apart, {s['touching_share']:.1%} of balls "

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import add_jobs_argument, check_workers, plate_size
+from ._common import add_jobs_argument, check_workers, plate_size, show_progress
 
 
 def _corners(text: str) -> list[float]:
@@ -42,7 +42,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
 
     import pandas as pd
 
@@ -64,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     sizes = {r.plate_size_mm for r in recordings}
     if len(sizes) > 1:
         raise InputError(None, f"recordings of different plate sizes cannot share a tracks table: {sorted(sizes)}")
-    progress = sys.stderr.isatty()
+    progress = show_progress(args)
     if len(recordings) == 1:
         results = [track(recordings[0], jobs=args.jobs, progress=progress)]
     else:

@@ -21,7 +21,7 @@ import json
 import logging
 from typing import Any
 
-from ._common import check_minimums, positions, positive_float, random_seed
+from ._common import check_minimums, positions, positive_float, random_seed, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -240,16 +240,16 @@ def run(args: argparse.Namespace) -> int:
     job = _resumed(args) if args.resume is not None else _fresh(args)
     with contextlib.ExitStack() as stack:
         make_env = _rig_envs(args, job, stack)
-        return _train(job, make_env)
+        return _train(job, make_env, show_progress(args))
 
 
-def _train(job: Any, make_env: Any) -> int:
+def _train(job: Any, make_env: Any, progress: bool) -> int:
     import sys
 
     from chladni_models.runs.training import run_summary, train_run
 
     try:
-        result = train_run(job, make_env=make_env, progress=True,
+        result = train_run(job, make_env=make_env, progress=progress,
                            announce=lambda line: print(line, file=sys.stderr))
     except KeyboardInterrupt:
         if not job.stopped:

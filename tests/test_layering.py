@@ -25,16 +25,18 @@ LOW_FLOORS: dict[str, set[str]] = {
     "core.errors": set(),
     "core.task": set(),
     "core.episodes": {"core.task"},
-    "core.value_iteration": set(),
+    "core.progress": set(),
+    "core.value_iteration": {"core.progress"},
     "core.fileio": {"core.errors", "_version"},
     "core.notes": {"core.errors"},
     "core.tables": {"core.errors", "core.fileio", "core.notes"},
     "core.workers": {"core.fileio"},
-    "core.cluster": {"core.errors"},
+    "core.cluster": {"core.errors", "core.progress"},
 }
 #: What the learners may import of the package besides each other: the episode rules and the episode loop, the
 #: value iteration, file IO and errors.
-LEARNER_IMPORTS = {"core.task", "core.episodes", "core.value_iteration", "core.fileio", "core.errors"}
+LEARNER_IMPORTS = {"core.task", "core.episodes", "core.value_iteration", "core.progress", "core.fileio",
+                   "core.errors"}
 #: The longest a module may be, lines.
 MAX_MODULE_LINES = 600
 

@@ -7,8 +7,8 @@ Nothing here imports a stage (``tests/test_layering.py`` checks). Read in this o
 :mod:`.task` (the episode rules: the task, the reward, arrival and loss), :mod:`.episodes` (the one
 episode loop: notes chosen from the observed positions and played in an environment until the episode
 ends), :mod:`.value_iteration` (the Bellman solve that the DP controller and the ``plan`` learner share),
-:mod:`.workers` (process pools whose workers die with their parent) and :mod:`.cluster` (the Dask client
-of sweeps and batches).
+:mod:`.progress` (a bar on a terminal, a line every 15 s in a log), :mod:`.workers` (process pools whose workers
+die with their parent) and :mod:`.cluster` (the Dask client of sweeps and batches).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ from .notes import (
     played_notes,
     resolve_notes,
 )
+from .progress import LOG_INTERVAL_S, progress_bar
 from .tables import (
     ASSEMBLY_TRAJECTORIES,
     KINDS,
@@ -100,6 +101,7 @@ __all__ = [
     "EVAL_ROLLOUTS",
     "KINDS",
     "LEARNING_LOG",
+    "LOG_INTERVAL_S",
     "METADATA_KEY",
     "NOTES",
     "NOTE_COLUMNS",
@@ -158,6 +160,7 @@ __all__ = [
     "play_outcome",
     "played_notes",
     "process_pool",
+    "progress_bar",
     "progress_reward",
     "provenance",
     "reached",

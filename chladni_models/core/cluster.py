@@ -164,12 +164,13 @@ def map_ordered(client: Any, function: Callable[[Any], Any], items: Sequence[Any
         The first item (as they finish) whose task raised one: the others are cancelled.
     """
     from distributed import as_completed
-    from tqdm import tqdm
+
+    from chladni_models.core.progress import progress_bar
 
     futures = {client.submit(_guarded, function, item, pure=False): i for i, item in enumerate(items)}
     results: list[Any] = [None] * len(items)
     try:
-        with tqdm(total=len(items), desc=desc, unit=unit, disable=None if progress else True) as bar:
+        with progress_bar(total=len(items), desc=desc, unit=unit, disable=None if progress else True) as bar:
             for future in as_completed(futures, loop=client.loop):
                 status, value = future.result()
                 if status == "error":

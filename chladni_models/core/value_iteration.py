@@ -75,7 +75,7 @@ def solve_values(matrix: sp.csr_matrix, cost: np.ndarray, target: np.ndarray, va
     -------
     ValueSolution
     """
-    from tqdm import tqdm
+    from chladni_models.core.progress import progress_bar
 
     a, s = cost.shape
     arange = np.arange(s)
@@ -85,7 +85,7 @@ def solve_values(matrix: sp.csr_matrix, cost: np.ndarray, target: np.ndarray, va
     residual, updates = np.inf, 0
     # No total: the cap is rarely reached (the residual falls below tol long before), so the bar counts Bellman
     # updates and shows the residual, the measure of how far the solve still has to go.
-    bar = tqdm(range(1, max_updates + 1), total=float("inf"), desc=desc, unit=" update", leave=False,
+    bar = progress_bar(range(1, max_updates + 1), total=float("inf"), desc=desc, unit=" update", leave=False,
                disable=None if progress else True)
     for updates in bar:                                                      # noqa: B007 (returned)
         q = cost + (matrix @ value).reshape(a, s)

@@ -90,6 +90,12 @@ class _Usable(NamedTuple):
 
 
 # ---------------------------------------------------------------------------------------------- estimator
+
+def _first(items: list[str], sep: str, n: int = 3) -> str:
+    """The first ``n`` of ``items`` joined by ``sep``, and how many more (``-v`` lists them all)."""
+    more = f"{sep}... and {len(items) - n} more (-v lists them)" if len(items) > n else ""
+    return sep.join(items[:n]) + more
+
 class PlateFitter:
     """Fit a :class:`~chladni_models.plates.model.PlateModel` from displacement samples (scikit-learn style).
 
@@ -335,12 +341,15 @@ class PlateFitter:
             if res.gcv:
                 entry["gcv"] = res.gcv
             per_note.append(entry)
+        # A warning is one line: the first notes and a count; every note at -v (INFO).
         if unfitted_text:
             logger.warning("%d note(s) left unsupported (NaN, n_samples 0): %s", len(unfitted_text),
-                           "; ".join(unfitted_text))
+                           _first(unfitted_text, "; "))
+            logger.info("unsupported notes: %s", "; ".join(unfitted_text))
         if partial:
             logger.warning("%d note(s) have grid nodes outside the samples' support, left unsupported (NaN, "
-                           "n_samples 0) of %d per note: %s", len(partial), self.grid**2, ", ".join(partial))
+                           "n_samples 0) of %d per note: %s", len(partial), self.grid**2, _first(partial, ", "))
+            logger.info("unsupported nodes per note: %s", ", ".join(partial))
         params = {k: v for k, v in self.get_params(deep=False).items() if k not in ("notes", "progress", "jobs")}
         params.update(plate_size_mm=[w, h], engine=engine_version(),
                       method="robust 2-D LOESS (netlib via scikit-misc, least squares with bisquare "
@@ -406,9 +415,10 @@ class PlateFitter:
         return _Usable(notes, plate, xy, values["dx_mm"][keep], values["dy_mm"][keep], note_idx[keep], counts)
 
     def _run_jobs(self, jobs: list[_NoteJob]) -> dict[int, NoteFit]:
-        from tqdm.auto import tqdm
+        from chladni_models.core.progress import progress_bar
 
-        bar = tqdm(total=len(jobs), desc="fit notes", unit="note", disable=not self.progress or None, leave=False)
+        bar = progress_bar(total=len(jobs), desc="fit notes", unit="note", disable=not self.progress or None,
+                           leave=False)
         results: dict[int, NoteFit] = {}
         try:
             if self.jobs <= 1 or len(jobs) <= 1:

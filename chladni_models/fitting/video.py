@@ -98,13 +98,12 @@ def fit_video(recordings: Sequence[str | os.PathLike[str]], *, fitter: PlateFitt
 
 def _one(recording: Any, fitter: PlateFitter, keep_tracks: bool, jobs: int, progress: bool,
          producer: str) -> VideoFit:
-    from tqdm import tqdm
-
+    from chladni_models.core.progress import progress_bar
     from chladni_models.fitting.samples import extract_samples
     from chladni_models.tracking import track_recording
 
     # One line for the stages: sample extraction has no bar of its own and takes seconds on a full recording.
-    with tqdm(total=3, desc="fit-video", disable=None if progress else True, leave=False,
+    with progress_bar(total=3, desc="fit-video", disable=None if progress else True, leave=False,
               bar_format="{desc}: {n_fmt}/{total_fmt} stages [{elapsed}{postfix}]") as stages:
         stages.set_postfix_str("tracking")
         tracks, tracks_meta = track_recording(recording, jobs=jobs, progress=progress)

@@ -206,7 +206,7 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
     TrainingStateError
         ``resume`` is not a state of this algorithm and task, or is past ``episodes`` (a :class:`ValueError`).
     """
-    from tqdm import tqdm
+    from chladni_models.core.progress import progress_bar
 
     n_notes = int(env.action_space.n)
     learner = make_learner(task, n_notes, config, seed)
@@ -234,7 +234,7 @@ def train(env: Any, task: Task, config: Any, episodes: int, seed: int, max_plays
         result.q_snapshots = dict(resume.q_snapshots)
         done = resume.episode
         logger.info("resuming after episode %d of %d", done, episodes)
-    bar = tqdm(range(done + 1, episodes + 1), desc=f"train {learner.algo}", disable=None if progress else True,
+    bar = progress_bar(range(done + 1, episodes + 1), desc=f"train {learner.algo}", disable=None if progress else True,
                unit="episode", initial=done, total=episodes)
     for episode in bar:
         eps = learner.exploration()

@@ -347,7 +347,7 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
         ``out`` exists (without ``force``) or cannot be written: a file, a parent that is a file, a read-only
         folder (all checked before any frame is drawn), a full disk.
     """
-    from tqdm import tqdm
+    from chladni_models.core.progress import progress_bar
 
     p = params or SynthRecordingParameters()
     if p.layout not in ("video", "images", "pairs"):
@@ -383,7 +383,8 @@ def synth_recording(truth: PlateModel, out: str | os.PathLike[str],
     # Built in a temporary folder beside `out`, swapped in when complete: an interrupt or a full disk leaves
     # an existing recording as it was.
     name = out.name
-    bar = tqdm(total=len(order), desc="synth-recording", unit="play", disable=None if progress else True, leave=False)
+    bar = progress_bar(total=len(order), desc="synth-recording", unit="play", disable=None if progress else True,
+                       leave=False)
     with atomic_folder(out, force=force) as tmp, bar, _Writer(tmp, p.layout, size, p.fps, p.quality, name) as writer:
         # Ball state.
         xy = _sprinkle(rng, np.empty((0, 2)), p.n_particles, (width_mm, height_mm), margin, sep)

@@ -173,10 +173,10 @@ class _Status:
     terminal only, quiet when piped). ``status(text)`` names the current step, ``status.done()`` counts one."""
 
     def __init__(self, name: str, total: int, progress: bool) -> None:
-        from tqdm import tqdm
+        from chladni_models.core.progress import progress_bar
 
         self.name = name
-        self.bar = tqdm(total=total, disable=None if progress else True, leave=False,
+        self.bar = progress_bar(total=total, disable=None if progress else True, leave=False,
                         bar_format="{desc} [{n_fmt}/{total_fmt} done, {elapsed}]")
 
     def __call__(self, text: str) -> None:
@@ -227,9 +227,9 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
     """
     import gymnasium
     import torch
-    from tqdm import tqdm
 
     from chladni_models.core.episodes import EvaluationResult, evaluate
+    from chladni_models.core.progress import progress_bar
     from chladni_models.runs.folder import RunFolder
     from chladni_models.simulation import env as _plate_env  # noqa: F401  (registers the environment)
 
@@ -269,7 +269,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
         begin = getattr(learner, "begin_rollout", None)
         batch_policy = getattr(learner, "act_rollouts", None)
         parts = []
-        with tqdm(total=rollouts, desc="policy", unit="rollout", leave=False,
+        with progress_bar(total=rollouts, desc="policy", unit="rollout", leave=False,
                   disable=None if progress else True) as bar:
             for first in range(0, rollouts, env.num_envs):
                 n = min(env.num_envs, rollouts - first)

@@ -165,7 +165,7 @@ class DPController:
     def __init__(self, model: PlateModel | str | os.PathLike[str], target_mm: Any,
                  tolerance_mm: float = TOLERANCE_MM, grid: int = DP_GRID, loss_cost: float = 1000.0, tol: float = 1e-3,
                  max_iterations: int = 500, sweeps: int = 30, progress: bool = False) -> None:
-        from tqdm import tqdm
+        from chladni_models.core.progress import progress_bar
 
         t0 = time.perf_counter()
         model = load_model(model)
@@ -204,7 +204,7 @@ class DPController:
             raise InputError(None, _lattice_misses_target(self.grid, target, self.tolerance_mm, (width, height)))
         counts, cols, vals = [], [], []
         cost = np.empty((self.n_notes, s))
-        for a in tqdm(range(self.n_notes), desc="dp transitions", unit="note", leave=False,
+        for a in progress_bar(range(self.n_notes), desc="dp transitions", unit="note", leave=False,
                       disable=None if progress else True):
             idx, w, p_in = self._successors(nodes, a)
             keep = w > 1e-9  # mass below this is dropped (at most 1.6e-8 per row)

@@ -141,7 +141,7 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
     InputError
         The trajectories would take more than :data:`ROLLOUT_MAX_BYTES`.
     """
-    from tqdm import tqdm
+    from chladni_models.core.progress import progress_bar
 
     rng = simulator.rng if rng is None else rng
     xy = np.array(start_mm, dtype=float)
@@ -158,7 +158,7 @@ def rollout(simulator: Simulator, controller: Any, start_mm: Any, target_mm: Any
     lost = np.zeros(b, dtype=bool)
     plays = np.zeros(b, dtype=np.int64)
     active = ~success
-    for t in tqdm(range(max_plays), desc="rollout", disable=None if progress else True, leave=False):
+    for t in progress_bar(range(max_plays), desc="rollout", disable=None if progress else True, leave=False):
         if not active.any():
             positions[t + 1:] = xy
             break

@@ -230,7 +230,7 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike[str], *, scheduler: str | Non
 
 def _run_sweep(sweep: Sweep, out: Path, scheduler: str | None, workers: int | None, progress: bool,
                connect_timeout_s: float, on_row: Callable[[dict[str, Any]], None] | None) -> SweepOutcome:
-    from tqdm import tqdm
+    from chladni_models.core.progress import progress_bar
 
     plates = _plate_files(sweep, out)
     _check_tasks(sweep, plates)
@@ -290,7 +290,7 @@ def _run_sweep(sweep: Sweep, out: Path, scheduler: str | None, workers: int | No
                 spec["submitted_unix"] = time.time()
                 future = client.submit(run_cell, spec, key=f"chladni-cell-{spec['cell']}-{token}", pure=False)
                 futures[future] = spec
-            with tqdm(total=len(specs), desc="sweep", unit="cell", disable=None if progress else True) as bar:
+            with progress_bar(total=len(specs), desc="sweep", unit="cell", disable=None if progress else True) as bar:
                 for future in as_completed(futures, loop=client.loop):
                     spec = futures[future]
                     try:

@@ -95,7 +95,7 @@ def detect_frames(recording: Recording, params: DetectionParameters, *, frames: 
     empty : list of int
         Frames without any ball.
     """
-    from tqdm import tqdm
+    from chladni_models.core.progress import progress_bar
 
     n = recording.frames.n_frames
     ranges: list[tuple[int, int]]
@@ -106,7 +106,7 @@ def detect_frames(recording: Recording, params: DetectionParameters, *, frames: 
         ranges = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
     tasks = [(recording, params, a, b) for a, b in ranges]
     results = []
-    bar = tqdm(total=sum(b - a for a, b in ranges), desc=f"track {recording.name}", unit="frame",
+    bar = progress_bar(total=sum(b - a for a, b in ranges), desc=f"track {recording.name}", unit="frame",
                disable=None if progress else True, leave=False)
     if jobs > 1 and len(tasks) > 1:
         from chladni_models.core.workers import process_pool

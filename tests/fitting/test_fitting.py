@@ -206,6 +206,18 @@ def test_nodes_outside_the_data_are_unsupported_not_extrapolated(caplog):
     assert f"C6 {int((model.n_samples[0] == 0).sum())}" in caplog.text
     gx = np.meshgrid(model.x_mm, model.y_mm)[0]
     far = gx > 30
+    # Many notes of it: one short warning line naming the first three; -v (INFO) lists every note.
+    notes = chromatic_notes(12)
+    many = pd.concat([left.assign(note=k, frequency_hz=notes["frequency_hz"][k]) for k in range(12)],
+                     ignore_index=True)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="chladni_models.fitting.fitter"):
+        fit(many, grid=11)
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "\n" not in warnings[0] and len(warnings[0]) < 250, warnings
+    assert "12 note(s) have grid nodes outside" in warnings[0] and "... and 9 more (-v lists them)" in warnings[0]
+    full = [r.getMessage() for r in caplog.records if r.getMessage().startswith("unsupported nodes per note")]
+    assert len(full) == 1 and full[0].count(",") == 11
     assert np.all(model.n_samples[0][far] == 0)
     assert np.all(np.isnan(model.dx_mm[0][far])) and np.all(np.isnan(model.std_x_mm[0][far]))
     assert np.all(np.isnan(model.fields["se_dy_mm"][0][far]))
