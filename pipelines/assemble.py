@@ -24,7 +24,7 @@ import contextlib
 import logging
 import shlex
 
-from ._common import check_minimums, positive_float, random_seed
+from ._common import check_minimums, positive_float, random_seed, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--session", default=None, metavar="SESSION_DIR",
                         help="with --rig: record the session into this new folder (default: "
                              "rig-sessions/assemble-<UTC time>)")
+    parser.add_argument("--stop-on-mismatch", action="store_true",
+                        help="stop the session when the plate does not behave like --model (docs/rig.md, \"Is the "
+                             "plate the model?\"); without it, one warning line and model_check in the summary")
     parser.add_argument("--seed", type=random_seed, default=0, help="random seed (default: 0)")
     parser.add_argument("--frames", type=int, default=ANIMATION_FRAMES,
                         help=f"frames of the animation at most (default: {ANIMATION_FRAMES})")
@@ -169,12 +172,13 @@ def run(args: argparse.Namespace) -> int:
         if config is not None:
             import cv2
 
-            from chladni_models.rig import open_rig
+            from chladni_models.rig import MismatchMonitor, MonitoredRig, open_rig
 
             cv2.setNumThreads(1)  # the loop's latency on one core
-            rig = stack.enter_context(open_rig(config, session=session, home_model=plate))
+            rig = MonitoredRig(stack.enter_context(open_rig(config, session=session, home_model=plate)),
+                               MismatchMonitor(plate), Path(args.model).name, stop=args.stop_on_mismatch)
         bar = stack.enter_context(progress_bar(total=args.plays, desc=f"assemble ({args.controller})", unit="play",
-                                       disable=None, leave=False))
+                                               disable=None if show_progress(args) else True, leave=False))
         result = run_assembly(plate, shape, n, controller=args.controller, max_plays=args.plays, seed=args.seed,
                               size_mm=args.size_mm, start_xy=start, noise=args.noise, progress=bar.update,
                               shape_name=args.shape, rig=rig)
@@ -182,7 +186,8 @@ def run(args: argparse.Namespace) -> int:
         latencies = np.asarray(rig.latencies_ms)
         result.parameters.update({"rig": str(args.rig), "session": str(session),
                                   "session_plays": rig.session.plays if rig.session is not None else 0,
-                                  "latency_ms_p99": float(np.percentile(latencies, 99)) if latencies.size else None})
+                                  "latency_ms_p99": float(np.percentile(latencies, 99)) if latencies.size else None,
+                                  "model_check": rig.monitor.summary()})
     with atomic_folder(out, force=args.force) as tmp:
         summary = write_assembly_outputs(result, plate, tmp, model_path=str(args.model), command=_command(args),
                                          frames=args.frames, status=logger.info)

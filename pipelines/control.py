@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import check_minimums, positions, positive_float, random_seed
+from ._common import check_minimums, positions, positive_float, random_seed, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dp-grid", type=int, default=dp_grid, help=f"dp lattice nodes per axis (default: {dp_grid})")
     parser.add_argument("--session", default=None, metavar="SESSION_DIR",
                         help="record the session into this new folder (default: rig-sessions/control-<UTC time>)")
+    parser.add_argument("--stop-on-mismatch", action="store_true",
+                        help="stop the session when the plate does not behave like --model (a controller's plan, "
+                             "or the homing model; docs/rig.md, \"Is the plate the model?\"); without it, one "
+                             "warning line and model_check in the summary")
     parser.add_argument("--seed", type=random_seed, default=0, help="seed of the episodes (default: 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
@@ -122,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.core.fileio import sha256_file
     from chladni_models.core.progress import progress_bar
     from chladni_models.core.task import Task, distance_to_target
-    from chladni_models.rig import open_rig, read_rig_config
+    from chladni_models.rig import MismatchMonitor, MonitoredRig, open_rig, read_rig_config
     from chladni_models.runs.folder import WEIGHTS_FILE
     from chladni_models.simulation.env import PlateEnv
 
@@ -150,9 +154,13 @@ def run(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)  # the loop's latency on one core
     t0 = time.perf_counter()
     with open_rig(config, session=session, home_model=model) as rig:
-        env = PlateEnv(rig=rig, start=start.tolist(), target=target.tolist(), tolerance_mm=tolerance,
+        # Every play on a model's plate is checked against the model (one warning line, or a stop).
+        plate = rig if model is None else MonitoredRig(rig, MismatchMonitor(model), Path(args.model).name,
+                                                        stop=args.stop_on_mismatch)
+        env = PlateEnv(rig=plate, start=start.tolist(), target=target.tolist(), tolerance_mm=tolerance,
                        start_mode="fixed")
-        with progress_bar(total=args.episodes, desc="control", unit="episode", leave=False, disable=None) as bar:
+        with progress_bar(total=args.episodes, desc="control", unit="episode", leave=False,
+                          disable=None if show_progress(args) else True) as bar:
             episode_now = [0]
 
             def show(plays_made: int, xy: np.ndarray) -> None:
@@ -182,7 +190,8 @@ def run(args: argparse.Namespace) -> int:
                     # What the session was made of: the rig's configuration, the plate model, the policy.
                     "rig_sha256": sha256_file(args.rig),
                     "model_sha256": model.fingerprint() if model is not None else None,
-                    "policy_sha256": sha256_file(Path(args.policy) / WEIGHTS_FILE) if args.policy else None})
+                    "policy_sha256": sha256_file(Path(args.policy) / WEIGHTS_FILE) if args.policy else None,
+                    "model_check": plate.monitor.summary() if model is not None else None})
     if args.json:
         print_json(summary)
         return 0

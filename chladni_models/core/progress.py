@@ -9,6 +9,7 @@ so a log shows how far a long stage has come without burying its result.
 from __future__ import annotations
 
 import sys
+import time
 from typing import Any
 
 __all__ = ["LOG_INTERVAL_S", "progress_bar"]
@@ -35,7 +36,8 @@ class _Lines:
 
 def progress_bar(*args: Any, disable: bool | None = None, **kwargs: Any) -> Any:
     """A tqdm progress bar on stderr: ``disable=True`` shows nothing, otherwise a bar on a terminal and, when stderr
-    is not one, a line every :data:`LOG_INTERVAL_S` seconds (the first after as long)."""
+    is not one, a line every :data:`LOG_INTERVAL_S` seconds (the first after as long, the last at the end of work
+    that showed any)."""
     from tqdm import tqdm
 
     if disable is True:
@@ -43,6 +45,28 @@ def progress_bar(*args: Any, disable: bool | None = None, **kwargs: Any) -> Any:
     stream = kwargs.pop("file", None) or sys.stderr
     if getattr(stream, "isatty", lambda: False)():
         return tqdm(*args, file=stream, **kwargs)
-    kwargs.update(mininterval=LOG_INTERVAL_S, maxinterval=LOG_INTERVAL_S, delay=LOG_INTERVAL_S, ncols=100,
-                  ascii=True, leave=True)
-    return tqdm(*args, file=_Lines(stream), **kwargs)
+
+    class LogBar(tqdm):
+        """tqdm that displays at most once a :data:`LOG_INTERVAL_S` (a status that names its step refreshes
+        the bar at every step), and at its close only if it displayed before."""
+
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            self._made = time.monotonic()
+            super().__init__(*args, **kwargs)
+
+        def display(self, msg: str | None = None, pos: int | None = None) -> bool:
+            now = time.monotonic()
+            closing = getattr(self, "_closing", False)
+            if closing and not getattr(self, "_shown", False):
+                return True
+            if not closing and now - getattr(self, "_last_shown", self._made) < LOG_INTERVAL_S:
+                return True
+            self._shown, self._last_shown = True, now
+            return super().display(msg, pos)
+
+        def close(self) -> None:
+            self._closing = True
+            super().close()
+
+    kwargs.update(mininterval=min(LOG_INTERVAL_S, 1.0), ncols=100, ascii=True, leave=True)
+    return LogBar(*args, file=_Lines(stream), **kwargs)

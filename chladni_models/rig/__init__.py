@@ -21,6 +21,9 @@ signal
 camera
     The :class:`Camera` protocol and its backends :class:`OpenCVCamera` (devices, files, streams) and
     :class:`ReplayCamera` (a recording played back as if live), chosen by :func:`open_camera`.
+mismatch
+    :class:`MismatchMonitor` and :class:`MonitoredRig`: each observed play against the plate model a controller
+    plans on; a plate that does not behave like the model is noticed within a few tens of plays.
 live
     :class:`LiveTracker`: frames to the positions of the P controlled particles in plate mm (the project's
     detector in a window around their last positions, the homography, an optimal assignment for identities).
@@ -51,6 +54,7 @@ from chladni_models.rig.config import (
     read_rig_config,
 )
 from chladni_models.rig.live import DEFAULT_GATE_MM, LiveTracker, TrackState
+from chladni_models.rig.mismatch import MISMATCH_THRESHOLD, MismatchMonitor, MonitoredRig
 from chladni_models.rig.rigs import CameraRig, VirtualRig, ask_operator, open_rig, rig_plate_model
 from chladni_models.rig.session import (
     PLAYS_FILE,
@@ -81,6 +85,7 @@ __all__ = [
     "DEFAULT_RAMP_MS",
     "DEFAULT_SETTLE_MS",
     "MIN_SAMPLES_PER_CYCLE",
+    "MISMATCH_THRESHOLD",
     "PLAYS_FILE",
     "RIG_FORMAT_VERSION",
     "SIGNAL_BACKENDS",
@@ -91,6 +96,8 @@ __all__ = [
     "CameraConfig",
     "CameraRig",
     "LiveTracker",
+    "MismatchMonitor",
+    "MonitoredRig",
     "NidaqmxOutput",
     "NullOutput",
     "OpenCVCamera",

@@ -112,6 +112,9 @@ def test_control_with_greedy_on_the_shipped_virtual_rig(tmp_path, capsys, plate)
     assert summary["session_plays"] == summary["plays_per_episode"][0] > 10
     assert 0 < summary["latency_ms_median"] <= summary["latency_ms_p99"]
     assert len(open_recording(session).plays) == summary["session_plays"]
+    # Planning on the rig's own plate: every play checked, no alarm.
+    assert summary["model_check"]["plays_checked"] == summary["session_plays"]
+    assert not summary["model_check"]["mismatch"]
     # The summary names what the session was made of.
     from chladni_models.core.fileio import sha256_file
     from chladni_models.plates.model import PlateModel
@@ -381,3 +384,21 @@ def test_a_rig_note_without_a_positive_frequency_is_refused(frequency, tmp_path,
     doc["notes"] = [{"note": 0, "name": "C6", "frequency_hz": frequency}]
     code, _, err = run_cli(capsys, "rig", "check", write_rig(tmp_path, doc), "--frames", 2)
     one_line_error(err, code, "rig.json", "note 'C6' needs a positive frequency_hz")
+
+
+# ---------------------------------------------------------------------------------------------- is the plate the model?
+def test_control_on_a_model_of_another_plate_warns_within_tens_of_plays_and_can_stop(tmp_path, capsys, caplog):
+    other = plate_file(tmp_path, seed=3, name="plate3.parquet")  # the shipped virtual rig is reference plate 0
+    args = ["control", "--rig", EXAMPLE, "--controller", "greedy", "--model", other, "--start", "10,10",
+            "--target", "40,10", "--max-plays", "60", "--json"]
+    code, text, err = run_cli(capsys, *args, "--session", tmp_path / "s1")
+    assert code == 0
+    check = json.loads(text)["model_check"]
+    assert check["mismatch"] and check["first_alarm_play"] <= 40 and check["plays_checked"] == 60
+    warnings = [r.getMessage() for r in caplog.records if "does not behave like the model" in r.getMessage()]
+    assert len(warnings) == 1 and "plate3.parquet" in warnings[0]
+    code, _, err = run_cli(capsys, *args, "--session", tmp_path / "s2", "--stop-on-mismatch")
+    one_line_error(err, code, "the plate does not behave like the model plate3.parquet",
+                   "stopped (--stop-on-mismatch)")
+    plays = len(open_recording(tmp_path / "s2").plays)  # the session is kept, to its last play
+    assert plays == check["first_alarm_play"]

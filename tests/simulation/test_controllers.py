@@ -84,7 +84,8 @@ def test_dp_shows_progress_while_it_solves(monkeypatch, progress):
     bars = {bar.options["desc"]: bar for bar in RecordingBar.made}
     assert set(bars) == {"dp transitions", "dp solve"}
     solve = bars["dp solve"]
-    assert solve.options["disable"] is (None if progress else True)  # None: shown on a terminal only
+    # Shown unless asked not to (a bar on a terminal, a line every 15 s in a log: core.progress).
+    assert (solve.options.get("disable") is True) is (not progress)
     assert solve.counted == dp.iterations >= 2 and solve.closed
     assert solve.postfix == f"residual {dp.residual:.3g} plays (stops below 0.001)"
 
