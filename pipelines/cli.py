@@ -138,6 +138,18 @@ def _on_sigterm(signum: int, frame: object) -> None:
     raise _Terminated
 
 
+#: The option that sets a library parameter, by the parameter an OptionInputError names.
+_OPTION_OF = {"DPController.grid": "dp_grid"}
+
+
+def _named(error: Exception, args: argparse.Namespace) -> str:
+    """The message of ``error``, led by the option that set the parameter it is about (``--dp-grid 3: ...``)."""
+    dest = _OPTION_OF.get(getattr(error, "parameter", ""))
+    if dest is None or getattr(args, dest, None) is None:
+        return str(error)
+    return f"--{dest.replace('_', '-')} {getattr(args, dest)}: {error}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit code (0 success, 2 bad input or an output that cannot be written, 130
     interrupted by Ctrl-C, 143 terminated by SIGTERM)."""
@@ -177,7 +189,7 @@ def _main(argv: list[str]) -> int:
     try:
         return int(args._run(args) or 0)
     except InputError as exc:
-        print(f"chladni {args.command}: error: {exc}", file=sys.stderr)
+        print(f"chladni {args.command}: error: {_named(exc, args)}", file=sys.stderr)
         return 2
     except BrokenPipeError:
         # Output piped into `head` and the like: not an error of ours.

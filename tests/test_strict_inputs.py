@@ -310,8 +310,16 @@ def test_a_dp_lattice_without_a_target_node_names_the_lattice_that_has_one(capsy
     assert main(["simulate", "--model", str(path), "--controller", "dp", "--start", "10,10", "--target", "20,20",
                  "--dp-grid", "3"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("chladni simulate: error: the DP lattice of 3x3 nodes")
+    # The command line names the option that set the lattice.
+    assert len(err) == 1 and err[0].startswith("chladni simulate: error: --dp-grid 3: the DP lattice of 3x3 nodes")
     assert "next finer lattice that has one is 9x9" in err[0]
+    run = tmp_path / "run"
+    assert main(["train", "--model", str(path), "--start", "10,10", "--target", "20,20", "--episodes", "1",
+                 "--max-plays", "5", "--eval-every", "0", "--out", str(run)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--model", str(path), "--rollouts", "1", "--dp-grid", "4"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("chladni evaluate: error: --dp-grid 4: the DP lattice of 4x4 nodes")
 
 
 def test_a_dp_lattice_too_large_for_memory_is_refused_before_it_is_built(capsys, tmp_path):

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from .cluster import THREAD_ENVIRONMENT, dask_client, map_ordered, pin_threads, restore_allocator
 from .episodes import BatchPolicy, Episode, EvaluationResult, evaluate, play_episode
-from .errors import InputError, InvalidParameterError
+from .errors import InputError, InvalidParameterError, OptionInputError
 from .fileio import (
     METADATA_KEY,
     atomic_folder,
@@ -126,6 +126,7 @@ __all__ = [
     "EvaluationResult",
     "InputError",
     "InvalidParameterError",
+    "OptionInputError",
     "TableKind",
     "Task",
     "ValueSolution",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from os import PathLike
 
-__all__ = ["InputError", "InvalidParameterError"]
+__all__ = ["InputError", "InvalidParameterError", "OptionInputError"]
 
 
 class InputError(ValueError):
@@ -29,6 +29,18 @@ class InputError(ValueError):
         # Rebuilt from its two arguments (the default would pass only the message): an error raised in a worker
         # process (a Dask worker, a process pool) reaches the command line intact.
         return type(self), (self.path, self.problem)
+
+
+class OptionInputError(InputError):
+    """An :class:`InputError` that the value of a library parameter causes (``parameter``: ``"Class.name"``, e.g.
+    ``"DPController.grid"``): the command line names the option that set it."""
+
+    def __init__(self, parameter: str, problem: str) -> None:
+        self.parameter = str(parameter)
+        super().__init__(None, problem)
+
+    def __reduce__(self) -> tuple[type[OptionInputError], tuple[str, str]]:  # type: ignore[override]
+        return type(self), (self.parameter, self.problem)
 
 
 class InvalidParameterError(ValueError):

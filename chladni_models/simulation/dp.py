@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import ndtr
 
-from chladni_models.core.errors import InputError
+from chladni_models.core.errors import InputError, OptionInputError
 from chladni_models.core.task import TOLERANCE_MM, distance_to_target
 from chladni_models.core.value_iteration import solve_values
 from chladni_models.plates.model import PlateModel
@@ -201,7 +201,8 @@ class DPController:
         s = nodes.shape[0]
         self._target_nodes = distance_to_target(nodes, target) <= self.tolerance_mm
         if not self._target_nodes.any():
-            raise InputError(None, _lattice_misses_target(self.grid, target, self.tolerance_mm, (width, height)))
+            raise OptionInputError("DPController.grid",
+                                   _lattice_misses_target(self.grid, target, self.tolerance_mm, (width, height)))
         counts, cols, vals = [], [], []
         cost = np.empty((self.n_notes, s))
         for a in progress_bar(range(self.n_notes), desc="dp transitions", unit="note", leave=False,

@@ -218,6 +218,12 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike[str], *, scheduler: str | Non
         raise ValueError(f"workers must be at least 1, got {workers}")
     created = not out.exists()
     _prepare_out(out, sweep)
+    if created:  # made now, to be locked before anything is run (a failed run takes it away again)
+        try:
+            out.mkdir(parents=True)
+        except OSError as exc:
+            raise InputError(out, f"cannot create ({exc.strerror or exc})") from None
+    lock = _lock_folder(out)
     try:
         return _run_sweep(sweep, out, scheduler, workers, progress, connect_timeout_s, on_row)
     except Exception:
@@ -226,6 +232,32 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike[str], *, scheduler: str | Non
             # the folder this run made goes (a re-run starts clean), and no debris is left.
             shutil.rmtree(out, ignore_errors=True)
         raise
+    finally:
+        if lock is not None:
+            os.close(lock)  # the lock goes with the descriptor (and with the process, however it ends)
+
+
+def _lock_folder(out: Path) -> int | None:
+    """Hold an exclusive lock on the folder ``out`` for this sweep (``flock`` on the folder itself: no file in it);
+    the descriptor, or None where there are no such locks.
+
+    Raises
+    ------
+    InputError
+        Another sweep holds the folder.
+    """
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks on folders
+        return None
+    fd = os.open(out, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise InputError(out, "is in use by another sweep running on it: wait for that one to end, or give "
+                              "another --out") from None
+    return fd
 
 
 def _run_sweep(sweep: Sweep, out: Path, scheduler: str | None, workers: int | None, progress: bool,

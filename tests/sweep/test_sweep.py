@@ -95,6 +95,21 @@ def test_a_cell_is_train_plus_evaluate_and_a_rerun_skips_finished_cells(folder, 
     assert "(2 finished before, 0 run now, nothing to run; 0 failed)" in capsys.readouterr().out
     assert _tree(out / "cells") == cells
     pd.testing.assert_frame_equal(pd.read_parquet(out / "results.parquet"), table)
+    # A second sweep on a folder in use is refused up front, and leaves the first's folder as it is.
+    import fcntl
+    import os
+
+    before = _tree(out)
+    held = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as the sweep running on it holds it
+        assert main(["sweep", str(sweep), "--out", str(out)]) == 2
+    finally:
+        os.close(held)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"chladni sweep: error: {out}: is in use by another sweep running on it: wait for that one to "
+                   "end, or give another --out"]
+    assert _tree(out) == before
 
 
 def test_a_failed_cell_is_recorded_the_others_go_on_and_a_rerun_retries_it(folder, capsys):
