@@ -105,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from chladni_models.assembly import (
+        ASSEMBLY_MAX_PARTICLES,
         ASSEMBLY_MAX_PLAYS,
         assembly_summary,
         check_assembly,
@@ -117,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.core.fileio import atomic_folder, check_output_folder
     from chladni_models.core.notes import check_same_notes
     from chladni_models.plates.model import PlateModel
+    from chladni_models.recordings.folder import DEFAULT_PARTICLE_DIAMETER_MM
 
     from ._common import print_json
 
@@ -145,12 +147,18 @@ def run(args: argparse.Namespace) -> int:
     elif args.particles is None:
         raise InputError(None, "give --particles N (or --start CSV with the start positions)")
     n = int(args.particles if args.particles is not None else start.shape[0])
+    if n > ASSEMBLY_MAX_PARTICLES:  # before the targets are drawn (minutes for thousands)
+        raise InputError(None, f"--particles {n}: at most {ASSEMBLY_MAX_PARTICLES}")
     try:
         points = target_points(shape, n, args.size_mm, 0)  # a shape that cannot take n points fails here, in a second
+    except InputError:  # a mask file that does not read: its own message names it
+        raise
     except ValueError as exc:
         raise InputError(shape if not isinstance(shape, str) else None, f"--shape {args.shape}: {exc}") from None
     plate = PlateModel.read(args.model)
-    check_assembly(plate.plate_size_mm, points, args.plays)  # before a rig is opened
+    check_assembly(plate.plate_size_mm, points, args.plays, size_mm=args.size_mm,  # before a rig is opened
+                   particle_diameter_mm=config.particle_diameter_mm if config is not None
+                   else DEFAULT_PARTICLE_DIAMETER_MM)
     if config is not None:
         check_same_notes(config.notes, plate.notes, source=args.rig, what="the rig plays",
                          other=f"the plate model {Path(args.model).name} has")

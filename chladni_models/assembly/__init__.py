@@ -52,6 +52,7 @@ from chladni_models.assembly.planner import AssemblyPlanner, Controllability, co
 from chladni_models.assembly.report import ANIMATION_FRAMES, write_assembly_outputs
 from chladni_models.assembly.run import (
     ASSEMBLY_CONTROLLERS,
+    ASSEMBLY_MAX_PARTICLES,
     DEFAULT_SIZE_MM,
     INNER_FRACTION,
     AssemblyRun,
@@ -62,16 +63,25 @@ from chladni_models.assembly.run import (
     run_assembly,
     uniform_start,
 )
-from chladni_models.assembly.shapes import BUILTIN_SHAPES, builtin_mask, read_mask, read_points_csv, target_points
+from chladni_models.assembly.shapes import (
+    BUILTIN_SHAPES,
+    MAX_MASK_PIXELS,
+    builtin_mask,
+    read_mask,
+    read_points_csv,
+    target_points,
+)
 
 __all__ = [
     "ANIMATION_FRAMES",
     "ASSEMBLY_CONTROLLERS",
     "ASSEMBLY_ENV_ID",
+    "ASSEMBLY_MAX_PARTICLES",
     "ASSEMBLY_MAX_PLAYS",
     "BUILTIN_SHAPES",
     "DEFAULT_SIZE_MM",
     "INNER_FRACTION",
+    "MAX_MASK_PIXELS",
     "AcoShapeController",
     "AssemblyPlanner",
     "AssemblyResult",

@@ -26,12 +26,14 @@ from chladni_models.assembly.shapes import target_points
 from chladni_models.core.errors import InputError
 from chladni_models.core.task import RIG_LOST_PLAYS
 from chladni_models.plates.model import PlateModel
+from chladni_models.recordings.folder import DEFAULT_PARTICLE_DIAMETER_MM
 from chladni_models.simulation.env import SimulatedRig
 from chladni_models.simulation.rollout import ROLLOUT_MAX_BYTES
 from chladni_models.simulation.simulator import Simulator, load_model
 
 __all__ = [
     "ASSEMBLY_CONTROLLERS",
+    "ASSEMBLY_MAX_PARTICLES",
     "DEFAULT_SIZE_MM",
     "INNER_FRACTION",
     "AssemblyRun",
@@ -51,6 +53,8 @@ ASSEMBLY_CONTROLLERS = ("acoshape", "planner")
 DEFAULT_SIZE_MM = 20.0
 #: Starts are drawn uniformly over this central fraction of the plate's width and height (issue 15: 80 %).
 INNER_FRACTION = 0.8
+#: Particles of one run at most (the planner's assignment grows as their square).
+ASSEMBLY_MAX_PARTICLES = 1000
 #: The RMS distance that counts as assembled, mm (the issue's "plays until the RMS first falls below 1 mm").
 ASSEMBLED_RMS_MM = 1.0
 
@@ -98,19 +102,36 @@ class AssemblyRun:
 
 
 
-def check_assembly(plate_size_mm: tuple[float, float], targets_mm: np.ndarray, max_plays: int) -> None:
-    """Refuse a run that cannot be made before anything is played: a shape (its target points ``targets_mm``,
-    (N, 2) mm, centred anywhere) larger than the plate, or more plays than memory can keep the trajectories of
-    (34 bytes a play and particle, at most :data:`~chladni_models.simulation.rollout.ROLLOUT_MAX_BYTES`).
+def check_assembly(plate_size_mm: tuple[float, float], targets_mm: np.ndarray, max_plays: int, *,
+                   size_mm: float | None = None,
+                   particle_diameter_mm: float = DEFAULT_PARTICLE_DIAMETER_MM) -> None:
+    """Refuse a run that cannot be made before anything is played: more than :data:`ASSEMBLY_MAX_PARTICLES`
+    particles; a shape (its target points ``targets_mm``, (N, 2) mm, centred anywhere, or ``size_mm``, the larger
+    side of its bounding box) larger than the plate; targets packed closer than a ball's diameter (the median
+    distance to the nearest other target); or more plays than memory can keep the trajectories of (34 bytes a play
+    and particle, at most :data:`~chladni_models.simulation.rollout.ROLLOUT_MAX_BYTES`).
 
     Raises
     ------
     InputError
-        Naming the shape's extent and the plate's, or the plays and the memory they would take.
+        Naming what cannot be made and what would do.
     """
     targets = np.asarray(targets_mm, float).reshape(-1, 2)
+    if len(targets) > ASSEMBLY_MAX_PARTICLES:
+        raise InputError(None, f"{len(targets)} particles: at most {ASSEMBLY_MAX_PARTICLES}")
     extent = targets.max(axis=0) - targets.min(axis=0)
     width, height = plate_size_mm
+    if size_mm is not None and size_mm > max(width, height):
+        raise InputError(None, f"the shape is {size_mm:g} mm across, more than the {width:g} x {height:g} mm "
+                               "plate: a smaller size")
+    if len(targets) > 1:
+        from scipy.spatial import cKDTree
+
+        spacing = float(np.median(cKDTree(targets).query(targets, k=2)[0][:, 1]))
+        if spacing < particle_diameter_mm:
+            raise InputError(None, f"the shape packs its {len(targets)} targets {spacing:.2f} mm apart (median "
+                                   f"nearest neighbour), closer than a ball's {particle_diameter_mm:g} mm: fewer "
+                                   "particles or a larger size")
     if extent[0] > width or extent[1] > height:
         raise InputError(None, f"the shape spans {extent[0]:.1f} x {extent[1]:.1f} mm, more than the {width:g} x "
                                f"{height:g} mm plate: a smaller size")
@@ -169,7 +190,7 @@ def run_assembly(model: PlateModel | str | os.PathLike[str], shape: Any, n_parti
     plate = load_model(model)
     start_seed, sim_seed, ctrl_seed, shape_seed = np.random.SeedSequence(int(seed)).spawn(4)
     targets = target_points(shape, int(n_particles), size_mm, np.random.default_rng(shape_seed))
-    check_assembly(plate.plate_size_mm, targets, max_plays)
+    check_assembly(plate.plate_size_mm, targets, max_plays, size_mm=size_mm)
     if start_xy is None:
         start = uniform_start(n_particles, plate.plate_size_mm, np.random.default_rng(start_seed))
     else:

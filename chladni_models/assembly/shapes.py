@@ -19,12 +19,14 @@ from scipy.spatial import cKDTree
 
 from chladni_models.core.errors import InputError
 
-__all__ = ["BUILTIN_SHAPES", "builtin_mask", "read_mask", "read_points_csv", "target_points"]
+__all__ = ["BUILTIN_SHAPES", "MAX_MASK_PIXELS", "builtin_mask", "read_mask", "read_points_csv", "target_points"]
 
 logger = logging.getLogger(__name__)
 
 #: Names of the built-in shapes (:func:`builtin_mask`).
 BUILTIN_SHAPES = ("letter_l", "letter_z", "ring", "square_outline")
+#: Pixels of a mask image at most (1000 x 1000: about 3 s to draw its targets).
+MAX_MASK_PIXELS = 1_000_000
 
 #: Lloyd iterations of the relaxation: enough for the points to settle to well under a pixel on 100 x 100 masks.
 _LLOYD_ITERATIONS = 30
@@ -73,6 +75,9 @@ def read_mask(path: str | os.PathLike[str]) -> np.ndarray:
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise InputError(path, "OpenCV cannot read this file as an image")
+    if image.size > MAX_MASK_PIXELS:  # the targets are drawn from every pixel inside: minutes for a large image
+        raise InputError(path, f"is {image.shape[1]} x {image.shape[0]} px; a mask has at most {MAX_MASK_PIXELS:,} "
+                               "pixels (scale it down: the shape is drawn at --size-mm anyway)")
     return image > 0
 
 

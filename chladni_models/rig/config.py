@@ -57,6 +57,9 @@ RIG_FORMAT_VERSION = 1
 #: Camera backends by name (``camera.backend``): a real camera through OpenCV, a recording played back as if live,
 #: or the simulated plate.
 CAMERA_BACKENDS = ("opencv", "replay", "virtual")
+#: The virtual camera's frame side, px: at least this (balls a few px across), at most this (a frame is held in
+#: memory several times over while it is drawn: 8192 px is 67 MB a copy).
+MIN_FRAME_PX, MAX_FRAME_PX = 64, 8192
 #: Side of the virtual camera's square frames unless ``camera.frame_px`` says otherwise, px.
 DEFAULT_FRAME_PX = 1024
 #: How the virtual camera draws (``camera.look``): the lab's camera (light, texture, noise, blur) or plain balls.
@@ -394,8 +397,9 @@ def _virtual_camera(r: _Reader, section: Mapping[str, Any], fps: float | None) -
         if isinstance(reference, bool) or not isinstance(reference, int) or reference < 0:
             raise r.fail("camera.reference_plate", f"must be a seed (a whole number >= 0), got {reference!r}")
     frame_px = r.integer(section, "frame_px", "camera.", DEFAULT_FRAME_PX)
-    if frame_px < 64:
-        raise r.fail("camera.frame_px", f"must be at least 64, got {frame_px}")
+    if not MIN_FRAME_PX <= frame_px <= MAX_FRAME_PX:
+        raise r.fail("camera.frame_px", f"must be {MIN_FRAME_PX}-{MAX_FRAME_PX} px (a frame of {MAX_FRAME_PX} px "
+                                        f"takes {MAX_FRAME_PX**2 / 1e6:.0f} MB), got {frame_px}")
     seed = section.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise r.fail("camera.seed", f"must be a whole number >= 0, got {seed!r}")

@@ -112,10 +112,12 @@ def test_start_positions_from_a_csv_and_a_shape_from_a_png(plate, tmp_path, caps
     (["--particles", "1"], ["--particles must be at least 2"]),
     (["--plays", "0"], ["--plays must be at least 1"]),
     (["--frames", "1"], ["--frames must be at least 2"]),
-    (["--particles", "20000"], ["letter_l", "inside pixels"]),
+    (["--particles", "20000"], ["--particles 20000: at most 1000"]),
+    (["--particles", "900"], ["the shape packs its 900 targets", "closer than a ball's 0.6 mm"]),
     (["--size-mm", "-3"], ["--size-mm", "must be positive"]),
     # A shape larger than the plate (letter_l at 1000 mm), and more plays than memory keeps.
-    (["--size-mm", "1000"], ["the shape spans", "more than the 50 x 50 mm plate: a smaller size"]),
+    (["--size-mm", "1000"], ["the shape is 1000 mm across, more than the 50 x 50 mm plate: a smaller size"]),
+    (["--size-mm", "60"], ["the shape is 60 mm across, more than the 50 x 50 mm plate"]),
     (["--plays", "100000000"], ["100000000 plays of 6 particles would keep 23.6 GB of trajectories (at most 2 GB)"]),
     (["--controller", "magic"], ["--controller", "magic"]),
 ])
@@ -235,3 +237,14 @@ def test_without_pillow_the_animation_is_an_mp4_by_opencv(plate, tmp_path, capsy
         video.release()
     assert frames == 3
     assert 'href="animation.mp4"' in (out / "index.html").read_text()
+
+
+def test_a_mask_too_large_to_draw_targets_from_is_refused_at_once(plate, tmp_path, capsys):
+    import cv2
+
+    mask = np.zeros((1001, 1000), np.uint8)
+    mask[100:900, 100:900] = 255
+    cv2.imwrite(str(tmp_path / "big.png"), mask)
+    code, _, err = run_cli([*base(plate, tmp_path / "run"), "--shape", str(tmp_path / "big.png")], capsys)
+    assert_one_line_error(code, err, "big.png: is 1000 x 1001 px; a mask has at most 1,000,000 pixels")
+    assert err.count("big.png") == 1 and not (tmp_path / "run").exists()

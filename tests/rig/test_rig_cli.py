@@ -402,3 +402,10 @@ def test_control_on_a_model_of_another_plate_warns_within_tens_of_plays_and_can_
                    "stopped (--stop-on-mismatch)")
     plays = len(open_recording(tmp_path / "s2").plays)  # the session is kept, to its last play
     assert plays == check["first_alarm_play"]
+
+
+@pytest.mark.parametrize("frame_px", [200000, 63])
+def test_a_virtual_frame_beyond_memory_or_too_small_is_refused_in_one_line(frame_px, tmp_path, capsys):
+    code, _, err = run_cli(capsys, "rig", "check", write_rig(tmp_path, rig_doc(**{"camera.frame_px": frame_px})),
+                           "--frames", 2)
+    one_line_error(err, code, "rig.json", "'camera.frame_px' must be 64-8192 px", f"got {frame_px}")
