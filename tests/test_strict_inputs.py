@@ -500,3 +500,32 @@ def test_every_name_info_lists_is_accepted(good_path, capsys):
     notes = PlateModel.read(good_path).notes
     assert listed == [(0, "C6"), (1, "C#6"), (2, "D6")]
     assert all(parse_note(name, notes) == index and parse_note(name.lower(), notes) == index for index, name in listed)
+
+
+@pytest.mark.parametrize("column, value", [("frame", np.nan), ("frame", 1.5), ("particle", -1)])
+def test_tracks_whose_frame_or_particle_is_not_a_whole_number_are_refused(pair_recording, tmp_path, column, value):
+    folder, tracks = pair_recording
+    bad = tracks.astype({column: float})
+    bad.loc[2, column] = value
+    source = tmp_path / "tracks.parquet"
+    with pytest.raises(InputError) as err:
+        extract_samples(bad, folder, tracks_source=source)
+    assert str(err.value) == (f"{source}: tracks column {column} holds {float(value):g} at row 2: frames and "
+                              "particles must be whole numbers of 0 or more")
+
+
+def test_samples_of_tracks_with_a_nan_frame_keep_an_existing_output(pair_recording, tmp_path, capsys):
+    folder, tracks = pair_recording
+    bad = tracks.astype({"frame": float})
+    bad.loc[0, "frame"] = np.nan
+    path = tmp_path / "tracks.parquet"
+    from chladni_models.core.fileio import write_parquet_table
+    from chladni_models.core.tables import TRACKS, table_metadata
+
+    write_parquet_table(bad, path, table_metadata(TRACKS))
+    out = tmp_path / "samples.parquet"
+    out.write_bytes(b"the samples of before")
+    assert main(["samples", str(path), "--recording", str(folder), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tracks column frame holds nan at row 0" in err[0], err
+    assert out.read_bytes() == b"the samples of before"

@@ -86,7 +86,19 @@ def _rest_means(tracks: pd.DataFrame, anchor: int, window: tuple[int, int], tol_
 
 
 def _check_positions(tracks: pd.DataFrame, source: str | os.PathLike[str] | None) -> None:
-    """Every position of the tracks is a finite number; else an InputError naming the column, frame and particle."""
+    """Every frame and particle of the tracks is a whole number and every position a finite one; else an
+    InputError naming the column, row, frame and particle."""
+    for column in ("frame", "particle"):
+        values = pd.to_numeric(tracks[column], errors="coerce").to_numpy(float)
+        bad = ~np.isfinite(values) | (values != np.round(values)) | (values < 0)
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            more = int(bad.sum()) - 1
+            given = tracks[column].iloc[row]
+            text = f"{float(given):g}" if isinstance(given, numbers.Real) else repr(given)
+            raise InputError(source, f"tracks column {column} holds {text} at row "
+                                     f"{tracks.index[row]}{f' and {more} other row(s)' if more else ''}: frames and "
+                                     "particles must be whole numbers of 0 or more")
     for column in ("x_px", "y_px", "x_mm", "y_mm"):
         values = pd.to_numeric(tracks[column], errors="coerce").to_numpy(float)
         bad = ~np.isfinite(values)
