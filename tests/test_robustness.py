@@ -683,3 +683,14 @@ def test_interrupted_synth_recording_force_keeps_the_old_recording(inputs, tmp_p
     assert code == 130 and err.strip().splitlines() == ["chladni synth-recording: interrupted"], err
     (tmp_path / "stderr.txt").unlink()
     assert _tree(tmp_path) == before and not _leftovers(tmp_path)
+
+
+def test_a_full_disk_at_a_training_checkpoint_is_one_line_naming_the_checkpoint(inputs, tmp_path, capsys, caplog):
+    # Big enough for the run's options (training.json), too small for its first checkpoint.
+    out = tmp_path / "run"
+    argv = ["train", "--model", inputs["plate"], "--start", "10,10", "--target", "20,10", "--episodes", "3",
+            "--max-plays", "10", "--eval-every", "0", "--checkpoint-every", "1", "--out", out]
+    code, lines = _run(argv, tmp_path, capsys, caplog, limit_bytes=20_000)
+    assert code == 2 and len(lines) == 1, lines
+    assert lines[0].startswith("chladni train: error: ") and "checkpoint.pt: cannot write (File too large)" in lines[0]
+    assert not out.exists() and not _leftovers(tmp_path)

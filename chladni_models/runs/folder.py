@@ -543,8 +543,9 @@ def save_checkpoint(partial: str | os.PathLike[str], state: TrainingState, optio
     writing leaves the previous one); ``options`` (the run's, see :func:`write_training`) is kept with it so
     that it is resumed only by the same run. Returns its path."""
     path = Path(partial) / CHECKPOINT_FILE
-    with atomic_path(path) as tmp:
-        torch.save({"format": _CHECKPOINT_FORMAT, "version": 1, "options": options, "state": state.to_dict()}, tmp)
+    # Serialised in memory first: a full disk is then an OSError of the file write (one line naming the file),
+    # not torch's multi-line RuntimeError from inside its archive writer.
+    _save_torch({"format": _CHECKPOINT_FORMAT, "version": 1, "options": options, "state": state.to_dict()}, path)
     return path
 
 
