@@ -34,7 +34,7 @@ import pandas as pd
 # core only), not on the report package and its writer.
 import chladni_models.report.kit as kit
 from chladni_models.assembly.run import ASSEMBLED_RMS_MM, AssemblyRun, assembly_frame, assembly_summary
-from chladni_models.core.fileio import json_safe, provenance, write_parquet_table
+from chladni_models.core.fileio import interrupts_deferred, json_safe, provenance, write_parquet_table
 from chladni_models.core.tables import ASSEMBLY_TRAJECTORIES, table_metadata
 from chladni_models.plates.model import PlateModel
 
@@ -125,7 +125,8 @@ def write_animation(run: AssemblyRun, times: list[int],
         if animation.PillowWriter.isAvailable():
             path = folder / "animation.gif"
             anim = animation.FuncAnimation(fig, draw, frames=len(times))
-            anim.save(path, writer=animation.PillowWriter(fps=10), dpi=70)
+            with interrupts_deferred():  # an interrupt inside the writer is a traceback through matplotlib and Pillow
+                anim.save(path, writer=animation.PillowWriter(fps=10), dpi=70)
             return path
         return _write_mp4(fig, draw, len(times), folder / "animation.mp4")
     finally:

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from chladni_models.core.errors import InputError
-from chladni_models.core.fileio import atomic_path, check_output_file
+from chladni_models.core.fileio import atomic_path, check_output_file, interrupts_deferred
 from chladni_models.plates.model import PlateModel
 
 __all__ = ["FIGURE_FORMATS", "check_figure_path", "note_label", "plate_axes", "plot_fields", "save_figure"]
@@ -59,7 +59,8 @@ def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 110, **option
     """Write ``fig`` atomically in the format of the suffix of ``path`` (:func:`check_figure_path`), then close it."""
     fmt = check_figure_path(path)
     try:
-        with atomic_path(path) as tmp:
+        # An interrupt inside matplotlib's writer ends in a traceback from within it: it waits for the write.
+        with atomic_path(path) as tmp, interrupts_deferred():
             fig.savefig(tmp, dpi=dpi, format=fmt, **options)
     finally:
         pyplot().close(fig)

@@ -19,7 +19,7 @@ from typing import Any
 # Named as a module, so that tests/test_layering.py sees this page depend on the kit alone (imports of the
 # core only), not on the report package and its writer.
 import chladni_models.report.kit as kit
-from chladni_models.core.fileio import atomic_path
+from chladni_models.core.fileio import atomic_path, interrupts_deferred
 from chladni_models.sweep.spec import Sweep
 
 __all__ = []
@@ -93,7 +93,8 @@ def _curves_png(rows: Sequence[dict[str, Any]]) -> bytes | None:
     axes[0][0].set_ylabel("greedy success during training")
     fig.tight_layout()
     buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=90)
+    with interrupts_deferred():  # not inside matplotlib's writer
+        fig.savefig(buffer, format="png", dpi=90)
     plt.close(fig)
     return buffer.getvalue()
 

@@ -248,3 +248,28 @@ def test_a_mask_too_large_to_draw_targets_from_is_refused_at_once(plate, tmp_pat
     code, _, err = run_cli([*base(plate, tmp_path / "run"), "--shape", str(tmp_path / "big.png")], capsys)
     assert_one_line_error(code, err, "big.png: is 1000 x 1001 px; a mask has at most 1,000,000 pixels")
     assert err.count("big.png") == 1 and not (tmp_path / "run").exists()
+
+
+def test_sigterm_while_the_animation_is_written_waits_for_the_writer_and_keeps_the_old_run(plate, tmp_path, capsys,
+                                                                                         monkeypatch):
+    import os
+    import signal
+
+    from matplotlib import animation
+
+    out = tmp_path / "run"
+    assert run_cli(base(plate, out), capsys)[0] == 0
+    before = snapshot(out)
+    saves = []
+    real_save = animation.Animation.save
+
+    def save_then_terminated(self, *args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)  # arrives inside the writer
+        real_save(self, *args, **kwargs)      # which finishes its file: no traceback from inside matplotlib
+        saves.append(True)
+
+    monkeypatch.setattr(animation.Animation, "save", save_then_terminated)
+    code, _, err = run_cli(base(plate, out, "--force", "--seed", 3), capsys)
+    assert code == 143 and err.strip().splitlines() == ["chladni assemble: terminated"], err
+    assert saves == [True] and snapshot(out) == before
+    no_leftovers(tmp_path, "run")
