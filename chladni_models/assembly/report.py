@@ -180,7 +180,8 @@ def _page(run: AssemblyRun, summary: dict[str, Any], figures: dict[str, Path], m
     title = f"Assembly of {p['particles']} particles into {p['shape']}: {p['controller']}"
     # This page has always written its percentages without the space ("40%"): kept, so its numbers read the same.
     within = kit.percent(s["within_1mm_fraction"], space=False)
-    lead = (f"<p><b>Final RMS distance to the aligned targets {kit.mm(s['final_rms_mm'], 2)}</b> (from "
+    plate = html.escape(Path(model_path).name) if model_path else "the given plate model"
+    lead = (f"<p><b>Final RMS distance to the aligned targets {kit.mm(s['final_rms_mm'], 2)} on {plate}</b> (from "
             f"{kit.mm(s['start_rms_mm'], 2)} at the start) after {s['plays']} plays; {within} of "
             f"the particles within 1 mm of their targets; the RMS {reached}; "
             f"{s['dropped']} particle(s) dropped from the shape, {s['lost']} of them off the plate.</p>")

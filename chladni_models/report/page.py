@@ -54,9 +54,9 @@ def summary_html(ev: Mapping[str, Any], inputs: Inputs, diverged: dict[str, Any]
     if ev["success_rate"] > 0:
         headline = f"{kit.percent(ev['success_rate'])} success in a median of {kit.plays(ev['median_plays'])} plays"
         if ratio is not None and math.isfinite(ratio):
-            headline += f", {kit.ratio(ratio)} the DP optimum"
+            headline += f", {kit.ratio(ratio)} the DP optimum's plays"
         elif greedy is not None and greedy["success_rate"] > 0 and greedy["median_plays"] > 0:
-            headline += f", {kit.ratio(ev['median_plays'] / greedy['median_plays'])} the greedy controller"
+            headline += f", {kit.ratio(ev['median_plays'] / greedy['median_plays'])} the greedy controller's plays"
         detail = (f"After {inputs.doc['episodes']} training episodes, the learnt {html.escape(ev['algo'])} policy "
                   f"brought {who} from {positions(ev['start_mm'])} to within {kit.mm(ev['tolerance_mm'])} of "
                   f"{'its target' if p == 1 else 'their targets'} {positions(ev['target_mm'])} in "

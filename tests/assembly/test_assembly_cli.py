@@ -75,6 +75,7 @@ def test_a_run_writes_the_trajectories_the_cost_and_the_page(plate, tmp_path, ca
     page = (out / "index.html").read_text()
     assert page.count("data:image/png;base64") == 2 and "data:image/gif;base64" in page
     assert "x (mm)" not in page  # the axes are in the images; the page says mm in its words
+    assert "aligned targets" in page and f" on {plate.name}</b>" in page  # the lead names the plate
     assert (out / "animation.gif").read_bytes()[:6] in (b"GIF89a", b"GIF87a")
     for name in ("configurations.png", "cost.png"):
         assert cv2.imread(str(out / name)) is not None

@@ -176,8 +176,8 @@ def test_replay_in_real_time_waits_for_the_frame_interval(tmp_path):
     ({"backend": "virtual", "fps": 42, "reference_plate": 0, "plate_model": "p.parquet"},
      r"key 'camera.plate_model' and 'camera.reference_plate' are both given"),
     ({"backend": "virtual", "fps": 42, "reference_plate": -1}, r"key 'camera.reference_plate' must be a seed"),
-    ({"backend": "virtual", "fps": 42, "reference_plate": 0, "frame_px": 32}, r"key 'camera.frame_px' must be at "
-                                                                              r"least 64, got 32"),
+    ({"backend": "virtual", "fps": 42, "reference_plate": 0, "frame_px": 32}, r"key 'camera.frame_px' must be "
+                                                                              r"64-8192 px .*, got 32"),
     ({"backend": "virtual", "fps": 42, "reference_plate": 0, "look": "shiny"}, r"key 'camera.look' must be one of "
                                                                               r"realistic, clean, got 'shiny'"),
     ({"backend": "virtual", "fps": 42, "reference_plate": 0, "realtime": "yes"}, r"key 'camera.realtime' must be "
