@@ -14,6 +14,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import queue
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -45,6 +47,8 @@ def pin_threads() -> None:
 #: machine (DEFAULT_MMAP_THRESHOLD_MAX, and twice that for trimming).
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 _MMAP_THRESHOLD_BYTES = 32 * 2**20
+# Seconds beyond the connect timeout that the scheduler's handshake may take.
+_HANDSHAKE_S = 5.0
 
 
 def restore_allocator() -> bool:
@@ -85,6 +89,34 @@ def _plugin() -> Any:
     return OneThread()
 
 
+def _connect(client_class: Any, scheduler: str, timeout_s: float) -> Any:
+    """A client of the scheduler at ``scheduler``, within ``timeout_s`` (plus a little for the handshake).
+
+    Dask's own timeout covers the connection, not the handshake that follows: a server that accepts and never
+    answers would hold the command for minutes, then end in a traceback. The client is made in a thread of its
+    own (a daemon: one that never answers does not keep the process alive) and given up on at the deadline.
+    """
+    answer: queue.Queue[Any] = queue.Queue()
+
+    def connect() -> None:
+        try:
+            answer.put(client_class(scheduler, timeout=timeout_s, set_as_default=False))
+        except BaseException as exc:  # handed to the caller's thread
+            answer.put(exc)
+
+    threading.Thread(target=connect, name="chladni-connect", daemon=True).start()
+    try:
+        made = answer.get(timeout=timeout_s + _HANDSHAKE_S)
+    except queue.Empty:
+        raise InputError(None, f"--scheduler {scheduler}: accepted the connection but did not answer within "
+                               f"{timeout_s + _HANDSHAKE_S:g} s (not a Dask scheduler?)") from None
+    if isinstance(made, (OSError, TimeoutError, ValueError)):
+        raise InputError(None, f"--scheduler {scheduler}: cannot connect ({' '.join(str(made).split())})")
+    if isinstance(made, BaseException):
+        raise made
+    return made
+
+
 def _client(scheduler: str | None, workers: int | None, timeout_s: float) -> tuple[Any, Any]:
     """A client of the scheduler at ``scheduler``, or of a new local cluster of ``workers`` processes."""
     from distributed import Client, LocalCluster
@@ -94,10 +126,7 @@ def _client(scheduler: str | None, workers: int | None, timeout_s: float) -> tup
     for name in ("distributed", "distributed.nanny", "distributed.scheduler", "distributed.worker"):
         logging.getLogger(name).setLevel(quiet if name == "distributed" else max(quiet, logging.ERROR))
     if scheduler is not None:
-        try:
-            return Client(scheduler, timeout=timeout_s, set_as_default=False), None
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise InputError(None, f"--scheduler {scheduler}: cannot connect ({' '.join(str(exc).split())})") from None
+        return _connect(Client, scheduler, timeout_s), None
     import dask
 
     n = workers or os.cpu_count() or 1

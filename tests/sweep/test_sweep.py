@@ -342,3 +342,25 @@ def test_a_local_cluster_leaves_the_callers_environment_alone():
         assert dict(os.environ) == before
     assert dict(os.environ) == before
     assert seen == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+
+def test_a_scheduler_that_accepts_and_never_answers_is_one_line_within_the_timeout(folder):
+    import socket
+    import time
+
+    from chladni_models.sweep import read_sweep, run_sweep
+
+    mute = socket.socket()
+    mute.bind(("127.0.0.1", 0))
+    mute.listen(8)  # the kernel accepts connections; nothing ever reads or answers them
+    port = mute.getsockname()[1]
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(InputError, match=rf"--scheduler tcp://127.0.0.1:{port}: accepted the connection but "
+                                             r"did not answer within 6 s"):
+            run_sweep(read_sweep(_sweep(folder)), folder / "out", scheduler=f"tcp://127.0.0.1:{port}",
+                      connect_timeout_s=1)
+    finally:
+        mute.close()
+    assert time.perf_counter() - t0 < 20
+    assert not (folder / "out").exists()
