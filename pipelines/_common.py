@@ -13,6 +13,16 @@ from typing import Any
 from chladni_models.core.fileio import json_safe
 
 
+def disk_size(path: Any) -> str:
+    """What a written file or folder takes on disk, for the line that says where it is: ``"181 MB"``."""
+    from pathlib import Path
+
+    root = Path(path)
+    files = [root] if root.is_file() else [p for p in root.rglob("*") if p.is_file()] if root.is_dir() else []
+    size = sum(p.stat().st_size for p in files)
+    return f"{size / 1e6:.0f} MB" if size >= 1e6 else f"{size / 1e3:.0f} kB"
+
+
 def show_progress(args: Any) -> bool:
     """Whether a command shows its progress: unless ``-q`` (a bar on a terminal, a line every 15 s in a log:
     :func:`chladni_models.core.progress.progress_bar`)."""

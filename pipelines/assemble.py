@@ -24,7 +24,7 @@ import contextlib
 import logging
 import shlex
 
-from ._common import check_minimums, positive_float, random_seed, show_progress
+from ._common import check_minimums, disk_size, positive_float, random_seed, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -210,7 +210,8 @@ def run(args: argparse.Namespace) -> int:
           f"({summary['lost']} off the plate), planning {summary['plan_ms_median']:.1f} ms per play (median)")
     if rig is not None:
         print(f"on the rig {args.rig}: loop latency (frame to note) p99 {result.parameters['latency_ms_p99'] or 0:.2f} "
-              f"ms; session recorded in {session} ({result.parameters['session_plays']} plays; chladni fit-video "
+              f"ms; session recorded in {session} ({result.parameters['session_plays']} plays, {disk_size(session)}; "
+              f"chladni fit-video "
               f"{session} refits the plate from it)")
     print(out / "index.html")
     return 0

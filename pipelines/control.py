@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import check_minimums, positions, positive_float, random_seed, show_progress
+from ._common import check_minimums, disk_size, positions, positive_float, random_seed, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -204,6 +204,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"plays to target: median {fmt(summary['median_plays'])} (quartiles {fmt(summary['plays_q25'])}-"
           f"{fmt(summary['plays_q75'])}); loop latency (frame to note) median {summary['latency_ms_median'] or 0:.2f} "
           f"ms, p99 {summary['latency_ms_p99'] or 0:.2f} ms")
-    print(f"session recorded in {session} ({recorded} plays; chladni fit-video {session} refits the plate from it); "
-          f"{elapsed:.1f} s")
+    print(f"session recorded in {session} ({recorded} plays, {disk_size(session)}; chladni fit-video {session} refits "
+          f"the plate from it); {elapsed:.1f} s")
     return 0

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._common import check_minimums, default_of, random_seed, show_progress
+from ._common import check_minimums, default_of, disk_size, random_seed, show_progress
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -131,5 +131,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"{out}: {s['layout']} recording, {args.look} look, {s['n_plays']} plays, {s['n_frames']} frames "
           f"{size}x{size} px ({s['px_per_mm']:.2f} px/mm), {s['n_particles_total']} balls sprinkled, "
           f"{s['n_fallen']} fell off, {s['n_collisions']} pushed apart, {s['touching_share']:.1%} of balls "
-          f"touching, {s['n_dust']} dust specks; truth in {out / 'truth_tracks.parquet'}")
+          f"touching, {s['n_dust']} dust specks; truth in {out / 'truth_tracks.parquet'}; {disk_size(out)} on disk")
     return 0

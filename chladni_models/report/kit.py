@@ -238,8 +238,8 @@ def plays(value: float | None) -> str:
 
 
 def plays_range(low: float | None, high: float | None) -> str:
-    """An interval of plays (quartiles): ``"80\u2013104.5"``."""
-    return MISSING if _missing(low) or _missing(high) else f"{plays(low)}\u2013{plays(high)}"
+    """An interval of plays (quartiles) in whole plays, as the command line rounds them: ``"80\u2013104"``."""
+    return MISSING if _missing(low) or _missing(high) else f"{float(low):.0f}\u2013{float(high):.0f}"
 
 
 def fixed(value: float | None, digits: int = 0, unit: str = "") -> str:

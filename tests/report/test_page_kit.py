@@ -108,7 +108,8 @@ def test_a_figure_holds_its_content_caption_and_id():
     (kit.percent(math.inf), "-"), (kit.percent(np.float64(0.07)), "7 %"),
     (kit.percent_range(0.31, 0.58), "31\u201358 %"), (kit.percent_range(0.0, None), "-"),
     (kit.plays(93.0), "93"), (kit.plays(90.5), "90.5"), (kit.plays(np.int64(12)), "12"), (kit.plays(math.nan), "-"),
-    (kit.plays_range(80.3, 104.5), "80.3\u2013104.5"), (kit.plays_range(80, math.nan), "-"),
+    # Quartiles in whole plays, as `chladni evaluate` prints them.
+    (kit.plays_range(80.3, 104.5), "80\u2013104"), (kit.plays_range(80, math.nan), "-"),
     (kit.mm(1.5), "1.5 mm"), (kit.mm(50.0), "50 mm"), (kit.mm(0.012345, 4), "0.0123 mm"), (kit.mm(None), "-"),
     (kit.fixed(1.25, 1), "1.2"), (kit.fixed(7), "7"), (kit.fixed(0.5, 1, "\u00b0"), "0.5\u00b0"),
     (kit.fixed(math.inf, 2), "-"), (kit.ratio(1.234), "1.23x"), (kit.ratio(None), "-"),

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -131,6 +132,9 @@ def test_control_text_summary_episodes_and_dp(tmp_path, capsys, plate):
     assert code == 0
     assert "2 episode(s), success 100%" in text and "loop latency (frame to note) median" in text
     assert f"session recorded in {tmp_path / 's'}" in text
+    # With what it takes on disk, counted from the folder.
+    size = sum(p.stat().st_size for p in (tmp_path / "s").rglob("*") if p.is_file())
+    assert re.search(rf"\d+ plays, {size / 1e6:.0f} MB;", text) if size >= 1e6 else f"{size / 1e3:.0f} kB;" in text
     tracker = pd.read_csv(tmp_path / "s" / "tracker.csv")
     assert set(tracker["episode"]) == {0, 1}
 
