@@ -147,13 +147,14 @@ def plot_fields(model: PlateModel, path: str | os.PathLike[str], max_arrows: int
     norm = LogNorm(vmin=max(hi / 300.0, 1e-4), vmax=hi)
     spacing = min(xs[1] - xs[0] if xs.size > 1 else 1.0, ys[1] - ys[0] if ys.size > 1 else 1.0)
     n = model.n_notes
-    cols = min(8, n)
+    # Six columns: at a page's 1150 px each panel's title is still about 10 px high (eight made it 6 px).
+    cols = min(6, n)
     rows = math.ceil(n / cols)
     # Fixed margins (no constrained layout: laying out some 50 panels with their tick labels costs seconds).
-    width_in, height_in = 2.1 * cols + 1.3, 2.25 * rows + 1.0
+    width_in, height_in = 2.1 * cols + 1.3, 2.25 * rows + 1.4
     fig, axes = plt.subplots(rows, cols, figsize=(width_in, height_in), squeeze=False)
     fig.subplots_adjust(left=0.55 / width_in, right=1 - 1.25 / width_in, bottom=0.45 / height_in,
-                        top=1 - 0.95 / height_in, wspace=0.28, hspace=0.42)
+                        top=1 - 1.35 / height_in, wspace=0.28, hspace=0.42)
     w, h = model.plate_size_mm
     quiv = None
     for i, ax in enumerate(axes.ravel()):
@@ -166,9 +167,9 @@ def plot_fields(model: PlateModel, path: str | os.PathLike[str], max_arrows: int
         quiv = ax.quiver(gx, gy, u[i], v[i], np.clip(mag[i], norm.vmin, None), cmap="viridis", norm=norm,
                          angles="xy", scale_units="xy", scale=scale, width=0.012)
         # Tick labels in mm on every panel; the axis names on the left column and the lowest panel of each column.
-        plate_axes(ax, (w, h), xlabel=i + cols >= n, ylabel=i % cols == 0, fontsize=6)
+        plate_axes(ax, (w, h), xlabel=i + cols >= n, ylabel=i % cols == 0, fontsize=7)
         note = f"{model.notes['name'].iloc[i]}, {model.notes['frequency_hz'].iloc[i] / 1000:.2f} kHz"
-        ax.set_title(f"{note}\narrow {p95:.2g} mm" if m.size else f"{note}\nno data", fontsize=7, pad=2)
+        ax.set_title(f"{note}\narrow {p95:.2g} mm" if m.size else f"{note}\nno data", fontsize=9, pad=2)
     if quiv is not None:
         bar_ax = fig.add_axes((1 - 1.0 / width_in, 0.25, 0.18 / width_in, 0.5))
         cbar = fig.colorbar(quiv, cax=bar_ax)
