@@ -60,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-on-mismatch", action="store_true",
                         help="stop the session when the plate does not behave like --model (docs/rig.md, \"Is the "
                              "plate the model?\"); without it, one warning line and model_check in the summary")
+    parser.add_argument("--compare", action="store_true",
+                        help="also run the other controller on the same start and plate noise (the same --seed), "
+                             "into OUT/compare, and show the two side by side (simulated runs only)")
     parser.add_argument("--seed", type=random_seed, default=0, help="random seed (default: 0)")
     parser.add_argument("--frames", type=int, default=ANIMATION_FRAMES,
                         help=f"frames of the animation at most (default: {ANIMATION_FRAMES})")
@@ -96,6 +99,8 @@ def _command(args: argparse.Namespace) -> str:
         value = getattr(args, option)
         if value is not None:
             words += [f"--{option.replace('_', '-')}", str(value)]
+    if args.compare:
+        words.append("--compare")
     return shlex.join([*words, "--out", args.out])
 
 
@@ -105,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from chladni_models.assembly import (
+        ASSEMBLY_CONTROLLERS,
         ASSEMBLY_MAX_PARTICLES,
         ASSEMBLY_MAX_PLAYS,
         assembly_summary,
@@ -125,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
     check_minimums(("--plays", args.plays, 1), ("--particles", args.particles, 2), ("--frames", args.frames, 2))
     out = check_output_folder(args.out, force=args.force)
     config = session = None
+    if args.compare and args.rig is not None:
+        raise InputError(None, "--compare replays the same start and plate noise, which a rig cannot: simulate")
     if args.rig is not None:
         from chladni_models.rig import read_rig_config
 
@@ -190,6 +198,11 @@ def run(args: argparse.Namespace) -> int:
         result = run_assembly(plate, shape, n, controller=args.controller, max_plays=args.plays, seed=args.seed,
                               size_mm=args.size_mm, start_xy=start, noise=args.noise, progress=bar.update,
                               shape_name=args.shape, rig=rig)
+        other = None
+        if args.compare:  # the same seed: the same start, plate noise and random-note stream
+            name = next(c for c in ASSEMBLY_CONTROLLERS if c != args.controller)
+            other = run_assembly(plate, shape, n, controller=name, max_plays=args.plays, seed=args.seed,
+                                 size_mm=args.size_mm, start_xy=start, noise=args.noise, shape_name=args.shape)
     if rig is not None:
         latencies = np.asarray(rig.latencies_ms)
         result.parameters.update({"rig": str(args.rig), "session": str(session),
@@ -198,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
                                   "model_check": rig.monitor.summary()})
     with atomic_folder(out, force=args.force) as tmp:
         summary = write_assembly_outputs(result, plate, tmp, model_path=str(args.model), command=_command(args),
-                                         frames=args.frames, status=logger.info)
+                                         frames=args.frames, status=logger.info, compare=other)
     summary = summary or assembly_summary(result)
     if args.json:
         print_json({**result.parameters, **summary, "report": str(out / "index.html")})

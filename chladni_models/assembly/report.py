@@ -87,8 +87,9 @@ def fig_configurations(run: AssemblyRun, times: list[int],
     return save_figure(fig, path, dpi=100)
 
 
-def fig_cost(run: AssemblyRun, path: Path) -> Path:
-    """RMS distance to the aligned targets after each play (log scale), with the 1 mm line."""
+def fig_cost(run: AssemblyRun, path: Path, other: AssemblyRun | None = None) -> Path:
+    """RMS distance to the aligned targets after each play (log scale), with the 1 mm line (and ``other``'s, the
+    other controller on the same start and plate noise)."""
     from chladni_models.plates.plotting import save_figure
 
     plt = _plt()
@@ -96,6 +97,10 @@ def fig_cost(run: AssemblyRun, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.6))
     rms = np.clip(r.rms_mm, 1e-3, None)
     ax.semilogy(np.arange(rms.size), rms, lw=1.2, color="tab:blue", label=f"{run.parameters['controller']}")
+    if other is not None:
+        theirs = np.clip(other.result.rms_mm, 1e-3, None)
+        ax.semilogy(np.arange(theirs.size), theirs, lw=1.2, color="tab:orange",
+                    label=f"{other.parameters['controller']} (same start and noise)")
     ax.axhline(ASSEMBLED_RMS_MM, color="0.4", ls="--", lw=1, label=f"{ASSEMBLED_RMS_MM:g} mm")
     reached = r.plays_to(ASSEMBLED_RMS_MM)
     if reached is not None:
@@ -169,8 +174,26 @@ def _media(path: Path, alt: str) -> str:
     return f'<p><a href="{html.escape(path.name)}">{html.escape(path.name)}</a> ({html.escape(alt)})</p>'
 
 
+def _side_by_side(run: AssemblyRun, summary: dict[str, Any], other: AssemblyRun, theirs: dict[str, Any]) -> str:
+    """Both controllers' measures in one table (the other's run is in ``compare/``)."""
+    def cells(s: dict[str, Any]) -> list[str]:
+        return [kit.fixed(s["final_rms_mm"], 3), kit.percent(s["within_1mm_fraction"], space=False),
+                f"{s['dropped']} / {s['lost']}", kit.MISSING if s["plays_to_1mm"] is None else str(s["plays_to_1mm"]),
+                kit.fixed(s["plan_ms_median"], 1)]
+
+    head = ["controller", "final RMS (mm)", "within 1 mm", "dropped / lost", "plays to RMS <= 1 mm",
+            "planning, median (ms)"]
+    rows = [[html.escape(str(r.parameters["controller"])), *cells(s)] for r, s in ((run, summary), (other, theirs))]
+    closer = run if summary["final_rms_mm"] <= theirs["final_rms_mm"] else other
+    better = closer.parameters["controller"]
+    return (f"<h2>Side by side</h2><p>Both controllers on the same start and the same plate noise (the run's seed): "
+            f"<b>{html.escape(str(better))}</b> ends closer to the shape. The other run's page: "
+            f'<a href="compare/index.html">compare/index.html</a>.</p>'
+            + kit.table_html(rows, head, row_headers=True))
+
+
 def _page(run: AssemblyRun, summary: dict[str, Any], figures: dict[str, Path], model_path: str | None,
-          model_sha: str | None, command: str | None) -> str:
+          model_sha: str | None, command: str | None, side_by_side: str = "") -> str:
     """The page (:func:`chladni_models.report.kit.page`): the measures in words and as a table, the figures and
     the provenance."""
     p = run.parameters
@@ -213,13 +236,13 @@ def _page(run: AssemblyRun, summary: dict[str, Any], figures: dict[str, Path], m
         f"plate model: {kit.source_html(model_path or 'given in memory', model_sha)}",
         kit.package_line(),
         "files: <code>trajectories.parquet</code>, <code>cost.csv</code>, <code>summary.json</code>"])
-    return kit.page(title, f"{lead}{table}{body}{prov}")
+    return kit.page(title, f"{lead}{table}{side_by_side}{body}{prov}")
 
 
 def write_assembly_outputs(run: AssemblyRun, plate: PlateModel, folder: str | Path, *,
                            model_path: str | None = None, command: str | None = None,
-                           frames: int = ANIMATION_FRAMES, status: Callable[[str], None] | None = None
-                           ) -> dict[str, Any]:
+                           frames: int = ANIMATION_FRAMES, status: Callable[[str], None] | None = None,
+                           compare: AssemblyRun | None = None) -> dict[str, Any]:
     """Write the tables, figures and page of ``run`` into ``folder`` (which exists); returns the summary.
 
     Parameters
@@ -238,9 +261,17 @@ def write_assembly_outputs(run: AssemblyRun, plate: PlateModel, folder: str | Pa
         Frames of the animation at most (>= 2).
     status : callable, optional
         Told the name of each step.
+    compare : AssemblyRun, optional
+        The other controller's run on the same start and plate noise: written into ``folder/compare`` and shown
+        beside this one (its measures in ``summary.json`` under ``compare``).
     """
     folder = Path(folder)
     say = status or (lambda _text: None)
+    theirs = None
+    if compare is not None:
+        (folder / "compare").mkdir()
+        theirs = write_assembly_outputs(compare, plate, folder / "compare", model_path=model_path, command=command,
+                                        frames=frames, status=status)
     summary = assembly_summary(run)
     sources = [model_path] if model_path else []
     upstream = [plate.provenance] if getattr(plate, "provenance", None) else None
@@ -251,8 +282,10 @@ def write_assembly_outputs(run: AssemblyRun, plate: PlateModel, folder: str | Pa
                           provenance=prov)
     write_parquet_table(assembly_frame(run.result), folder / "trajectories.parquet", meta)
     _cost_frame(run).to_csv(folder / "cost.csv", index=False)
-    (folder / "summary.json").write_text(json.dumps(json_safe({"parameters": run.parameters, "summary": summary,
-                                                               "provenance": prov}), indent=2) + "\n")
+    document = {"parameters": run.parameters, "summary": summary, "provenance": prov}
+    if compare is not None:
+        document["compare"] = {"parameters": compare.parameters, "summary": theirs}
+    (folder / "summary.json").write_text(json.dumps(json_safe(document), indent=2) + "\n")
     t_last = run.result.cost_mm2.size - 1
     shown = sorted({0, t_last // 2, t_last})
     n_frames = max(2, min(int(frames), t_last + 1))
@@ -261,10 +294,11 @@ def write_assembly_outputs(run: AssemblyRun, plate: PlateModel, folder: str | Pa
     say("drawing the configurations and the cost curve")
     figures["configurations"] = fig_configurations(run, shown, plate.plate_size_mm,
                                                    folder / "configurations.png")
-    figures["cost"] = fig_cost(run, folder / "cost.png")
+    figures["cost"] = fig_cost(run, folder / "cost.png", compare)
     say(f"drawing the animation ({len(anim_times)} frames)")
     figures["animation"] = write_animation(run, anim_times, plate.plate_size_mm, folder)
     say("writing index.html")
     sha = next((s["sha256"] for s in prov["sources"]), None)
-    (folder / "index.html").write_text(_page(run, summary, figures, model_path, sha, command), encoding="utf-8")
+    both = "" if compare is None else _side_by_side(run, summary, compare, theirs)
+    (folder / "index.html").write_text(_page(run, summary, figures, model_path, sha, command, both), encoding="utf-8")
     return summary

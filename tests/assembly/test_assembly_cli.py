@@ -274,3 +274,23 @@ def test_sigterm_while_the_animation_is_written_waits_for_the_writer_and_keeps_t
     assert code == 143 and err.strip().splitlines() == ["chladni assemble: terminated"], err
     assert saves == [True] and snapshot(out) == before
     no_leftovers(tmp_path, "run")
+
+
+def test_compare_runs_the_other_controller_on_the_same_draws_and_shows_both(plate, tmp_path, capsys):
+    out, alone = tmp_path / "run", tmp_path / "alone"
+    assert run_cli([*base(plate, out), "--controller", "planner", "--compare"], capsys)[0] == 0
+    assert run_cli([*base(plate, alone), "--controller", "acoshape"], capsys)[0] == 0
+    # The other run is the one `--controller acoshape` makes on its own: the same start, noise and notes.
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "compare" / "trajectories.parquet"),
+                                  pd.read_parquet(alone / "trajectories.parquet"))
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["compare"]["parameters"]["controller"] == "acoshape"
+    theirs = json.loads((alone / "summary.json").read_text())["summary"]
+    timing = {k for k in theirs if k.startswith(("plan_ms", "plan_cpu_ms"))}  # the clock differs, not the run
+    assert {k: v for k, v in doc["compare"]["summary"].items() if k not in timing} == \
+        {k: v for k, v in theirs.items() if k not in timing}
+    page = (out / "index.html").read_text()
+    assert "<h2>Side by side</h2>" in page and 'href="compare/index.html"' in page
+    assert page.count("<td>") >= 10 and "acoshape" in page and "planner" in page
+    code, _, err = run_cli([*base(plate, tmp_path / "rig"), "--compare", "--rig", "rig.json"], capsys)
+    assert_one_line_error(code, err, "--compare replays the same start and plate noise, which a rig cannot")
