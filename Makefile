@@ -98,9 +98,9 @@ demo: $(STAMP)
 	  fi; \
 	  $(MAKE) --no-print-directory $$target || exit $$?; \
 	done; \
-	echo "demo: outputs are in $(abspath $(DEMO))/"; \
-	if [ -f $(DEMO)/report/index.html ]; then echo "demo: report at $(abspath $(DEMO))/report/index.html"; \
-	else echo "demo: fields plot at $(abspath $(DEMO))/reference_fields.png"; fi
+	if [ -f $(DEMO)/report/index.html ]; then \
+	  echo "demo: done; the report is $(abspath $(DEMO))/report/index.html (every output in $(abspath $(DEMO))/)"; \
+	else echo "demo: done; the fields plot is $(abspath $(DEMO))/reference_fields.png"; fi
 
 clean:
 	rm -rf out .pytest_cache .ruff_cache
