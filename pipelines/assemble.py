@@ -193,6 +193,8 @@ def run(args: argparse.Namespace) -> int:
             cv2.setNumThreads(1)  # the loop's latency on one core
             rig = MonitoredRig(stack.enter_context(open_rig(config, session=session, home_model=plate)),
                                MismatchMonitor(plate), Path(args.model).name, stop=args.stop_on_mismatch)
+            if rig.session is not None:  # the session says what it was made of
+                rig.session.note(model_sha256=plate.fingerprint())
         bar = stack.enter_context(progress_bar(total=args.plays, desc=f"assemble ({args.controller})", unit="play",
                                                disable=None if show_progress(args) else True, leave=False))
         result = run_assembly(plate, shape, n, controller=args.controller, max_plays=args.plays, seed=args.seed,

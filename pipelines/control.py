@@ -154,6 +154,9 @@ def run(args: argparse.Namespace) -> int:
     cv2.setNumThreads(1)  # the loop's latency on one core
     t0 = time.perf_counter()
     with open_rig(config, session=session, home_model=model) as rig:
+        if rig.session is not None:  # the session says what it was made of
+            rig.session.note(model_sha256=model.fingerprint() if model is not None else None,
+                             policy_sha256=sha256_file(Path(args.policy) / WEIGHTS_FILE) if args.policy else None)
         # Every play on a model's plate is checked against the model (one warning line, or a stop).
         plate = rig if model is None else MonitoredRig(rig, MismatchMonitor(model), Path(args.model).name,
                                                         stop=args.stop_on_mismatch)

@@ -224,6 +224,8 @@ def _rig_envs(args: argparse.Namespace, job: Any, stack: Any) -> Any:
         nonlocal factory
         if factory is None:
             rig = stack.enter_context(open_rig(config, session=session, home_model=job.model))
+            if rig.session is not None:  # the session says what it was made of
+                rig.session.note(model_sha256=job.model.fingerprint())
             factory = rig_envs(rig, job.options)
         return factory(start_mode=start_mode, max_plays=max_plays)
 

@@ -81,6 +81,13 @@ def ask_operator(message: str) -> None:
     sys.stdin.readline()
 
 
+
+def _sha256_or_none(path: Any) -> str | None:
+    """The sha256 of the file at ``path``, or None for a configuration not read from a file."""
+    from chladni_models.core.fileio import sha256_file
+
+    return sha256_file(path) if path is not None and os.path.isfile(path) else None
+
 class CameraRig:
     """A plate seen by a camera and driven by a signal output: a :class:`chladni_models.simulation.env.Rig`.
 
@@ -170,7 +177,8 @@ class CameraRig:
                                          particle_diameter_mm=config.particle_diameter_mm,
                                          particle_polarity=config.particle_polarity, fps=float(camera.fps),
                                          notes=config.notes,
-                                         info={"rig": str(config.path), "description": config.description})
+                                         info={"rig": str(config.path), "description": config.description,
+                                               "rig_sha256": _sha256_or_none(config.path)})
 
     # ------------------------------------------------------------------ frames
     def grab(self) -> np.ndarray:

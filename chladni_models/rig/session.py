@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from chladni_models._version import __version__
+from chladni_models._version import code_line
 from chladni_models.core.errors import InputError
 from chladni_models.core.fileio import check_output_folder
 from chladni_models.recordings.folder import PAIR_PATTERN, RECORDING_FORMAT_VERSION, pair_filename
@@ -141,8 +141,9 @@ class SessionWriter:
                    "notes": [{"name": str(r["name"]), "frequency_hz": float(r["frequency_hz"]),
                               "amplitude": float(r["amplitude"]), "duration_ms": float(r["duration_ms"])}
                              for _, r in self.notes.iterrows()],
-                   "camera": "rig session", "producer": f"chladni_models {__version__} rig session",
+                   "camera": "rig session", "producer": f"chladni_models {code_line()} rig session",
                    **dict(info or {})}
+            self._doc = doc
             self._write_atomic(self.folder / "recording.json", (json.dumps(doc, indent=2) + "\n").encode())
             self._plays_file = open(self.folder / PLAYS_FILE, "w", newline="")
             self._tracker_file = open(self.folder / TRACKER_FILE, "w", newline="")
@@ -161,6 +162,15 @@ class SessionWriter:
         self._flush()
         self.closed = False
         logger.info("rig session recorded in %s", self.folder)
+
+    def note(self, **keys: Any) -> None:
+        """Add ``keys`` to the session's ``recording.json`` (what it was made of: the plate model's and the policy's
+        sha256, say), rewritten atomically."""
+        self._doc.update(keys)
+        try:
+            self._write_atomic(self.folder / "recording.json", (json.dumps(self._doc, indent=2) + "\n").encode())
+        except OSError as exc:
+            raise InputError(self.folder / "recording.json", f"cannot write ({exc.strerror or exc})") from None
 
     def _write_atomic(self, path: Path, data: bytes) -> None:
         tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"

@@ -122,6 +122,10 @@ def test_control_with_greedy_on_the_shipped_virtual_rig(tmp_path, capsys, plate)
 
     assert summary["rig_sha256"] == sha256_file(EXAMPLE) and summary["policy_sha256"] is None
     assert summary["model_sha256"] == PlateModel.read(plate).fingerprint()
+    # And so does the session itself, for whoever refits from it.
+    recorded = json.loads((session / "recording.json").read_text())
+    assert (recorded["rig_sha256"], recorded["model_sha256"]) == (summary["rig_sha256"], summary["model_sha256"])
+    assert recorded["policy_sha256"] is None
 
 
 def test_control_text_summary_episodes_and_dp(tmp_path, capsys, plate):
