@@ -88,30 +88,30 @@ def _rest_means(tracks: pd.DataFrame, anchor: int, window: tuple[int, int], tol_
 def _check_positions(tracks: pd.DataFrame, source: str | os.PathLike[str] | None) -> None:
     """Every frame and particle of the tracks is a whole number and every position a finite one; else an
     InputError naming the column, row, frame and particle."""
-    for column in ("frame", "particle"):
+    def first_bad(column: str, whole: bool) -> tuple[int, int, str] | None:
+        """The first bad row of ``column`` (its position), how many more, and the value as written."""
         values = pd.to_numeric(tracks[column], errors="coerce").to_numpy(float)
-        bad = ~np.isfinite(values) | (values != np.round(values)) | (values < 0)
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            more = int(bad.sum()) - 1
-            given = tracks[column].iloc[row]
-            text = f"{float(given):g}" if isinstance(given, numbers.Real) else repr(given)
-            raise InputError(source, f"tracks column {column} holds {text} at row "
-                                     f"{tracks.index[row]}{f' and {more} other row(s)' if more else ''}: frames and "
-                                     "particles must be whole numbers of 0 or more")
-    for column in ("x_px", "y_px", "x_mm", "y_mm"):
-        values = pd.to_numeric(tracks[column], errors="coerce").to_numpy(float)
-        bad = ~np.isfinite(values)
-        if bad.any():
-            row = int(np.flatnonzero(bad)[0])
-            more = int(bad.sum()) - 1
-            given = tracks[column].iloc[row]
-            text = f"{float(given):g}" if isinstance(given, numbers.Real) else repr(given)
-            # The index label is the row in the file even after rows of other recordings were left out.
-            raise InputError(source, f"tracks column {column} holds {text} at row {tracks.index[row]} "
-                                     f"(frame {tracks['frame'].iloc[row]}, particle {tracks['particle'].iloc[row]})"
-                                     f"{f' and {more} other row(s)' if more else ''}: positions must be finite "
-                                     "numbers, not NaN or infinite")
+        bad = ~np.isfinite(values) | ((values != np.round(values)) | (values < 0) if whole else False)
+        if not bad.any():
+            return None
+        row = int(np.flatnonzero(bad)[0])
+        given = tracks[column].iloc[row]
+        return row, int(bad.sum()) - 1, f"{float(given):g}" if isinstance(given, numbers.Real) else repr(given)
+
+    for column in ("frame", "particle", "x_px", "y_px", "x_mm", "y_mm"):
+        whole = column in ("frame", "particle")
+        found = first_bad(column, whole)
+        if found is None:
+            continue
+        row, more, text = found
+        others = f" and {more} other row(s)" if more else ""
+        if whole:
+            raise InputError(source, f"tracks column {column} holds {text} at row {tracks.index[row]}{others}: "
+                                     "frames and particles must be whole numbers of 0 or more")
+        # The index label is the row in the file even after rows of other recordings were left out.
+        raise InputError(source, f"tracks column {column} holds {text} at row {tracks.index[row]} (frame "
+                                 f"{tracks['frame'].iloc[row]}, particle {tracks['particle'].iloc[row]}){others}: "
+                                 "positions must be finite numbers, not NaN or infinite")
 
 
 def samples_from_recording(tracks: pd.DataFrame, recording: Recording, *, average_rest: bool = True,
