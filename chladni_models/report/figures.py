@@ -23,6 +23,11 @@ def _plt() -> Any:
     return pyplot()
 
 
+def _legend_below(ax: Any) -> None:
+    """The legend under the axes, clear of every curve (a legend inside covered the baselines' lines)."""
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)
+
+
 def _save(fig: Any, path: Path) -> Path:
     from chladni_models.plates.plotting import save_figure
 
@@ -91,7 +96,7 @@ def fig_return(log: pd.DataFrame, ev: Mapping[str, Any], eval_rollouts: int, pat
     ax.set(xlabel="training episode", ylabel="return over the first 60 plays (mm)",
            title="Return of greedy rollouts from the start (after Fig. 4c)")
     _episode_axis(ax, log)
-    ax.legend(fontsize=7, loc="lower right")
+    _legend_below(ax)
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
@@ -112,7 +117,7 @@ def fig_success(log: pd.DataFrame, ev: Mapping[str, Any], eval_rollouts: int, pa
     a1.set(xlabel="training episode", ylabel="success rate (%)", ylim=(-3, 103),
            title="Success of greedy rollouts during training")
     _episode_axis(a1, log)
-    a1.legend(fontsize=7, loc="lower right")
+    _legend_below(a1)
     a1.grid(alpha=0.3)
     plays = log.dropna(subset=["eval_median_plays"])
     a2.plot(plays["episode"], plays["eval_median_plays"], "o-", ms=3, lw=1, color=POLICY_COLOUR,
@@ -123,7 +128,7 @@ def fig_success(log: pd.DataFrame, ev: Mapping[str, Any], eval_rollouts: int, pa
     _episode_axis(a2, log)
     if plays.empty:
         a2.text(0.5, 0.5, "no successful rollout during training", transform=a2.transAxes, ha="center")
-    a2.legend(fontsize=7, loc="upper right")
+    _legend_below(a2)
     a2.grid(alpha=0.3)
     return _save(fig, path)
 
