@@ -125,6 +125,8 @@ class MonitoredRig:
         self._xy: np.ndarray | None = None
 
     def __getattr__(self, name: str) -> Any:  # latencies, session, state...: the rig's own
+        if name == "rig":  # not set yet (a copy being made): no recursion
+            raise AttributeError(name)
         return getattr(self.rig, name)
 
     def reset(self, xy_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
