@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 from ._common import check_minimums, disk_size, positions, positive_float, random_seed, show_progress
 
@@ -53,9 +55,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
-def _chooser(args: argparse.Namespace, notes):
-    """The note chooser ``xy (P, 2) -> note``, the plate model it plans on (or None), its task's defaults (start,
-    tolerance), and what to call at the start of each episode (a policy that remembers its episode; or None)."""
+class _Chooser(NamedTuple):
+    """What chooses the notes: ``choose(xy (P, 2)) -> note``, the plate model it plans on (or None), its task's
+    defaults (``start``, ``tolerance``), what to call at the start of each episode (a policy that remembers its
+    episode; or None) and the policy's sha256 (or None)."""
+
+    choose: Callable[[Any], int]
+    model: Any
+    start: list | None
+    tolerance: float
+    begin_episode: Callable[[], None] | None
+    policy_sha256: str | None
+
+
+def _chooser(args: argparse.Namespace, notes) -> _Chooser:
+    """The :class:`_Chooser` of ``--policy`` or ``--controller``, checked against the rig's ``notes``."""
     from pathlib import Path
 
     import numpy as np
@@ -91,7 +105,8 @@ def _chooser(args: argparse.Namespace, notes):
             return learner.act(xy, explore=False)
 
         start = None if task.start_mm is None else np.asarray(task.start_mm).tolist()
-        return choose, model, start, float(task.tolerance_mm), getattr(learner, "begin_rollout", None)
+        return _Chooser(choose, model, start, float(task.tolerance_mm), getattr(learner, "begin_rollout", None),
+                        folder.weights_sha256)
     from chladni_models.simulation.controllers import make_controller
 
     if model is None:
@@ -111,7 +126,7 @@ def _chooser(args: argparse.Namespace, notes):
     def choose(xy):
         return int(controller.act(np.asarray(xy, float)[None], rng)[0])
 
-    return choose, model, None, tolerance, None
+    return _Chooser(choose, model, None, tolerance, None, None)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -127,7 +142,6 @@ def run(args: argparse.Namespace) -> int:
     from chladni_models.core.progress import progress_bar
     from chladni_models.core.task import Task, distance_to_target
     from chladni_models.rig import MismatchMonitor, MonitoredRig, open_rig, read_rig_config
-    from chladni_models.runs.folder import WEIGHTS_FILE
     from chladni_models.simulation.env import PlateEnv
 
     from ._common import print_json, rig_play_limit, rig_session
@@ -138,7 +152,9 @@ def run(args: argparse.Namespace) -> int:
     session = rig_session(args.session, "control")
     config = read_rig_config(args.rig)
     max_plays = rig_play_limit(config, "--max-plays", args.max_plays)
-    choose, model, policy_start, tolerance, begin_episode = _chooser(args, config.notes)
+    choose, model, policy_start, tolerance, begin_episode, policy_sha256 = _chooser(args, config.notes)
+    # What the session is made of, said in its recording.json and in the summary.
+    made_of = {"model_sha256": model.fingerprint() if model is not None else None, "policy_sha256": policy_sha256}
     if args.tolerance_mm is not None:
         tolerance = args.tolerance_mm
     start = args.start if args.start is not None else policy_start
@@ -155,8 +171,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with open_rig(config, session=session, home_model=model) as rig:
         if rig.session is not None:  # the session says what it was made of
-            rig.session.note(model_sha256=model.fingerprint() if model is not None else None,
-                             policy_sha256=sha256_file(Path(args.policy) / WEIGHTS_FILE) if args.policy else None)
+            rig.session.note(**made_of)
         # Every play on a model's plate is checked against the model (one warning line, or a stop).
         plate = rig if model is None else MonitoredRig(rig, MismatchMonitor(model), Path(args.model).name,
                                                         stop=args.stop_on_mismatch)
@@ -190,10 +205,7 @@ def run(args: argparse.Namespace) -> int:
                     "latency_ms_p99": float(np.percentile(latencies, 99)) if latencies.size else None,
                     "latency_ms_max": float(latencies.max()) if latencies.size else None,
                     "session": str(session), "session_plays": recorded, "elapsed_s": round(elapsed, 2),
-                    # What the session was made of: the rig's configuration, the plate model, the policy.
-                    "rig_sha256": sha256_file(args.rig),
-                    "model_sha256": model.fingerprint() if model is not None else None,
-                    "policy_sha256": sha256_file(Path(args.policy) / WEIGHTS_FILE) if args.policy else None,
+                    "rig_sha256": sha256_file(args.rig), **made_of,
                     "model_check": plate.monitor.summary() if model is not None else None})
     if args.json:
         print_json(summary)

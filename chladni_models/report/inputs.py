@@ -162,7 +162,7 @@ def read_inputs(run_dir: str | os.PathLike[str], model: Any, truth: Any, evaluat
     if inputs.evaluation is not None:
         _check_evaluation(inputs.evaluation, doc, inputs.evaluation_path, plate,
                           model_path.name if model_path is not None else "plate model",
-                          sha256_file(folder.weights_file))
+                          folder.weights_sha256)
     if note is not None:
         try:
             inputs.note = parse_note(note, plate.notes)

@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from chladni_models.core.errors import InputError
-from chladni_models.core.fileio import atomic_path, check_output_file, read_parquet_table, sha256_file
+from chladni_models.core.fileio import atomic_path, check_output_file, read_parquet_table
 from chladni_models.core.task import EVAL_MAX_PLAYS, EpisodeSummary
 from chladni_models.plates.model import PlateModel
 from chladni_models.simulation.controllers import CONTROLLERS, make_controller
@@ -310,7 +310,7 @@ def evaluate_run(run_dir: str | os.PathLike[str], model: PlateModel | str | os.P
                          policy=policy.summary(), baselines=summaries, dp_grid=used_grid,
                          model_sha256=plate.fingerprint(),
                          model_name=None if isinstance(model, PlateModel) else Path(model).name,
-                         policy_sha256=sha256_file(folder.weights_file))
+                         policy_sha256=folder.weights_sha256)
 
 
 # ---------------------------------------------------------------------------------------------- reading, tables

@@ -440,6 +440,11 @@ class RunFolder:
         return self.load()[1]
 
     @property
+    def weights_sha256(self) -> str:
+        """The sha256 of ``policy.pt``: as ``policy.json`` records it, which :meth:`load` checked the file against."""
+        return str(self.doc["weights"]["sha256"])
+
+    @property
     def task(self) -> Task:
         """The task the policy was trained for: targets, tolerance, plate size, nominal start."""
         return self.learner.task
