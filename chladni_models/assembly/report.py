@@ -174,16 +174,20 @@ def _media(path: Path, alt: str) -> str:
     return f'<p><a href="{html.escape(path.name)}">{html.escape(path.name)}</a> ({html.escape(alt)})</p>'
 
 
+def _measures(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """A run's measures as its page writes them, ``(label, text)``: the run's table and the side-by-side one."""
+    return [("final RMS (mm)", kit.fixed(s["final_rms_mm"], 3)),
+            # This page has always written its percentages without the space ("40%"): kept.
+            ("within 1 mm", kit.percent(s["within_1mm_fraction"], space=False)),
+            ("dropped / lost", f"{s['dropped']} / {s['lost']}"),
+            ("plays to RMS <= 1 mm", kit.MISSING if s["plays_to_1mm"] is None else str(s["plays_to_1mm"]))]
+
+
 def _side_by_side(run: AssemblyRun, summary: dict[str, Any], other: AssemblyRun, theirs: dict[str, Any]) -> str:
     """Both controllers' measures in one table (the other's run is in ``compare/``)."""
-    def cells(s: dict[str, Any]) -> list[str]:
-        return [kit.fixed(s["final_rms_mm"], 3), kit.percent(s["within_1mm_fraction"], space=False),
-                f"{s['dropped']} / {s['lost']}", kit.MISSING if s["plays_to_1mm"] is None else str(s["plays_to_1mm"]),
-                kit.fixed(s["plan_ms_median"], 1)]
-
-    head = ["controller", "final RMS (mm)", "within 1 mm", "dropped / lost", "plays to RMS <= 1 mm",
-            "planning, median (ms)"]
-    rows = [[html.escape(str(r.parameters["controller"])), *cells(s)] for r, s in ((run, summary), (other, theirs))]
+    head = ["controller", *(label for label, _ in _measures(summary)), "planning, median (ms)"]
+    rows = [[html.escape(str(r.parameters["controller"])), *(text for _, text in _measures(s)),
+             kit.fixed(s["plan_ms_median"], 1)] for r, s in ((run, summary), (other, theirs))]
     closer = run if summary["final_rms_mm"] <= theirs["final_rms_mm"] else other
     better = closer.parameters["controller"]
     return (f"<h2>Side by side</h2><p>Both controllers on the same start and the same plate noise (the run's seed): "
@@ -201,8 +205,7 @@ def _page(run: AssemblyRun, summary: dict[str, Any], figures: dict[str, Path], m
     reached = (f"did not reach {kit.mm(ASSEMBLED_RMS_MM)}" if s["plays_to_1mm"] is None else
                f"first reached {kit.mm(ASSEMBLED_RMS_MM)} after {s['plays_to_1mm']} plays")
     title = f"Assembly of {p['particles']} particles into {p['shape']}: {p['controller']}"
-    # This page has always written its percentages without the space ("40%"): kept, so its numbers read the same.
-    within = kit.percent(s["within_1mm_fraction"], space=False)
+    within = dict(_measures(s))["within 1 mm"]
     plate = html.escape(Path(model_path).name) if model_path else "the given plate model"
     lead = (f"<p><b>Final RMS distance to the aligned targets {kit.mm(s['final_rms_mm'], 2)} on {plate}</b> (from "
             f"{kit.mm(s['start_rms_mm'], 2)} at the start) after {s['plays']} plays; {within} of "
@@ -210,9 +213,7 @@ def _page(run: AssemblyRun, summary: dict[str, Any], figures: dict[str, Path], m
             f"{s['dropped']} particle(s) dropped from the shape, {s['lost']} of them off the plate.</p>")
     rows = [("controller", p["controller"]), ("shape", f"{p['shape']}, {kit.mm(p['size_mm'])}"),
             ("particles", p["particles"]), ("start", p["start"]), ("plays", p["max_plays"]), ("seed", p["seed"]),
-            ("noise", p["noise"]), ("final RMS (mm)", kit.fixed(s["final_rms_mm"], 3)),
-            ("within 1 mm", within), ("dropped / lost", f"{s['dropped']} / {s['lost']}"),
-            ("plays to RMS <= 1 mm", kit.MISSING if s["plays_to_1mm"] is None else s["plays_to_1mm"]),
+            ("noise", p["noise"]), *_measures(s),
             ("planning time per play (ms)", f"median {kit.fixed(s['plan_ms_median'], 1)}, mean "
                                             f"{kit.fixed(s['plan_ms_mean'], 1)}, 95th percentile "
                                             f"{kit.fixed(s['plan_ms_p95'], 1)} (wall); CPU median "
