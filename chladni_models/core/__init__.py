@@ -30,6 +30,7 @@ from .fileio import (
     read_parquet_table,
     sha256_file,
     source_record,
+    starts_with,
     write_parquet_table,
 )
 from .notes import (
@@ -172,6 +173,7 @@ __all__ = [
     "sha256_file",
     "solve_values",
     "source_record",
+    "starts_with",
     "summarise",
     "table_metadata",
     "write_parquet_table",

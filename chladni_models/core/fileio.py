@@ -39,6 +39,7 @@ __all__ = [
     "read_parquet_table",
     "sha256_file",
     "source_record",
+    "starts_with",
     "write_parquet_table",
 ]
 
@@ -455,7 +456,7 @@ def write_parquet_table(frame: pd.DataFrame, path: str | os.PathLike[str], metad
         pq.write_table(table, tmp, compression="zstd")
 
 
-def _starts_with(path: Path, magic: bytes) -> bool:
+def starts_with(path: str | os.PathLike[str], magic: bytes) -> bool:
     """Whether the file at ``path`` begins with ``magic`` (False when it cannot be read)."""
     try:
         with open(path, "rb") as handle:
@@ -491,7 +492,7 @@ def read_parquet_table(path: str | os.PathLike[str], required: list[str] | None 
     try:
         table = pq.read_table(path)
     except (pa.ArrowException, OSError, ValueError) as exc:
-        if _starts_with(path, b"MATLAB"):  # the lab's maps given where a plate model is read
+        if starts_with(path, b"MATLAB"):  # the lab's maps given where a plate model is read
             raise InputError(path, f"is a MATLAB .mat file, not a Parquet {what}: chladni import-mat MAPS.mat "
                                    "--out plate.parquet turns the lab's maps into a plate model") from None
         raise InputError(path, f"not a readable Parquet {what} ({exc})") from None

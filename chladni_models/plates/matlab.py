@@ -13,7 +13,7 @@ import pandas as pd
 import scipy.io
 
 from chladni_models.core.errors import InputError
-from chladni_models.core.fileio import atomic_path, provenance
+from chladni_models.core.fileio import atomic_path, provenance, starts_with
 from chladni_models.core.notes import DEFAULT_DURATION_MS, chromatic_notes, notes_table
 from chladni_models.plates.model import PlateModel
 
@@ -27,15 +27,14 @@ def _loadmat(path: Path) -> dict[str, Any]:
         raise InputError(path, "no such file")
     if path.is_dir():
         raise InputError(path, "is a folder, expected a MATLAB .mat file")
-    with open(path, "rb") as handle:
-        if handle.read(4) == b"PAR1":
-            raise InputError(path, "is a Parquet file (a plate model?), not a MATLAB .mat file: chladni info reads "
-                                   "a plate model")
     try:
         return scipy.io.loadmat(path, squeeze_me=False, struct_as_record=True)
     except NotImplementedError:
         raise InputError(path, "MATLAB v7.3 (HDF5) files are not supported; save with -v7 in MATLAB") from None
     except Exception as exc:  # scipy raises ValueError, TypeError, OSError, MatReadError... on bad bytes
+        if starts_with(path, b"PAR1"):  # a plate model given where the lab's maps are read
+            raise InputError(path, "is a Parquet file (a plate model?), not a MATLAB .mat file: chladni info "
+                                   "reads a plate model") from None
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(path, f"not a readable MATLAB .mat file ({reason})") from None
 
