@@ -195,7 +195,9 @@ def run(args: argparse.Namespace) -> int:
                                MismatchMonitor(plate), Path(args.model).name, stop=args.stop_on_mismatch)
             if rig.session is not None:  # the session says what it was made of
                 rig.session.note(model_sha256=plate.fingerprint())
-        bar = stack.enter_context(progress_bar(total=args.plays, desc=f"assemble ({args.controller})", unit="play",
+        what = f"{args.controller} and the other" if args.compare else args.controller
+        bar = stack.enter_context(progress_bar(total=args.plays * (2 if args.compare else 1),
+                                               desc=f"assemble ({what})", unit="play",
                                                disable=None if show_progress(args) else True, leave=False))
         result = run_assembly(plate, shape, n, controller=args.controller, max_plays=args.plays, seed=args.seed,
                               size_mm=args.size_mm, start_xy=start, noise=args.noise, progress=bar.update,
@@ -204,7 +206,8 @@ def run(args: argparse.Namespace) -> int:
         if args.compare:  # the same seed: the same start, plate noise and random-note stream
             name = next(c for c in ASSEMBLY_CONTROLLERS if c != args.controller)
             other = run_assembly(plate, shape, n, controller=name, max_plays=args.plays, seed=args.seed,
-                                 size_mm=args.size_mm, start_xy=start, noise=args.noise, shape_name=args.shape)
+                                 size_mm=args.size_mm, start_xy=start, noise=args.noise, progress=bar.update,
+                                 shape_name=args.shape)
     if rig is not None:
         latencies = np.asarray(rig.latencies_ms)
         result.parameters.update({"rig": str(args.rig), "session": str(session),
