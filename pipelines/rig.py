@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ._common import check_minimums, positions
+from ._common import check_minimums, positions, show_progress
 
 logger = logging.getLogger(__name__)
 
@@ -97,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
                                        f"{rig.plate_size_mm[0]:g}x{rig.plate_size_mm[1]:g} mm plate")
             rig.plate.place(balls)
         frames, times = [], []
-        for _ in progress_bar(range(args.frames), desc="rig check: frames", unit="frame", leave=False, disable=None):
+        for _ in progress_bar(range(args.frames), desc="rig check: frames", unit="frame", leave=False,
+                              disable=None if show_progress(args) else True):
             frame = rig.grab()
             frames.append(frame)
             times.append(rig.frame_time_s)
